@@ -10,9 +10,20 @@ from workbench.config import spec
 @dataclass
 class ModelConfig:
     radius: float = spec(0.02, gt=0.0, help="omega: radius-graph threshold (m)")
-    max_neighbors: int = spec(16, ge=1)
-    hidden: int = spec(64, ge=4)
+    max_neighbors: int = spec(16, ge=1, help="nearest neighbours kept per Gaussian in the radius graph")
+    hidden: int = spec(64, ge=4, help="width of node latents and MLPs")
     message_passing_steps: int = spec(3, ge=0, help="Gamma")
+    layer_norm: bool = spec(True, help="LayerNorm after the encoder and every message-passing step")
+    # Input / output normalisation.
+    pos_scale: float = spec(0.05, gt=0.0, help="positions and push offsets are divided by this (m)")
+    delta_scale: float = spec(0.01, gt=0.0, help="network translation output unit (m): cm-ish outputs")
+    rot_scale: float = spec(0.1, gt=0.0, help="network rotation output unit (rad)")
+    # Push geometry and its locality kernel.
+    pusher_width: float = spec(0.10, gt=0.0, help="length of the pusher's long side, across the motion (m)")
+    gate_margin: float = spec(0.03, ge=0.0,
+                              help="push gate is 1 within this distance of the swept rectangle (m)")
+    gate_width: float = spec(0.05, gt=0.0,
+                             help="push gate falls smoothly to exactly 0 over this further distance (m)")
 
 
 @dataclass
@@ -25,3 +36,17 @@ class TrainConfig:
     rot_weight: float = spec(0.01, ge=0.0, help="lambda in the Gaussian Chamfer loss")
     val_fraction: float = spec(0.2, ge=0.0, lt=1.0)
     seed: int = spec(0, ge=0)
+    rollout_steps: int = spec(1, ge=1, help="open-loop steps per training sample (multi-step loss)")
+    grad_clip: float = spec(1.0, ge=0.0, help="gradient-norm clip; 0 disables")
+    eval_horizons: list[int] = spec(default_factory=lambda: [1, 3, 5], ge=1,
+                                    help="validation rollout horizons (steps)")
+    eval_batch_size: int = spec(64, ge=1, help="scenes per batch during validation")
+    log_every: int = spec(10, ge=1, help="training steps between on_metrics calls")
+    device: str = spec("cpu", help="torch device for training, e.g. 'cpu' or 'cuda'")
+    progress: bool = spec(True, help="show a tqdm progress bar")
+
+    def check(self) -> str | None:
+        if not self.eval_horizons:
+            return "eval_horizons must not be empty"
+        return None
+

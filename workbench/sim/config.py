@@ -62,7 +62,7 @@ class CameraConfig:
     fov_y_deg: float = spec(40.0, gt=5.0, lt=120.0)
     distance: float = spec(0.5, gt=0.05, help="camera distance to the workspace centre")
     elevation_deg: float = spec(60.0, ge=10.0, le=90.0, help="angle above the table plane")
-    azimuth_offset_deg: float = spec(45.0, help="azimuth of camera 0; the others are evenly spaced")
+    azimuth_offset_deg: float = spec(0.0, help="azimuth of camera 0; the others are evenly spaced")
     near: float = spec(0.05, gt=0.0)
     far: float = spec(2.0, gt=0.0)
     rgb_noise_std: float = spec(0.0, ge=0.0, help="Gaussian RGB noise, in 0-255 units")
@@ -108,8 +108,8 @@ class Pattern:
 def _default_patterns() -> list[Pattern]:
     return [
         Pattern("ring", [Shape(kind="ring", radius=0.075, inner_radius=0.045)]),
-        Pattern("line", [Shape(kind="rect", size=(0.20, 0.035))]),
-        Pattern("corner", [Shape(kind="polyline", points=[(-0.08, 0.06), (0.0, -0.04), (0.08, 0.06)], width=0.03)]),
+        Pattern("line", [Shape(kind="rect", size=(0.22, 0.045))]),
+        Pattern("corner", [Shape(kind="polyline", points=[(-0.08, 0.05), (0.0, -0.04), (0.08, 0.05)], width=0.045)]),
     ]
 
 

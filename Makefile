@@ -1,0 +1,39 @@
+# One-command set-up on a fresh Debian machine with Python 3.11:
+#   make demo   -> sets up .venv and runs the main job
+#   make test   -> sets up .venv and runs the test suite
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.setup-stamp
+export RERUN_ANALYTICS ?= 0
+export PYTHONUNBUFFERED := 1
+
+.PHONY: setup demo test bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# torch is pinned to the CPU build 2.13.0 (pyproject.toml); no CUDA wheels are pulled.
+	$(BIN)/python -m pip install -q -e '.[test]'
+	@$(BIN)/python -c "import open3d" 2>/dev/null || { \
+	  echo "open3d needs libusb-1.0-0: installing it with apt-get"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $$SUDO apt-get update -q >/dev/null && $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }; }
+	$(BIN)/python -c "import open3d, torch, pybullet, rerun; assert torch.__version__.startswith('2.13.0')" 2>&1 | grep -v 'build time' || true
+	$(BIN)/python -c "import open3d"
+	@touch $(STAMP)
+
+demo: setup
+	$(BIN)/workbench collect --episodes 2 --steps 3 --out data/demo --resume --record data/demo.rrd
+
+test: setup
+	$(BIN)/python -m pytest
+
+bench: setup
+	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache

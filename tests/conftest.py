@@ -1,0 +1,37 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_cli(*args, check=True, timeout=600, env=None):
+    """Run the `workbench` console script in a subprocess (as a user would)."""
+    exe = Path(sys.executable).parent / "workbench"
+    e = dict(os.environ, RERUN_ANALYTICS="0", **(env or {}))
+    p = subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=e)
+    if check and p.returncode != 0:
+        raise AssertionError(f"workbench {' '.join(map(str, args))} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+@pytest.fixture
+def cli():
+    return run_cli
+
+
+TINY = [
+    "--set", "sim.num_particles=12",
+    "--set", "cameras.width=64",
+    "--set", "cameras.height=64",
+    "--set", "cameras.num_views=2",
+]
+
+
+@pytest.fixture
+def tiny_args():
+    return list(TINY)

@@ -1,0 +1,112 @@
+"""Smoke tests of `workbench collect`: determinism, resume after a kill, the .rrd it writes, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.data.rgbd import RGBDDataset
+from workbench.recording.readback import read_rrd
+
+from .conftest import ROOT, TINY
+
+
+def _collect_args(out, episodes=3, steps=2, extra=()):
+    return ["collect", "--episodes", episodes, "--steps", steps, "--seed", 0, "--out", out, *TINY, *extra]
+
+
+def _arrays(root):
+    ds = RGBDDataset(root)
+    return {n: ds.load(n) for n in ds.episodes}
+
+
+def test_collect_deterministic_and_recorded(cli, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    rrd = tmp_path / "a.rrd"
+    p = cli(*_collect_args(a, extra=["--record", rrd]))
+    assert "wall_s_per_push" in p.stdout
+    cli(*_collect_args(b, extra=["--workers", 2]))  # same seed, other worker count
+    ea, eb = _arrays(a), _arrays(b)
+    assert list(ea) == ["episode_00000", "episode_00001", "episode_00002"] == list(eb)
+    for n in ea:
+        for k in ("rgb", "depth", "mask", "particle_pos", "particle_quat", "pushes"):
+            np.testing.assert_array_equal(getattr(ea[n], k), getattr(eb[n], k), err_msg=f"{n}.{k}")
+    ep = ea["episode_00000"]
+    assert ep.rgb.shape == (3, 2, 64, 64, 3) and ep.depth.dtype == np.float32 and ep.pushes.shape == (2, 4)
+    assert ep.particle_pos.shape == (3, 12, 3)
+    # the pushes moved material
+    assert np.abs(ep.particle_pos[-1] - ep.particle_pos[0]).max() > 0.005
+    assert (a / "config.toml").is_file() and (a / "background.npz").is_file()
+
+    # the recording verifies and holds cameras, images, particles and pushes on a sequence timeline
+    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
+                       capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr
+    s = read_rrd(rrd)
+    for cam in ("cam0", "cam1"):
+        assert s.has(f"world/cameras/{cam}", "Pinhole:image_from_camera")
+        assert s.has(f"world/cameras/{cam}/rgb", "EncodedImage:blob")
+        assert s.has(f"world/cameras/{cam}/depth", "DepthImage:buffer")
+        assert s.rows[f"/world/cameras/{cam}/rgb"] == 9
+    assert s.has("world/particles", "Boxes3D:centers") and "push" in s.timelines["/world/particles"]
+    assert s.has("world/push", "Arrows3D:vectors") and s.rows["/world/push"] == 6
+    assert "push" in s.timelines["/world/push"]
+
+
+def test_resume_after_kill(tmp_path):
+    out = tmp_path / "c"
+    exe = Path(sys.executable).parent / "workbench"
+    args = [str(exe), *map(str, _collect_args(out, episodes=4, steps=2))]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, RERUN_ANALYTICS="0"))
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "episode_00000" / "frames.npz").exists():
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = json.loads((out / "manifest.json").read_text())["episodes"]
+    assert 1 <= len(done_before) < 4
+    subprocess.run(args + ["--resume"], cwd=ROOT, check=True, capture_output=True)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["episodes"] == [f"episode_{i:05d}" for i in range(4)]
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(("episode", ".episode"))) == m["episodes"]
+    # identical to an uninterrupted run of the same seed
+    ref = tmp_path / "ref"
+    subprocess.run([str(exe), *map(str, _collect_args(ref, episodes=4, steps=2))], cwd=ROOT, check=True,
+                   capture_output=True)
+    ra, rb = _arrays(out), _arrays(ref)
+    for n in ra:
+        np.testing.assert_array_equal(ra[n].rgb, rb[n].rgb)
+        np.testing.assert_array_equal(ra[n].particle_pos, rb[n].particle_pos)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["collect", "--episodes", "-1"], "collect.episodes"),
+        (["collect", "--set", "sim.bogus=1"], "unknown recipe field"),
+        (["collect", "--recipe", "nope.toml"], "recipe not found"),
+        (["recipe", "--set", "task.name=fold"], "task.name"),
+    ],
+)
+def test_bad_input_one_line_exit_2(cli, args, needle):
+    p = cli(*args, check=False)
+    assert p.returncode == 2
+    err = [ln for ln in p.stderr.splitlines() if ln.strip() and "build time" not in ln and "argv[0]" not in ln]
+    assert len(err) == 1 and needle in err[0], p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_existing_output_needs_resume(cli, tmp_path):
+    out = tmp_path / "d"
+    cli(*_collect_args(out, episodes=1, steps=1))
+    p = cli(*_collect_args(out, episodes=1, steps=1), check=False)
+    assert p.returncode == 2 and "--resume" in p.stderr
+    p = cli(*_collect_args(out, episodes=1, steps=1, extra=["--set", "sim.particle_size=0.012", "--resume"]), check=False)
+    assert p.returncode == 2 and "different recipe" in p.stderr

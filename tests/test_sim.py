@@ -1,0 +1,117 @@
+"""Camera model, task metrics and determinism of the simulator."""
+
+import numpy as np
+import pytest
+
+from workbench.recipe import load_recipe
+from workbench.sim.config import Shape
+from workbench.sim.scene import Scene
+from workbench.sim.tasks import Region, TaskInstance, chamfer_np, make_task, task_metrics
+
+
+@pytest.fixture(scope="module")
+def scene():
+    r = load_recipe(overrides=["sim.num_particles=1"])
+    s = Scene(r.sim, r.cameras)
+    yield s
+    s.close()
+
+
+def test_world_point_projects_where_renderer_draws_it(scene):
+    """A single cube at a known place: its mask centroid is the projection of its top-face centre."""
+    h = scene.cfg.particle_size
+    for xy in [(0.5, 0.0), (0.42, 0.08), (0.58, -0.1)]:
+        scene.spawn_particles(np.array([[xy[0], xy[1], h / 2]]), np.array([[1.0, 0, 0, 0]]), np.array([[0.9, 0.5, 0.1]]))
+        obs = scene.render()
+        for v, cam in enumerate(scene.cameras):
+            ii, jj = np.nonzero(obs.mask[v] == 0)
+            assert len(ii) > 3
+            centroid = np.array([jj.mean() + 0.5, ii.mean() + 0.5])
+            # the visible blob is the top face plus the sides facing the camera: project the cube's
+            # visible-surface centre approximately by the centroid of its 8 corners' projections
+            corners = np.array([[xy[0] + dx, xy[1] + dy, h / 2 + dz] for dx in (-h / 2, h / 2)
+                                for dy in (-h / 2, h / 2) for dz in (-h / 2, h / 2)])
+            uv, _ = cam.project(corners)
+            assert np.all((uv[:, 0] >= jj.min() - 1) & (uv[:, 0] <= jj.max() + 2))
+            assert np.all((uv[:, 1] >= ii.min() - 1) & (uv[:, 1] <= ii.max() + 2))
+            assert np.linalg.norm(centroid - uv.mean(0)) < 1.0
+
+
+def test_depth_backprojects_within_2mm(scene):
+    h = scene.cfg.particle_size
+    scene.spawn_particles(np.array([[0.5, 0.0, h / 2]]), np.array([[1.0, 0, 0, 0]]), np.array([[0.9, 0.5, 0.1]]))
+    obs = scene.render()
+    for v, cam in enumerate(scene.cameras):
+        pts = cam.backproject(obs.depth[v])
+        table = (obs.mask[v] < 0) & (obs.depth[v] > 0)
+        assert np.nanmax(np.abs(pts[table][:, 2])) < 0.002  # table top is z = 0
+        cube = pts[obs.mask[v] == 0]
+        # every cube pixel lies on the cube surface: inside the box grown by 2 mm
+        lo = np.array([0.5 - h / 2, -h / 2, 0.0]) - 0.002
+        hi = np.array([0.5 + h / 2, h / 2, h]) + 0.002
+        assert np.all((cube >= lo) & (cube <= hi))
+        top = cube[cube[:, 2] > h - 0.003]
+        assert len(top) and np.max(np.abs(top[:, 2] - h)) < 0.002
+
+
+def test_refused_pushes(scene):
+    from workbench.errors import PushError
+
+    with pytest.raises(PushError, match="outside the workspace"):
+        scene.check_push([0.0, 0.0, 0.5, 0.0])
+    with pytest.raises(PushError, match="exceeds max_push_length"):
+        scene.check_push([0.36, 0.0, 0.64, 0.0])
+    with pytest.raises(PushError, match="4 finite numbers"):
+        scene.check_push([0.4, 0.0, float("nan"), 0.0])
+
+
+def _toy_task(regions, target):
+    return TaskInstance("split", 0, regions, target, None, target, None, None)
+
+
+def test_metrics_hand_made():
+    a = Region([Shape(kind="disc", radius=0.02)], np.array([0.4, 0.0]))
+    b = Region([Shape(kind="disc", radius=0.02)], np.array([0.6, 0.0]))
+    cfg = load_recipe(overrides=["task.name=split"]).task
+    target = np.array([[0.4, 0.0, 0.005], [0.6, 0.0, 0.005]])
+    task = _toy_task([a, b], target)
+    # both in (one each): success, zero error
+    m = task_metrics(target.copy(), task, cfg)
+    assert m["success"] and m["fraction_in_target"] == 1.0 and m["state_error"] == pytest.approx(0.0)
+    # both in region a only: all inside but split needs >= 30 % per region
+    both_a = np.array([[0.4, 0.0, 0.005], [0.41, 0.0, 0.005]])
+    m = task_metrics(both_a, task, cfg)
+    assert m["fraction_in_target"] == 1.0 and not m["success"]
+    # one outside: fraction 0.5; Chamfer by hand
+    p = np.array([[0.4, 0.0, 0.005], [0.5, 0.0, 0.005]])
+    m = task_metrics(p, task, cfg)
+    assert m["fraction_in_target"] == 0.5 and not m["success"]
+    # A->B: 0 and 0.1 -> mean 0.05; B->A: 0 and 0.1 -> 0.05; total 0.1
+    assert m["state_error"] == pytest.approx(0.1)
+    assert chamfer_np(p, target) == pytest.approx(chamfer_np(target, p))
+
+
+def test_region_shapes():
+    ring = Region([Shape(kind="ring", radius=0.05, inner_radius=0.03)], np.array([0.5, 0.0]))
+    assert list(ring.contains(np.array([[0.5, 0.0], [0.54, 0.0], [0.56, 0.0]]))) == [False, True, False]
+    rect = Region([Shape(kind="rect", size=(0.1, 0.02), angle_deg=90)], np.array([0.5, 0.0]))
+    assert list(rect.contains(np.array([[0.5, 0.04], [0.54, 0.0]]))) == [True, False]
+    line = Region([Shape(kind="polyline", points=[(0, 0), (0.1, 0)], width=0.02)], np.array([0.4, 0.0]))
+    assert list(line.contains(np.array([[0.45, 0.005], [0.45, 0.02]]))) == [True, False]
+    assert ring.area() == pytest.approx(np.pi * (0.05**2 - 0.03**2), rel=0.05)
+
+
+@pytest.mark.parametrize("task", ["collect", "split", "redistribute"])
+def test_task_targets_are_inside_and_deterministic(task):
+    r = load_recipe(overrides=[f"task.name={task}", "sim.num_particles=20", "cameras.width=48",
+                               "cameras.height=48", "cameras.num_views=2"])
+    with Scene(r.sim, r.cameras) as s1:
+        t1 = make_task(s1, r.task, seed=5)
+    with Scene(r.sim, r.cameras) as s2:
+        t2 = make_task(s2, r.task, seed=5)
+    np.testing.assert_array_equal(t1.target_positions, t2.target_positions)
+    np.testing.assert_array_equal(t1.target_obs.rgb, t2.target_obs.rgb)
+    m = task_metrics(t1.target_positions, t1, r.task)
+    assert m["success"] and m["state_error"] == 0.0
+    assert not task_metrics(t1.init_positions, t1, r.task)["success"]
+    assert t1.target_obs.rgb.shape == (2, 48, 48, 3)

@@ -1,0 +1,188 @@
+"""The GNN visual dynamics model f(Z_t, u_t) -> Z_{t+1} over Gaussians (paper, "Learning a Visual
+Dynamics Model").
+
+Graph: one node per Gaussian, edges to the ``max_neighbors`` nearest Gaussians of the same scene
+closer than ``radius`` (omega). The graph is rebuilt from the (detached) means at every step.
+
+Node features. The paper's node features (c, sigma, R, g, s) plus the push u, encoded so that the
+model is **equivariant to translations in the table plane**: no absolute x or y is ever fed. Per
+node i with mean g_i = (x_i, y_i, z_i) and push u = (x0, y0, x1, y1), with e the unit push
+direction, L the push length and n = (-e_y, e_x):
+
+* appearance / shape (translation invariant): colour (3), opacity (1), the rotation matrix of r_i
+  (9 entries; continuous and blind to the q / -q sign ambiguity), log(s_i / 5 mm) (3);
+* height z_i / pos_scale (1), absolute: the table is at z = 0, so height is meaningful;
+* push, relative to the node, all divided by ``pos_scale``:
+  push start minus node (2), push end minus node (2), e (2), L (1),
+  a = (g_i - start) . e (along the sweep), b = (g_i - start) . n (across it), a - L (3),
+  the "swept displacement" w = sigmoid(a / 3 mm) * relu(L - a) * inside_i, i.e. how far the
+  pusher face would carry the node if it were a free particle (1), and w * e (2), where inside_i
+  is a soft indicator that |b| < pusher_width / 2;
+* the push gate k_i itself (1).
+
+Locality. k_i is a smooth, compactly supported kernel of the node's distance to the swept
+rectangle (a in [0, L], |b| <= pusher_width / 2): 1 within ``gate_margin``, then
+(1 - t^2)^3 with t = (dist - gate_margin) / gate_width, and exactly 0 (with zero derivative)
+beyond ``gate_margin + gate_width``. All push features are multiplied by k_i, and the predicted
+motion (translation and rotation) of node i is multiplied by k_i as well. Hence a push whose
+sweep stays more than margin + width (8 cm by default) away from every Gaussian predicts exactly
+no motion and has exactly zero gradient, and "far nodes do not move" needs no learning.
+
+Edges carry (g_j - g_i) / radius and |g_j - g_i| / radius (translation invariant).
+
+Network: f_enc (MLP) -> Gamma rounds of q_i <- LN(q_i + f_msg([q_i, mean_j m(q_i, q_j, e_ij)]))
+-> f_dec (MLP) plus a linear skip from the push features -> (dg, da) per node.
+m is a one-hidden-layer MLP whose output layer is folded into f_msg (mean and a linear map
+commute), so the per-edge cost is a gather, an add and an activation only.
+Delta g = k_i * delta_scale * dg (metres; the network predicts in cm-ish units);
+Delta r = normalise(1, k_i * rot_scale * da / 2), a unit quaternion near identity (first-order
+exponential map of the axis-angle vector). g' = g + Delta g, r' = normalise(Delta r * r);
+colour, opacity and scale are carried over.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from workbench.dynamics.config import ModelConfig
+from workbench.dynamics.graph import radius_graph
+from workbench.perception.gaussians import Gaussians, quat_multiply, quat_to_matrix
+
+NODE_DIM = 16  # colour 3, opacity 1, rotation 9, log-scale 3
+PUSH_DIM = 16  # start-rel 2, end-rel 2, dir 2, length 1, along/across/along-L 3, w 1, w*e 2, gate 1, z 1, inside 1
+EDGE_DIM = 4
+SCALE_REF = 0.005  # metres; log-scale features are log(s / SCALE_REF)
+SOFT_STEP = 0.003  # metres; softness of the sweep's start edge and side edges
+
+
+def _mlp(i: int, h: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, h), nn.SiLU(), nn.Linear(h, o))
+
+
+def push_gate(dist: torch.Tensor, margin: float, width: float) -> torch.Tensor:
+    """1 for dist <= margin, (1 - t^2)^3 in between, exactly 0 for dist >= margin + width (C1)."""
+    t = ((dist - margin) / width).clamp(0.0, 1.0)
+    return (1.0 - t * t) ** 3
+
+
+class GaussianDynamics(nn.Module):
+    """f(Z_t, u_t): predicts per-Gaussian translation and rotation. See the module docstring."""
+
+    def __init__(self, cfg: ModelConfig | None = None):
+        super().__init__()
+        cfg = cfg or ModelConfig()
+        self.cfg = cfg
+        h = cfg.hidden
+        self.encoder = _mlp(NODE_DIM + PUSH_DIM, h, h)
+        self.enc_norm = nn.LayerNorm(h) if cfg.layer_norm else nn.Identity()
+        self.msg_src = nn.ModuleList([nn.Linear(h, h) for _ in range(cfg.message_passing_steps)])
+        self.msg_dst = nn.ModuleList([nn.Linear(h, h, bias=False) for _ in range(cfg.message_passing_steps)])
+        self.msg_edge = nn.ModuleList([nn.Linear(EDGE_DIM, h, bias=False) for _ in range(cfg.message_passing_steps)])
+        self.update = nn.ModuleList([_mlp(2 * h, h, h) for _ in range(cfg.message_passing_steps)])
+        self.norms = nn.ModuleList(
+            [nn.LayerNorm(h) if cfg.layer_norm else nn.Identity() for _ in range(cfg.message_passing_steps)]
+        )
+        self.decoder = _mlp(h, h, 6)
+        self.skip = nn.Linear(PUSH_DIM, 6)
+        with torch.no_grad():
+            self.decoder[-1].weight.mul_(0.1)
+            self.decoder[-1].bias.zero_()
+            self.skip.weight.zero_()
+            self.skip.bias.zero_()
+
+    # ------------------------------------------------------------------ features
+    def push_features(self, means: torch.Tensor, u_node: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, PUSH_DIM) gated push features and the gate (N,). ``u_node`` is (N, 4)."""
+        cfg = self.cfg
+        s = 1.0 / cfg.pos_scale
+        start, end = u_node[:, 0:2], u_node[:, 2:4]
+        d = end - start
+        length = torch.sqrt((d * d).sum(-1) + 1e-12)
+        e = d / length[:, None]
+        n = torch.stack([-e[:, 1], e[:, 0]], -1)
+        rel = means[:, 0:2] - start
+        along = (rel * e).sum(-1)
+        across = (rel * n).sum(-1)
+        half = 0.5 * cfg.pusher_width
+        da = torch.relu(-along) + torch.relu(along - length)
+        dc = torch.relu(across.abs() - half)
+        dist = torch.sqrt(da * da + dc * dc + 1e-12)
+        gate = push_gate(dist, cfg.gate_margin, cfg.gate_width)
+        inside = torch.sigmoid((half - across.abs()) / SOFT_STEP)
+        w = torch.sigmoid(along / SOFT_STEP) * torch.relu(length - along) * inside
+        feats = torch.cat(
+            [
+                (start - means[:, 0:2]) * s,
+                (end - means[:, 0:2]) * s,
+                e,
+                (length * s)[:, None],
+                (along * s)[:, None],
+                (across * s)[:, None],
+                ((along - length) * s)[:, None],
+                (w * s)[:, None],
+                e * (w * s)[:, None],
+                inside[:, None],
+            ],
+            dim=-1,
+        )
+        feats = feats * gate[:, None]
+        z = (means[:, 2:3] * s)
+        return torch.cat([feats, gate[:, None], z], -1), gate
+
+    def node_features(self, z: Gaussians) -> torch.Tensor:
+        rot = quat_to_matrix(z.quats).reshape(-1, 9)
+        logs = torch.log(z.scales.clamp_min(1e-6) / SCALE_REF)
+        return torch.cat([z.colors, z.opacities[:, None], rot, logs], -1)
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, z: Gaussians, u: torch.Tensor) -> Gaussians:
+        """One step. ``u`` is (num_scenes, 4) (or (4,) for a single scene); returns Z_{t+1}."""
+        cfg = self.cfg
+        if u.dim() == 1:
+            u = u[None]
+        if u.shape != (z.num_scenes, 4):
+            raise ValueError(f"u has shape {tuple(u.shape)}, expected ({z.num_scenes}, 4)")
+        n = len(z)
+        if n == 0:
+            return z.clone()
+        u = u.to(dtype=z.dtype, device=z.device)
+        batch = z.batch_vector()
+        means = z.means
+        pf, gate = self.push_features(means, u[batch])
+        x = torch.cat([self.node_features(z), pf], -1)
+        q = self.enc_norm(self.encoder(x))
+
+        if cfg.message_passing_steps > 0:
+            edges = radius_graph(means, z.batch, cfg.radius, cfg.max_neighbors)
+            src, dst = edges[0], edges[1]
+            rel = (means[src] - means[dst]) / cfg.radius
+            ef = torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+            deg = torch.zeros(n, dtype=q.dtype, device=q.device).index_add_(
+                0, dst, torch.ones_like(dst, dtype=q.dtype))
+            inv_deg = (1.0 / deg.clamp_min(1.0))[:, None]
+            for g in range(cfg.message_passing_steps):
+                pre = self.msg_src[g](q)[src] + self.msg_dst[g](q)[dst] + self.msg_edge[g](ef)
+                msg = torch.nn.functional.silu(pre)
+                agg = torch.zeros_like(q).index_add_(0, dst, msg) * inv_deg
+                q = self.norms[g](q + self.update[g](torch.cat([q, agg], -1)))
+
+        out = self.decoder(q) + self.skip(pf)
+        dg = out[:, 0:3] * (cfg.delta_scale * gate[:, None])
+        da = out[:, 3:6] * (cfg.rot_scale * gate[:, None])
+        dq = torch.cat([torch.ones_like(da[:, :1]), 0.5 * da], -1)
+        dq = dq / dq.norm(dim=-1, keepdim=True)
+        r = quat_multiply(dq, z.quats)
+        r = r / r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return z.replace(means=means + dg, quats=r)
+
+    def rollout(self, z: Gaussians, us: torch.Tensor) -> list[Gaussians]:
+        """Open-loop rollout: ``us`` (num_scenes, T, 4) (or (T, 4) for one scene); returns the T
+        predicted states Z_1 .. Z_T (Z_0 = ``z`` is not included)."""
+        if us.dim() == 2:
+            us = us[None]
+        out = []
+        for t in range(us.shape[1]):
+            z = self(z, us[:, t])
+            out.append(z)
+        return out

@@ -1,0 +1,407 @@
+"""Differentiable 3D Gaussian-splatting rasterizer in pure PyTorch (one code path for CPU and CUDA).
+
+Conventions (gsplat 1.5.3 / graphdeco-inria, see ``REFERENCE.md``):
+
+* cameras are OpenCV pinholes (x right, y down, z forward); ``viewmats`` are camera_from_world;
+  pixel (row i, column j) is sampled at its centre ``(j + 0.5, i + 0.5)``;
+* EWA splatting: ``Sigma2D = J W Sigma W^T J^T + eps2d I`` with the perspective Jacobian ``J``
+  (evaluated at the camera-frame mean with x/z, y/z clamped to 1.3x the field of view, as gsplat does),
+  ``eps2d = 0.3 px^2``;
+* Gaussians with camera depth ``z <= near_plane`` (0.01) are culled, as are those whose screen footprint
+  misses the image; the footprint is the opacity-aware box of half-size
+  ``ceil(min(3.33, sqrt(2 ln(255 o))) sqrt(Sigma2D_ii))`` per axis, which contains every pixel where
+  ``alpha >= 1/255`` (so the footprint is exact, not an approximation);
+* per pixel, front-to-back compositing in increasing camera depth:
+  ``alpha = min(0.999, o exp(-power))``, ``power = 1/2 d^T Sigma2D^{-1} d``; Gaussians with
+  ``alpha < 1/255`` are skipped and compositing stops *before* the Gaussian that would bring the
+  transmittance below ``1e-4``;
+* outputs: colour ``sum_i w_i c_i + T bg_rgb``, expected depth ``sum_i w_i z_i + T bg_depth`` (``z_i`` is
+  the camera-frame depth of the Gaussian centre; no background term when ``background_depth`` is None),
+  alpha ``1 - T``, where ``w_i = alpha_i prod_{j<i}(1 - alpha_j)`` and ``T`` is the final transmittance.
+
+Design of :func:`render` (cost ~ number of (Gaussian, pixel) overlaps, not N x pixels):
+
+1. project all (view, Gaussian) instances; sort the instances by (image, depth);
+2. enumerate every (instance, pixel) pair in each footprint box (no-grad integer work), drop pairs with
+   ``alpha < 1/255``, then stable-sort the pairs by pixel, which keeps the depth order inside a pixel;
+3. transmittance per pair from a segment-wise exclusive sum of ``log(1 - alpha)``, computed as a global
+   float64 cumulative sum minus its value at the segment start (float32 loses ~1e-2 over ~1e5 pairs);
+   the ``T < 1e-4`` stop is a mask (``T`` is monotone inside a segment, so "this pair would bring T
+   below 1e-4" equals "this and every later pair of the pixel are dropped");
+4. scatter-add the weighted colours and depths into the images. Autograd does the backward pass.
+
+:func:`render_dense` is a straightforward N x pixels reference (loop over depth-sorted Gaussians, the
+Inria per-pixel loop vectorised over pixels) used by the tests and the benchmark.
+
+Batched Gaussians (``g.batch`` set, ``num_scenes = S``) render every scene in every view; outputs then
+have a leading scene axis: rgb (S, V, H, W, 3) etc.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from workbench.geometry import PinholeCamera
+from workbench.perception.gaussians import Gaussians, quat_to_matrix
+
+EPS2D = 0.3
+NEAR_PLANE = 0.01
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.999
+T_MIN = 1e-4
+EXTEND_MAX = 3.33
+
+
+@dataclass
+class RenderOutput:
+    """Rendered images. Shapes (V, H, W, ...) or (S, V, H, W, ...) for a batch of S scenes."""
+
+    rgb: Tensor  # (..., H, W, 3)
+    depth: Tensor  # (..., H, W) expected depth, composited over background_depth if given
+    alpha: Tensor  # (..., H, W) accumulated opacity 1 - T
+    num_pairs: int = 0  # (Gaussian, pixel) pairs composited (after the alpha < 1/255 skip)
+
+
+@dataclass
+class Projection:
+    """Per (view, Gaussian) screen-space quantities, each (V, N, ...)."""
+
+    means2d: Tensor  # (V, N, 2) pixel coordinates (u, v)
+    conics: Tensor  # (V, N, 3) inverse 2D covariance (a, b, c): power = 1/2 (a dx^2 + c dy^2) + b dx dy
+    depths: Tensor  # (V, N) camera-frame z
+    cov2d: Tensor  # (V, N, 2, 2) including eps2d
+    radii: Tensor  # (V, N, 2) int64 footprint half-size in pixels, 0 = culled
+    valid: Tensor  # (V, N) bool: in front of the near plane, positive determinant, footprint on screen
+
+
+def cameras_to_tensors(cams: list[PinholeCamera], device="cpu", dtype=torch.float32) -> tuple[Tensor, Tensor]:
+    """(viewmats (V, 4, 4) camera_from_world, Ks (V, 3, 3)) for a list of cameras."""
+    vm = np.stack([c.camera_from_world for c in cams]) if cams else np.zeros((0, 4, 4))
+    ks = np.stack([c.K for c in cams]) if cams else np.zeros((0, 3, 3))
+    return (torch.as_tensor(vm, dtype=dtype, device=device), torch.as_tensor(ks, dtype=dtype, device=device))
+
+
+# ----------------------------------------------------------------------------------------- projection
+
+
+def project(
+    g: Gaussians,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    eps2d: float = EPS2D,
+    near_plane: float = NEAR_PLANE,
+) -> Projection:
+    """EWA projection of every Gaussian into every view (differentiable in means, quats, scales)."""
+    R = viewmats[:, :3, :3]  # (V, 3, 3)
+    t = viewmats[:, :3, 3]  # (V, 3)
+    pc = torch.einsum("vij,nj->vni", R, g.means) + t[:, None, :]  # (V, N, 3)
+    tx, ty, tz = pc.unbind(-1)
+    fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
+    cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
+
+    # the Jacobian is evaluated with x/z, y/z clamped to 1.3x the image extent (gsplat / Inria)
+    tzs = torch.where(tz.abs() > 1e-6, tz, torch.full_like(tz, 1e-6))  # guard the division only
+    lim_xp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
+    lim_xn = cx / fx + 0.3 * (0.5 * width / fx)
+    lim_yp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
+    lim_yn = cy / fy + 0.3 * (0.5 * height / fy)
+    xz = torch.minimum(torch.maximum(tx / tzs, -lim_xn), lim_xp)
+    yz = torch.minimum(torch.maximum(ty / tzs, -lim_yn), lim_yp)
+    zero = torch.zeros_like(tz)
+    J = torch.stack([fx / tzs, zero, -fx * xz / tzs, zero, fy / tzs, -fy * yz / tzs], -1).reshape(*tz.shape, 2, 3)
+
+    # Sigma = (Rg S)(Rg S)^T, so J R Sigma R^T J^T = A A^T with A = J R Rg S
+    M = quat_to_matrix(g.quats) * g.scales[:, None, :]  # (N, 3, 3) = Rg diag(s)
+    A = J @ (R[:, None] @ M[None])  # (V, N, 2, 3)
+    cov2d = A @ A.transpose(-1, -2)
+    cov2d = cov2d + eps2d * torch.eye(2, dtype=cov2d.dtype, device=cov2d.device)
+    a, b, c = cov2d[..., 0, 0], 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0]), cov2d[..., 1, 1]
+    det = a * c - b * b
+    det_c = det.clamp_min(1e-10)
+    conics = torch.stack([c / det_c, -b / det_c, a / det_c], -1)
+
+    u = fx * tx / tzs + cx
+    v = fy * ty / tzs + cy
+    means2d = torch.stack([u, v], -1)
+
+    with torch.no_grad():
+        o = g.opacities.detach()[None].expand_as(tz)
+        ok_o = o >= ALPHA_MIN
+        extend = torch.sqrt(2.0 * torch.log((o / ALPHA_MIN).clamp_min(1.0))).clamp_max(EXTEND_MAX)
+        rx = torch.ceil(extend * torch.sqrt(a.detach().clamp_min(0)))
+        ry = torch.ceil(extend * torch.sqrt(c.detach().clamp_min(0)))
+        ud, vd = u.detach(), v.detach()
+        on_screen = (ud + rx > 0) & (ud - rx < width) & (vd + ry > 0) & (vd - ry < height)
+        valid = (tz.detach() > near_plane) & (det.detach() > 0) & ok_o & ((rx > 0) | (ry > 0)) & on_screen
+        valid &= torch.isfinite(means2d.detach()).all(-1) & torch.isfinite(conics.detach()).all(-1)
+        radii = torch.stack([rx, ry], -1).nan_to_num(0.0).clamp(0, 1e6).to(torch.int64)
+        radii = radii * valid[..., None]
+    return Projection(means2d=means2d, conics=conics, depths=tz, cov2d=cov2d, radii=radii, valid=valid)
+
+
+# ----------------------------------------------------------------------------------------- sparse render
+
+
+def _prep(g, viewmats, Ks, background_rgb, background_depth, width, height):
+    V = viewmats.shape[0]
+    S = g.num_scenes if g.batch is not None else 1
+    dev, dt = g.device, g.dtype
+    if Ks.shape[0] != V:
+        raise ValueError(f"got {V} view matrices but {Ks.shape[0]} intrinsics")
+    bg = None
+    if background_rgb is not None:
+        bg = background_rgb.to(dev, dt).expand(V, height, width, 3)
+    bgd = None
+    if background_depth is not None:
+        bgd = background_depth.to(dev, dt).expand(V, height, width)
+    return V, S, bg, bgd
+
+
+def _finish(rgb, depth, T, V, S, H, W, bg, bgd, batched, num_pairs):
+    """rgb (I*HW, 3), depth (I*HW,), T (I*HW,) with I = S*V -> RenderOutput."""
+    rgb = rgb.reshape(S, V, H, W, 3)
+    depth = depth.reshape(S, V, H, W)
+    T = T.reshape(S, V, H, W)
+    if bg is not None:
+        rgb = rgb + T[..., None] * bg[None]
+    if bgd is not None:
+        depth = depth + T * bgd[None]
+    alpha = 1.0 - T
+    if not batched:
+        rgb, depth, alpha = rgb[0], depth[0], alpha[0]
+    return RenderOutput(rgb=rgb, depth=depth, alpha=alpha, num_pairs=num_pairs)
+
+
+def _empty_output(g, I, HW, V, S, H, W, bg, bgd, batched):
+    dev, dt = g.device, g.dtype
+    z = sum(v.sum() for v in g.tensors().values()) * 0.0  # keep the graph connected for backward
+    rgb = torch.zeros(I * HW, 3, device=dev, dtype=dt) + z
+    depth = torch.zeros(I * HW, device=dev, dtype=dt) + z
+    T = torch.ones(I * HW, device=dev, dtype=dt) + z
+    return _finish(rgb, depth, T, V, S, H, W, bg, bgd, batched, 0)
+
+
+class _Composite(torch.autograd.Function):
+    """Sparse front-to-back compositing of depth-sorted screen-space instances.
+
+    ``table`` (M, 10) holds per instance [u, v, conic_a, conic_b, conic_c, opacity, r, g, b, z]; the
+    instances are sorted by (image, depth). The non-differentiable integer inputs describe each
+    instance's pixel box. Returns (rgb_depth (npix, 4) = sum_i w_i [c_i, z_i], T (npix,)).
+    """
+
+    @staticmethod
+    def forward(ctx, table, img, x0, y0, wx, counts, P, W, HW, npix):
+        dev, dt = table.device, table.dtype
+        M = table.shape[0]
+        # ---- enumerate (instance, pixel) pairs box by box (instance-major, hence depth-ordered)
+        k = torch.repeat_interleave(torch.arange(M, device=dev), counts, output_size=P)
+        start = torch.cumsum(counts, 0) - counts
+        off = torch.arange(P, device=dev) - start.index_select(0, k)
+        wxk = wx.index_select(0, k)
+        dy_i = torch.div(off, wxk, rounding_mode="floor")
+        px = x0.index_select(0, k) + (off - dy_i * wxk)
+        py = y0.index_select(0, k) + dy_i
+        del off, wxk, dy_i, start
+        key = img.index_select(0, k) * HW + py * W + px
+        tk = table[:, :6].index_select(0, k)
+        dx = (px.to(dt) + 0.5) - tk[:, 0]
+        dy = (py.to(dt) + 0.5) - tk[:, 1]
+        power = 0.5 * (tk[:, 2] * dx * dx + tk[:, 4] * dy * dy) + tk[:, 3] * dx * dy
+        raw = tk[:, 5] * torch.exp(-power)
+        # ---- skip alpha < 1/255, then stable sort by pixel (keeps the depth order inside a pixel)
+        sel = torch.nonzero((raw >= ALPHA_MIN) & (power >= 0)).squeeze(1)
+        key, srt = torch.sort(key.index_select(0, sel), stable=True)
+        perm = sel.index_select(0, srt)
+        del sel, srt, px, py, power, tk
+        k = k.index_select(0, perm)
+        dx = dx.index_select(0, perm)
+        dy = dy.index_select(0, perm)
+        raw = raw.index_select(0, perm)
+        alpha = raw.clamp_max(ALPHA_MAX)
+        Pk = key.shape[0]
+        newseg = torch.ones(Pk, dtype=torch.bool, device=dev)
+        newseg[1:] = key[1:] != key[:-1]
+        seg = torch.cumsum(newseg, 0) - 1
+        starts = torch.nonzero(newseg).squeeze(1)
+        # ---- segment-wise transmittance; float64 global cumulative sum (float32 is not accurate enough)
+        la = torch.log1p(-alpha.double())
+        cs = torch.cumsum(la, 0)
+        log_t_excl = (cs - la) - (cs - la).index_select(0, starts).index_select(0, seg)
+        live = (log_t_excl + la) >= math.log(T_MIN)  # stop before T would drop below 1e-4
+        t_excl = torch.exp(log_t_excl).to(dt)
+        w = alpha * t_excl * live
+        cz = table[:, 6:10].index_select(0, k)
+        out = torch.zeros(npix, 4, device=dev, dtype=dt).index_add_(0, key, w[:, None] * cz)
+        log_t = torch.zeros(npix, device=dev, dtype=torch.float64).index_add_(0, key, la * live)
+        T = torch.exp(log_t).to(dt)
+        ends = torch.cat([starts[1:], starts.new_tensor([Pk])]) - 1
+        ctx.save_for_backward(table, k, key, dx, dy, alpha, raw, t_excl, w, seg, ends, T)
+        ctx.num_pairs = int(live.sum())
+        ctx.mark_non_differentiable(T) if False else None
+        return out, T
+
+    @staticmethod
+    def backward(ctx, g_out, g_T):
+        table, k, key, dx, dy, alpha, raw, t_excl, w, seg, ends, T = ctx.saved_tensors
+        dt = table.dtype
+        if g_out is None:
+            g_out = torch.zeros(T.shape[0], 4, dtype=dt, device=T.device)
+        if g_T is None:
+            g_T = torch.zeros_like(T)
+        gp = torch.cat([g_out, (g_T * T)[:, None]], 1).index_select(0, key)  # (P, 5)
+        tk = table.index_select(0, k)
+        # b_i = dL/dC . c_i + dL/dD z_i ; S_i = sum over later live pairs of the pixel of w_k b_k
+        b = (gp[:, :4] * tk[:, 6:10]).sum(1)
+        cs = torch.cumsum((w * b).double(), 0)
+        suffix = (cs.index_select(0, ends.index_select(0, seg)) - cs).to(dt)
+        # dL/dalpha_i = T_i b_i - (S_i + T_final dL/dT_final) / (1 - alpha_i), zero where not live
+        live = w > 0
+        d_alpha = (t_excl * b - (suffix + gp[:, 4]) / (1.0 - alpha)) * live
+        d_alpha = d_alpha * (raw < ALPHA_MAX)  # the 0.999 clamp
+        d_raw = d_alpha * tk[:, 5] * 0 + d_alpha  # alpha = o exp(-power) below the clamp
+        d_power = -d_raw * alpha
+        d_o = d_raw * alpha / tk[:, 5]
+        ca, cb, cc = tk[:, 2], tk[:, 3], tk[:, 4]
+        grads = torch.stack(
+            [
+                -d_power * (ca * dx + cb * dy),
+                -d_power * (cc * dy + cb * dx),
+                d_power * 0.5 * dx * dx,
+                d_power * dx * dy,
+                d_power * 0.5 * dy * dy,
+                d_o,
+            ],
+            1,
+        )
+        grads = torch.cat([grads, w[:, None] * gp[:, :4]], 1)
+        g_table = torch.zeros_like(table).index_add_(0, k, grads)
+        return g_table, None, None, None, None, None, None, None, None, None
+
+
+def render(
+    g: Gaussians,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    background_rgb: Tensor | None = None,
+    background_depth: Tensor | None = None,
+) -> RenderOutput:
+    """Render Gaussians ``g`` into V views (sparse pair-list rasterizer; see the module docstring).
+
+    ``viewmats`` (V, 4, 4) camera_from_world, ``Ks`` (V, 3, 3); ``background_rgb`` (V, H, W, 3) and
+    ``background_depth`` (V, H, W) are composited behind the Gaussians with weight T (broadcastable
+    shapes are accepted). Differentiable in means, quats, scales, opacities and colours.
+    """
+    H, W = int(height), int(width)
+    V, S, bg, bgd = _prep(g, viewmats, Ks, background_rgb, background_depth, W, H)
+    dev, dt = g.device, g.dtype
+    HW = H * W
+    I = S * V  # noqa: E741  (number of images)
+    N = len(g)
+    batched = g.batch is not None
+    if N == 0 or V == 0 or HW == 0:
+        return _empty_output(g, I, HW, V, S, H, W, bg, bgd, batched)
+
+    proj = project(g, viewmats.to(dev, dt), Ks.to(dev, dt), W, H)
+    with torch.no_grad():
+        # instances (view, gaussian), flattened as v * N + n, sorted by (image, depth)
+        inst = torch.nonzero(proj.valid.reshape(-1)).squeeze(1)
+        vi = torch.div(inst, N, rounding_mode="floor")
+        ni = inst - vi * N
+        img = g.batch_vector().index_select(0, ni) * V + vi
+        o1 = torch.argsort(proj.depths.detach().reshape(-1).index_select(0, inst), stable=True)
+        order = o1.index_select(0, torch.argsort(img.index_select(0, o1), stable=True))
+        inst, ni, img = inst.index_select(0, order), ni.index_select(0, order), img.index_select(0, order)
+        m2 = proj.means2d.detach().reshape(-1, 2).index_select(0, inst)
+        rad = proj.radii.reshape(-1, 2).index_select(0, inst).to(m2.dtype)
+        # pixels whose centre (j + 0.5, i + 0.5) lies inside the footprint box
+        x0 = torch.ceil(m2[:, 0] - rad[:, 0] - 0.5).clamp(0, W).to(torch.int64)
+        x1 = torch.floor(m2[:, 0] + rad[:, 0] - 0.5).clamp(-1, W - 1).to(torch.int64)
+        y0 = torch.ceil(m2[:, 1] - rad[:, 1] - 0.5).clamp(0, H).to(torch.int64)
+        y1 = torch.floor(m2[:, 1] + rad[:, 1] - 0.5).clamp(-1, H - 1).to(torch.int64)
+        wx = (x1 - x0 + 1).clamp_min(0)
+        counts = wx * (y1 - y0 + 1).clamp_min(0)
+        P = int(counts.sum())
+    if P == 0:
+        return _empty_output(g, I, HW, V, S, H, W, bg, bgd, batched)
+
+    table = torch.cat(
+        [
+            proj.means2d.reshape(-1, 2).index_select(0, inst),
+            proj.conics.reshape(-1, 3).index_select(0, inst),
+            g.opacities.index_select(0, ni)[:, None],
+            g.colors.index_select(0, ni),
+            proj.depths.reshape(-1).index_select(0, inst)[:, None],
+        ],
+        1,
+    )
+    out, T = _Composite.apply(table, img, x0, y0, wx, counts, P, W, HW, I * HW)
+    return _finish(out[:, :3], out[:, 3], T, V, S, H, W, bg, bgd, batched, 0)
+
+
+# ----------------------------------------------------------------------------------------- dense reference
+
+
+def render_dense(
+    g: Gaussians,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    background_rgb: Tensor | None = None,
+    background_depth: Tensor | None = None,
+) -> RenderOutput:
+    """Reference N x pixels rasterizer: the Inria per-pixel loop, vectorised over the pixels.
+
+    Same conventions and outputs as :func:`render`; every pixel evaluates every Gaussian in front of
+    the near plane (no footprint boxes), so it also checks the footprint logic of :func:`render`.
+    """
+    H, W = int(height), int(width)
+    V, S, bg, bgd = _prep(g, viewmats, Ks, background_rgb, background_depth, W, H)
+    dev, dt = g.device, g.dtype
+    HW = H * W
+    batched = g.batch is not None
+    scene = g.batch_vector()
+    jj, ii = torch.meshgrid(torch.arange(W, device=dev, dtype=dt) + 0.5,
+                            torch.arange(H, device=dev, dtype=dt) + 0.5, indexing="xy")
+    px, py = jj.reshape(-1), ii.reshape(-1)
+    if len(g) > 0 and V > 0:
+        proj = project(g, viewmats.to(dev, dt), Ks.to(dev, dt), W, H)
+    rgbs, deps, Ts = [], [], []
+    for s in range(S):
+        for v in range(V):
+            C = torch.zeros(HW, 3, device=dev, dtype=dt)
+            D = torch.zeros(HW, device=dev, dtype=dt)
+            T = torch.ones(HW, device=dev, dtype=dt)
+            done = torch.zeros(HW, dtype=torch.bool, device=dev)
+            if len(g) > 0:
+                z = proj.depths[v].detach()
+                det = proj.cov2d[v].detach().det()
+                cand = torch.nonzero((scene == s) & (z > NEAR_PLANE) & (det > 0)).squeeze(1)
+                cand = cand[torch.argsort(z[cand], stable=True)]
+                for n in cand.tolist():
+                    m, con = proj.means2d[v, n], proj.conics[v, n]
+                    dx, dy = px - m[0], py - m[1]
+                    power = 0.5 * (con[0] * dx * dx + con[2] * dy * dy) + con[1] * dx * dy
+                    a = (g.opacities[n] * torch.exp(-power)).clamp_max(ALPHA_MAX)
+                    ok = (a >= ALPHA_MIN) & (power >= 0) & ~done
+                    test_t = T * (1.0 - a)
+                    stop = ok & (test_t < T_MIN)
+                    done = done | stop
+                    use = ok & ~stop
+                    wgt = torch.where(use, a * T, torch.zeros_like(a))
+                    C = C + wgt[:, None] * g.colors[n]
+                    D = D + wgt * proj.depths[v, n]
+                    T = torch.where(use, test_t, T)
+            rgbs.append(C)
+            deps.append(D)
+            Ts.append(T)
+    return _finish(torch.cat(rgbs), torch.cat(deps), torch.cat(Ts), V, S, H, W, bg, bgd, batched, 0)
