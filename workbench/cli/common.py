@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import signal
-import sys
 from pathlib import Path
 
 import typer
@@ -69,5 +68,7 @@ def echo_kv(title: str, d: dict) -> None:
         typer.echo(f"  {k}: {v}")
 
 
-def out_stream():
-    return sys.stdout
+def raise_missing(path) -> None:
+    from workbench.errors import DataError
+
+    raise DataError(f"not found: {path}")

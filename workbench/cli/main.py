@@ -10,7 +10,7 @@ from pathlib import Path
 
 import typer
 
-from workbench.cli.common import RecipeOpt, RecordOpt, SetOpt, echo_kv, resolve, stage
+from workbench.cli.common import RecipeOpt, RecordOpt, SetOpt, echo_kv, raise_missing, resolve, stage
 
 app = typer.Typer(
     name="workbench",
@@ -48,6 +48,159 @@ def collect(
                   cameras=make_rig(r.cameras, r.sim)) as rec:
         summary = run(r, recorder=rec)
     echo_kv(f"collected into {r.collect.out}", summary)
+
+
+@app.command()
+@stage
+def splat(
+    data_dir: Path = typer.Argument(..., help="a D_RGBD directory written by `workbench collect`"),
+    out: Path = typer.Option(None, help="splat.out (the D_GS directory)"),
+    recipe: Path = RecipeOpt,
+    sets: list[str] = SetOpt,
+    workers: int = typer.Option(None, help="splat.workers"),
+    resume: bool = typer.Option(None, "--resume/--no-resume", help="splat.resume"),
+    record: Path = RecordOpt,
+):
+    """Fit Gaussians to every frame: D_RGBD -> D_GS = {(Z_t, u_t, Z_t+1)}."""
+    from workbench.data.rgbd import RGBDDataset
+    from workbench.perception.splat import splat as run
+    from workbench.recording.layout import Recorder
+
+    r = resolve(recipe, sets, "splat", splat=dict(out=str(out) if out else None, workers=workers, resume=resume),
+                record=dict(path=str(record) if record else None))
+    cams = RGBDDataset(data_dir).cameras
+    with Recorder(r.record.path or None, "splat", r.record, name=f"splat {data_dir}", cameras=cams) as rec:
+        summary = run(data_dir, r, recorder=rec)
+    echo_kv(f"splatted {data_dir} into {r.splat.out}", summary)
+
+
+@app.command()
+@stage
+def train(
+    gs_dir: Path = typer.Argument(..., help="a D_GS directory written by `workbench splat`"),
+    out: Path = typer.Option(None, help="train.out (the run directory)"),
+    recipe: Path = RecipeOpt,
+    sets: list[str] = SetOpt,
+    epochs: int = typer.Option(None, help="train.epochs"),
+    resume: bool = typer.Option(None, "--resume/--no-resume", help="train.resume"),
+    record: Path = RecordOpt,
+):
+    """Train the GNN dynamics f(Z_t, u_t) on D_GS; checkpoints under OUT/checkpoints."""
+    from workbench.dynamics.train import train as run
+    from workbench.recipe import save_resolved
+    from workbench.recording.layout import Recorder
+
+    if not Path(gs_dir).is_dir():
+        raise_missing(gs_dir)
+    r = resolve(recipe, sets, "train", train=dict(out=str(out) if out else None, epochs=epochs, resume=resume),
+                record=dict(path=str(record) if record else None))
+    with Recorder(r.record.path or None, "train", r.record, name=f"train {r.train.out}") as rec:
+        def on_metrics(step, metrics):
+            rec.set_time(step=step)
+            for k, v in metrics.items():
+                if isinstance(v, (int, float)) and k not in ("epoch", "step"):
+                    rec.log_scalar(k if "/" in k else f"train/{k}", v)
+
+        final = run(gs_dir, r.train.out, r.model, r.train, on_metrics=on_metrics, resume=r.train.resume)
+    save_resolved(r, r.train.out)
+    echo_kv(f"trained {r.train.out}", {k: v for k, v in final.items() if isinstance(v, (int, float))})
+
+
+@app.command()
+@stage
+def rollout(
+    checkpoint: Path = typer.Argument(..., help="a checkpoint file or run directory"),
+    data: Path = typer.Option(..., "--data", help="a D_GS directory"),
+    episode: int = typer.Option(0, help="episode index"),
+    steps: int = typer.Option(None, help="number of pushes to roll out (default: the whole episode)"),
+    record: Path = RecordOpt,
+    recipe: Path = RecipeOpt,
+    sets: list[str] = SetOpt,
+):
+    """Open-loop rollout of one checkpoint from an episode's Z_0 under its recorded pushes."""
+    _compare([checkpoint], data, episode, steps, record, recipe, sets, kind="compare")
+
+
+@app.command()
+@stage
+def compare(
+    checkpoints: list[Path] = typer.Argument(..., help="two or more checkpoints (files or run directories)"),
+    data: Path = typer.Option(..., "--data", help="a D_GS directory"),
+    episode: int = typer.Option(0, help="episode index"),
+    steps: int = typer.Option(None, help="number of pushes to roll out"),
+    record: Path = RecordOpt,
+    recipe: Path = RecipeOpt,
+    sets: list[str] = SetOpt,
+):
+    """Roll out several checkpoints side by side in ONE recording, with a per-step error table."""
+    _compare(checkpoints, data, episode, steps, record, recipe, sets, kind="compare")
+
+
+def _compare(checkpoints, data, episode, steps, record, recipe, sets, kind):
+    from workbench.dynamics.rollout import error_table, load_gs_episode, record_rollouts, rollout_episode
+    from workbench.dynamics.train import load_checkpoint
+    from workbench.recording.layout import Recorder
+
+    r = resolve(recipe, sets, None, record=dict(path=str(record) if record else None))
+    name, zs, pushes, particles = load_gs_episode(data, episode)
+    rollouts = {}
+    for i, ck in enumerate(checkpoints):
+        model, meta = load_checkpoint(ck)
+        label = _label(ck, i, rollouts)
+        rollouts[label] = rollout_episode(model, name, zs, pushes, particles, steps)
+    table = error_table(rollouts)
+    typer.echo(table)
+    if r.record.path:
+        with Recorder(r.record.path, kind, r.record, name=f"{kind} {name}", extra_views={"rollout_names": list(rollouts)}) as rec:
+            record_rollouts(rec, rollouts, zs, particles, pushes, r.sim.particle_size, table)
+        Path(r.record.path).with_suffix(".md").write_text(table + "\n")
+        typer.echo(f"recorded {r.record.path} (table: {Path(r.record.path).with_suffix('.md')})")
+
+
+def _label(ck: Path, i: int, taken: dict) -> str:
+    p = Path(ck)
+    base = p.name if p.is_dir() else (p.parent.parent.name if p.parent.name == "checkpoints" else p.stem)
+    label = "".join(c if c.isalnum() or c in "-_" else "_" for c in base) or f"ckpt{i}"
+    return label if label not in taken else f"{label}_{i}"
+
+
+@app.command()
+@stage
+def episode(
+    task: str = typer.Option(None, help="task.name: collect | split | redistribute"),
+    seed: int = typer.Option(None, help="task.seed"),
+    checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
+    policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic"),
+    recipe: Path = RecipeOpt,
+    sets: list[str] = SetOpt,
+    record: Path = RecordOpt,
+    summary: Path = typer.Option(None, help="episode.summary (JSON path)"),
+):
+    """Run one closed-loop MPC episode: observe, fit, plan, push, repeat."""
+    import json
+
+    from workbench.planning.episode import run_episode
+    from workbench.recording.layout import Recorder
+    from workbench.sim.cameras import make_rig
+
+    r = resolve(recipe, sets, "episode", task=dict(name=task, seed=seed),
+                episode=dict(checkpoint=str(checkpoint) if checkpoint else None, policy=policy,
+                             summary=str(summary) if summary else None),
+                record=dict(path=str(record) if record else None))
+    rec_path = r.record.path or f"runs/episodes/{r.task.name}-seed{r.task.seed}.rrd"
+    sum_path = Path(r.episode.summary or Path(rec_path).with_suffix(".json"))
+    with Recorder(rec_path, "episode", r.record, name=f"episode {r.task.name} seed {r.task.seed}",
+                  cameras=make_rig(r.cameras, r.sim)) as rec:
+        s = run_episode(r, r.episode.checkpoint or None, recorder=rec, policy=r.episode.policy)
+    sum_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = sum_path.with_name(sum_path.name + ".tmp")
+    tmp.write_text(json.dumps(s, indent=2))
+    tmp.replace(sum_path)
+    plan_s = s["plan_s"]
+    echo_kv(f"episode {s['task']} seed {s['seed']}: {'SUCCESS' if s['success'] else 'not solved'}", {
+        "fraction_in_target": s["fraction_in_target"], "state_error_m": s["state_error"], "pushes": s["steps"],
+        "wall_s": s["wall_s"], "median_plan_s": float(sorted(plan_s)[len(plan_s) // 2]) if plan_s else 0.0,
+        "recording": rec_path, "summary": str(sum_path)})
 
 
 @app.command("recipe")

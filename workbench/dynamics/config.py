@@ -13,6 +13,7 @@ class ModelConfig:
     max_neighbors: int = spec(16, ge=1, help="nearest neighbours kept per Gaussian in the radius graph")
     hidden: int = spec(64, ge=4, help="width of node latents and MLPs")
     message_passing_steps: int = spec(3, ge=0, help="Gamma")
+    message_hidden: int = spec(32, ge=1, help="width of the per-edge messages (kept narrow for speed)")
     layer_norm: bool = spec(True, help="LayerNorm after the encoder and every message-passing step")
     # Input / output normalisation.
     pos_scale: float = spec(0.05, gt=0.0, help="positions and push offsets are divided by this (m)")

@@ -76,10 +76,10 @@ class GaussianDynamics(nn.Module):
         h = cfg.hidden
         self.encoder = _mlp(NODE_DIM + PUSH_DIM, h, h)
         self.enc_norm = nn.LayerNorm(h) if cfg.layer_norm else nn.Identity()
-        self.msg_src = nn.ModuleList([nn.Linear(h, h) for _ in range(cfg.message_passing_steps)])
-        self.msg_dst = nn.ModuleList([nn.Linear(h, h, bias=False) for _ in range(cfg.message_passing_steps)])
-        self.msg_edge = nn.ModuleList([nn.Linear(EDGE_DIM, h, bias=False) for _ in range(cfg.message_passing_steps)])
-        self.update = nn.ModuleList([_mlp(2 * h, h, h) for _ in range(cfg.message_passing_steps)])
+        steps, m = cfg.message_passing_steps, cfg.message_hidden
+        self.msg_node = nn.ModuleList([nn.Linear(h, m) for _ in range(steps)])
+        self.msg_edge = nn.Linear(EDGE_DIM, m * steps, bias=False) if steps else None
+        self.update = nn.ModuleList([_mlp(h + m, h, h) for _ in range(steps)])
         self.norms = nn.ModuleList(
             [nn.LayerNorm(h) if cfg.layer_norm else nn.Identity() for _ in range(cfg.message_passing_steps)]
         )
@@ -149,22 +149,24 @@ class GaussianDynamics(nn.Module):
         u = u.to(dtype=z.dtype, device=z.device)
         batch = z.batch_vector()
         means = z.means
-        pf, gate = self.push_features(means, u[batch])
+        pf, gate = self.push_features(means, u.index_select(0, batch))
         x = torch.cat([self.node_features(z), pf], -1)
         q = self.enc_norm(self.encoder(x))
 
         if cfg.message_passing_steps > 0:
             edges = radius_graph(means, z.batch, cfg.radius, cfg.max_neighbors)
             src, dst = edges[0], edges[1]
-            rel = (means[src] - means[dst]) / cfg.radius
-            ef = torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+            # index_select (backward: index_add) is much faster on CPU than tensor[idx] (index_put).
+            rel = (means.index_select(0, src) - means.index_select(0, dst)) / cfg.radius
+            ef = self.msg_edge(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1))  # (E, m * steps)
             deg = torch.zeros(n, dtype=q.dtype, device=q.device).index_add_(
                 0, dst, torch.ones_like(dst, dtype=q.dtype))
             inv_deg = (1.0 / deg.clamp_min(1.0))[:, None]
+            m = cfg.message_hidden
             for g in range(cfg.message_passing_steps):
-                pre = self.msg_src[g](q)[src] + self.msg_dst[g](q)[dst] + self.msg_edge[g](ef)
+                pre = self.msg_node[g](q).index_select(0, src) + ef[:, g * m:(g + 1) * m]
                 msg = torch.nn.functional.silu(pre)
-                agg = torch.zeros_like(q).index_add_(0, dst, msg) * inv_deg
+                agg = q.new_zeros(n, m).index_add_(0, dst, msg) * inv_deg
                 q = self.norms[g](q + self.update[g](torch.cat([q, agg], -1)))
 
         out = self.decoder(q) + self.skip(pf)

@@ -55,6 +55,7 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 T_MIN = 1e-4
 EXTEND_MAX = 3.33
+TILE = 8  # pixels per side of the tiles that group the per-pixel candidate lists
 
 
 @dataclass
@@ -189,100 +190,92 @@ def _empty_output(g, I, HW, V, S, H, W, bg, bgd, batched):
 
 
 class _Composite(torch.autograd.Function):
-    """Sparse front-to-back compositing of depth-sorted screen-space instances.
+    """Sparse front-to-back compositing with a hand-written backward pass.
 
-    ``table`` (M, 10) holds per instance [u, v, conic_a, conic_b, conic_c, opacity, r, g, b, z]; the
-    instances are sorted by (image, depth). The non-differentiable integer inputs describe each
-    instance's pixel box. Returns (rgb_depth (npix, 4) = sum_i w_i [c_i, z_i], T (npix,)).
+    ``table`` (6, M) holds per screen-space instance [u, v, conic_a, conic_b, conic_c, opacity] and
+    ``cz`` (4, M) [r, g, b, z]. The candidate pairs are given per pixel: pixel p (of npix) is tested
+    against the ``cnt0[p]`` instances ``tile_list[first[p] : first[p] + cnt0[p]]`` (its tile's depth-
+    ordered list). Returns (rgbd (4, npix) = sum_i w_i [c_i, z_i], T (npix,) final transmittance).
     """
 
     @staticmethod
-    def forward(ctx, table, img, x0, y0, wx, counts, P, W, HW, npix):
-        dev, dt = table.device, table.dtype
-        M = table.shape[0]
-        # ---- enumerate (instance, pixel) pairs box by box (instance-major, hence depth-ordered)
-        k = torch.repeat_interleave(torch.arange(M, device=dev), counts, output_size=P)
-        start = torch.cumsum(counts, 0) - counts
-        off = torch.arange(P, device=dev) - start.index_select(0, k)
-        wxk = wx.index_select(0, k)
-        dy_i = torch.div(off, wxk, rounding_mode="floor")
-        px = x0.index_select(0, k) + (off - dy_i * wxk)
-        py = y0.index_select(0, k) + dy_i
-        del off, wxk, dy_i, start
-        key = img.index_select(0, k) * HW + py * W + px
-        tk = table[:, :6].index_select(0, k)
-        dx = (px.to(dt) + 0.5) - tk[:, 0]
-        dy = (py.to(dt) + 0.5) - tk[:, 1]
-        power = 0.5 * (tk[:, 2] * dx * dx + tk[:, 4] * dy * dy) + tk[:, 3] * dx * dy
-        raw = tk[:, 5] * torch.exp(-power)
-        # ---- skip alpha < 1/255, then stable sort by pixel (keeps the depth order inside a pixel)
-        sel = torch.nonzero((raw >= ALPHA_MIN) & (power >= 0)).squeeze(1)
-        key, srt = torch.sort(key.index_select(0, sel), stable=True)
-        perm = sel.index_select(0, srt)
-        del sel, srt, px, py, power, tk
-        k = k.index_select(0, perm)
-        dx = dx.index_select(0, perm)
-        dy = dy.index_select(0, perm)
-        raw = raw.index_select(0, perm)
+    def forward(ctx, table, cz, tile_list, first, cnt0, pix_xy):
+        dt, dev = table.dtype, table.device
+        npix = cnt0.shape[0]
+        P0 = int(cnt0.sum())
+        # ---- enumerate candidate pairs pixel by pixel (so each pixel's pairs are contiguous, in depth order)
+        pix = torch.repeat_interleave(torch.arange(npix, device=dev), cnt0, output_size=P0)
+        rowstart = torch.cumsum(cnt0, 0) - cnt0
+        inst = tile_list.index_select(0, torch.arange(P0, device=dev) + (first - rowstart).index_select(0, pix))
+        dx = pix_xy[0].index_select(0, pix) - table[0].index_select(0, inst)
+        dy = pix_xy[1].index_select(0, pix) - table[1].index_select(0, inst)
+        power = (0.5 * table[2].index_select(0, inst)) * dx * dx + (0.5 * table[4].index_select(0, inst)) * dy * dy
+        power = power + table[3].index_select(0, inst) * dx * dy
+        raw = table[5].index_select(0, inst) * torch.exp(-power)
+        # ---- skip alpha < 1/255: compact the pair list (order is preserved)
+        used = raw >= ALPHA_MIN
+        sel = torch.nonzero(used).squeeze(1)
+        inst, pix, dx, dy, raw = (x.index_select(0, sel) for x in (inst, pix, dx, dy, raw))
+        del power, rowstart, sel
+        ends0 = torch.cumsum(cnt0, 0)  # one past each pixel's last candidate
+        cu = torch.nn.functional.pad(torch.cumsum(used, 0), (1, 0))
+        cnt = cu.index_select(0, ends0) - cu.index_select(0, ends0 - cnt0)  # kept pairs per pixel
+        del used, cu, ends0
+        P = inst.shape[0]
         alpha = raw.clamp_max(ALPHA_MAX)
-        Pk = key.shape[0]
-        newseg = torch.ones(Pk, dtype=torch.bool, device=dev)
-        newseg[1:] = key[1:] != key[:-1]
-        seg = torch.cumsum(newseg, 0) - 1
-        starts = torch.nonzero(newseg).squeeze(1)
-        # ---- segment-wise transmittance; float64 global cumulative sum (float32 is not accurate enough)
+        # ---- transmittance: segment-wise exclusive sums of log(1 - alpha) from ONE global float64
+        # cumulative sum (float32 is not accurate enough over ~1e5 pairs)
         la = torch.log1p(-alpha.double())
         cs = torch.cumsum(la, 0)
-        log_t_excl = (cs - la) - (cs - la).index_select(0, starts).index_select(0, seg)
+        start = torch.cumsum(cnt, 0) - cnt
+        base = torch.nn.functional.pad(cs, (1, 0)).index_select(0, start)  # sum before each pixel
+        log_t_excl = (cs - la) - base.index_select(0, pix)
         live = (log_t_excl + la) >= math.log(T_MIN)  # stop before T would drop below 1e-4
-        t_excl = torch.exp(log_t_excl).to(dt)
-        w = alpha * t_excl * live
-        cz = table[:, 6:10].index_select(0, k)
-        out = torch.zeros(npix, 4, device=dev, dtype=dt).index_add_(0, key, w[:, None] * cz)
-        log_t = torch.zeros(npix, device=dev, dtype=torch.float64).index_add_(0, key, la * live)
+        w = alpha * torch.exp(log_t_excl).to(dt)
+        w = torch.where(live, w, torch.zeros_like(w))
+        czk = cz.index_select(1, inst)  # (4, P)
+        out = torch.zeros(4, npix, dtype=dt, device=dev).index_add_(1, pix, w * czk)
+        log_t = torch.zeros(npix, dtype=torch.float64, device=dev).index_add_(0, pix, torch.where(live, la, 0.0))
         T = torch.exp(log_t).to(dt)
-        ends = torch.cat([starts[1:], starts.new_tensor([Pk])]) - 1
-        ctx.save_for_backward(table, k, key, dx, dy, alpha, raw, t_excl, w, seg, ends, T)
-        ctx.num_pairs = int(live.sum())
-        ctx.mark_non_differentiable(T) if False else None
+        ctx.save_for_backward(table, czk, inst, pix, dx, dy, alpha, raw, log_t_excl, w, cnt, T)
+        ctx.num_pairs = int(live.sum()) if P else 0
         return out, T
 
     @staticmethod
     def backward(ctx, g_out, g_T):
-        table, k, key, dx, dy, alpha, raw, t_excl, w, seg, ends, T = ctx.saved_tensors
-        dt = table.dtype
+        table, czk, inst, pix, dx, dy, alpha, raw, log_t_excl, w, cnt, T = ctx.saved_tensors
+        dt, dev = table.dtype, table.device
+        M = table.shape[1]
         if g_out is None:
-            g_out = torch.zeros(T.shape[0], 4, dtype=dt, device=T.device)
+            g_out = torch.zeros(4, T.shape[0], dtype=dt, device=dev)
         if g_T is None:
             g_T = torch.zeros_like(T)
-        gp = torch.cat([g_out, (g_T * T)[:, None]], 1).index_select(0, key)  # (P, 5)
-        tk = table.index_select(0, k)
-        # b_i = dL/dC . c_i + dL/dD z_i ; S_i = sum over later live pairs of the pixel of w_k b_k
-        b = (gp[:, :4] * tk[:, 6:10]).sum(1)
+        gc = g_out.index_select(1, pix)  # (4, P) dL/d[rgb, depth] of each pair's pixel
+        # b_i = dL/dC . c_i + dL/dD z_i ; S_i = sum of w_k b_k over the later pairs of the same pixel
+        b = (gc * czk).sum(0)
         cs = torch.cumsum((w * b).double(), 0)
-        suffix = (cs.index_select(0, ends.index_select(0, seg)) - cs).to(dt)
-        # dL/dalpha_i = T_i b_i - (S_i + T_final dL/dT_final) / (1 - alpha_i), zero where not live
-        live = w > 0
-        d_alpha = (t_excl * b - (suffix + gp[:, 4]) / (1.0 - alpha)) * live
-        d_alpha = d_alpha * (raw < ALPHA_MAX)  # the 0.999 clamp
-        d_raw = d_alpha * tk[:, 5] * 0 + d_alpha  # alpha = o exp(-power) below the clamp
-        d_power = -d_raw * alpha
-        d_o = d_raw * alpha / tk[:, 5]
-        ca, cb, cc = tk[:, 2], tk[:, 3], tk[:, 4]
+        end = torch.cumsum(cnt, 0)  # one past each pixel's last pair
+        tot = torch.nn.functional.pad(cs, (1, 0)).index_select(0, end)
+        suffix = (tot.index_select(0, pix) - cs).to(dt)
+        # dL/dalpha_i = T_i b_i - (S_i + T_final dL/dT_final) / (1 - alpha_i) for composited pairs
+        gT = (g_T * T).index_select(0, pix)
+        d_alpha = torch.exp(log_t_excl).to(dt) * b - (suffix + gT) / (1.0 - alpha)
+        d_alpha = torch.where((w > 0) & (raw < ALPHA_MAX), d_alpha, torch.zeros_like(d_alpha))
+        d_power = d_alpha * alpha  # alpha = o exp(-power) below the 0.999 clamp: dalpha/dpower = -alpha
+        o, ca, cb, cc = (table[j].index_select(0, inst) for j in (5, 2, 3, 4))
         grads = torch.stack(
             [
-                -d_power * (ca * dx + cb * dy),
-                -d_power * (cc * dy + cb * dx),
-                d_power * 0.5 * dx * dx,
-                d_power * dx * dy,
-                d_power * 0.5 * dy * dy,
-                d_o,
-            ],
-            1,
+                d_power * (ca * dx + cb * dy),
+                d_power * (cc * dy + cb * dx),
+                -0.5 * d_power * dx * dx,
+                -d_power * dx * dy,
+                -0.5 * d_power * dy * dy,
+                d_power / o,
+            ]
         )
-        grads = torch.cat([grads, w[:, None] * gp[:, :4]], 1)
-        g_table = torch.zeros_like(table).index_add_(0, k, grads)
-        return g_table, None, None, None, None, None, None, None, None, None
+        g_table = torch.zeros(6, M, dtype=dt, device=dev).index_add_(1, inst, grads)
+        g_cz = torch.zeros(4, M, dtype=dt, device=dev).index_add_(1, inst, w * gc)
+        return g_table, g_cz, None, None, None, None
 
 
 def render(
@@ -312,7 +305,7 @@ def render(
 
     proj = project(g, viewmats.to(dev, dt), Ks.to(dev, dt), W, H)
     with torch.no_grad():
-        # instances (view, gaussian), flattened as v * N + n, sorted by (image, depth)
+        # screen-space instances (view, gaussian), flattened as v * N + n, sorted by (image, depth)
         inst = torch.nonzero(proj.valid.reshape(-1)).squeeze(1)
         vi = torch.div(inst, N, rounding_mode="floor")
         ni = inst - vi * N
@@ -322,29 +315,72 @@ def render(
         inst, ni, img = inst.index_select(0, order), ni.index_select(0, order), img.index_select(0, order)
         m2 = proj.means2d.detach().reshape(-1, 2).index_select(0, inst)
         rad = proj.radii.reshape(-1, 2).index_select(0, inst).to(m2.dtype)
-        # pixels whose centre (j + 0.5, i + 0.5) lies inside the footprint box
+        # footprint box: the pixels whose centre (j + 0.5, i + 0.5) lies within radius of the mean
+        ts = TILE
         x0 = torch.ceil(m2[:, 0] - rad[:, 0] - 0.5).clamp(0, W).to(torch.int64)
         x1 = torch.floor(m2[:, 0] + rad[:, 0] - 0.5).clamp(-1, W - 1).to(torch.int64)
         y0 = torch.ceil(m2[:, 1] - rad[:, 1] - 0.5).clamp(0, H).to(torch.int64)
         y1 = torch.floor(m2[:, 1] + rad[:, 1] - 0.5).clamp(-1, H - 1).to(torch.int64)
-        wx = (x1 - x0 + 1).clamp_min(0)
-        counts = wx * (y1 - y0 + 1).clamp_min(0)
-        P = int(counts.sum())
-    if P == 0:
+        empty = (x1 < x0) | (y1 < y0)
+        ntx, nty = (W + ts - 1) // ts, (H + ts - 1) // ts
+        tx0 = torch.div(x0, ts, rounding_mode="floor")
+        ty0 = torch.div(y0, ts, rounding_mode="floor")
+        wtx = torch.div(x1, ts, rounding_mode="floor") - tx0 + 1
+        wty = torch.div(y1, ts, rounding_mode="floor") - ty0 + 1
+        ntile = torch.where(empty, torch.zeros_like(wtx), wtx * wty)
+        E = int(ntile.sum())
+    if E == 0:
         return _empty_output(g, I, HW, V, S, H, W, bg, bgd, batched)
+    with torch.no_grad():
+        # (instance, tile) entries for the tiles the box touches, stable-sorted by tile: each tile's
+        # list stays depth-ordered. Every pixel is then tested against its tile's list.
+        ent = torch.repeat_interleave(torch.arange(inst.shape[0], device=dev), ntile, output_size=E)
+        off = torch.arange(E, device=dev) - (torch.cumsum(ntile, 0) - ntile).index_select(0, ent)
+        wtx_e = wtx.index_select(0, ent)
+        dty = torch.div(off, wtx_e, rounding_mode="floor")
+        tile = (img.index_select(0, ent) * nty + ty0.index_select(0, ent) + dty) * ntx
+        tile = tile + tx0.index_select(0, ent) + (off - dty * wtx_e)
+        tile, srt = torch.sort(tile, stable=True)
+        tile_list = ent.index_select(0, srt)
+        L = torch.bincount(tile, minlength=I * ntx * nty)
+        pix_tile, pix_xy = _pixel_tiles(I, H, W, ts, dev, dt)
+        cnt0 = L.index_select(0, pix_tile)
+        first = (torch.cumsum(L, 0) - L).index_select(0, pix_tile)
+        del ent, off, wtx_e, dty, tile, srt
 
-    table = torch.cat(
+    table = torch.stack(
         [
-            proj.means2d.reshape(-1, 2).index_select(0, inst),
-            proj.conics.reshape(-1, 3).index_select(0, inst),
-            g.opacities.index_select(0, ni)[:, None],
-            g.colors.index_select(0, ni),
-            proj.depths.reshape(-1).index_select(0, inst)[:, None],
-        ],
-        1,
+            proj.means2d[..., 0].reshape(-1).index_select(0, inst),
+            proj.means2d[..., 1].reshape(-1).index_select(0, inst),
+            proj.conics[..., 0].reshape(-1).index_select(0, inst),
+            proj.conics[..., 1].reshape(-1).index_select(0, inst),
+            proj.conics[..., 2].reshape(-1).index_select(0, inst),
+            g.opacities.index_select(0, ni),
+        ]
     )
-    out, T = _Composite.apply(table, img, x0, y0, wx, counts, P, W, HW, I * HW)
-    return _finish(out[:, :3], out[:, 3], T, V, S, H, W, bg, bgd, batched, 0)
+    cz = torch.cat([g.colors.index_select(0, ni).T, proj.depths.reshape(-1).index_select(0, inst)[None]], 0)
+    out, T = _Composite.apply(table, cz, tile_list, first, cnt0, pix_xy)
+    return _finish(out[:3].T, out[3], T, V, S, H, W, bg, bgd, batched, -1)
+
+
+_PIX_CACHE: dict = {}
+
+
+def _pixel_tiles(I, H, W, ts, dev, dt):  # noqa: E741
+    """Per pixel of I images: its global tile index, and its centre (j + 0.5, i + 0.5) as (2, I*H*W)."""
+    key = (I, H, W, ts, str(dev), dt)
+    hit = _PIX_CACHE.get(key)
+    if hit is None:
+        ntx, nty = (W + ts - 1) // ts, (H + ts - 1) // ts
+        i = torch.arange(H, device=dev)[:, None].expand(H, W)
+        j = torch.arange(W, device=dev)[None, :].expand(H, W)
+        t = (torch.div(i, ts, rounding_mode="floor") * ntx + torch.div(j, ts, rounding_mode="floor")).reshape(-1)
+        pix_tile = (torch.arange(I, device=dev)[:, None] * (ntx * nty) + t[None]).reshape(-1)
+        xy = torch.stack([j.reshape(-1).to(dt) + 0.5, i.reshape(-1).to(dt) + 0.5]).repeat(1, I)
+        if len(_PIX_CACHE) > 16:
+            _PIX_CACHE.clear()
+        hit = _PIX_CACHE[key] = (pix_tile, xy)
+    return hit
 
 
 # ----------------------------------------------------------------------------------------- dense reference

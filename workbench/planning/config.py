@@ -9,10 +9,35 @@ from workbench.config import spec
 
 @dataclass
 class PlanConfig:
-    num_samples: int = spec(8, ge=1, help="K")
-    num_iters: int = spec(20, ge=0, help="N gradient steps")
-    horizon: int = spec(1, ge=1, help="T")
-    lr: float = spec(0.01, gt=0.0)
+    """Gradient MPC (Algorithm 1) over a density-field cost. Lengths in metres."""
+
+    num_samples: int = spec(16, ge=1, help="K: action sequences optimised together (one batched rollout)")
+    num_iters: int = spec(15, ge=0, help="N: Adam steps on every sequence")
+    horizon: int = spec(1, ge=1, help="T: pushes per sequence")
+    lr: float = spec(0.006, gt=0.0, help="Adam step size; pushes are optimised in metres, so ~ metres per step")
+    lr_decay: float = spec(0.3, gt=0.0, le=1.0, help="cosine-anneal the step size to lr * lr_decay at the last step")
+    # -- initial samples "as a person would push"
+    init_mix: tuple[float, float, float] = spec(
+        (0.5, 0.3, 0.2), ge=0.0,
+        help="relative shares of initial pushes: (stray material -> unfilled target, "
+             "through a random Gaussian in a random direction, through the pile centroid)",
+    )
+    approach_distance: float = spec(0.025, ge=0.0, help="initial pushes start this far behind the material")
+    init_jitter: float = spec(0.005, ge=0.0, help="std of the random offset of initial start/end points")
+    # -- density field d(x) and cost c = mean_P |d - d_target|^2
+    query_spacing: float = spec(0.0075, gt=0.0, help="pitch of the query grid P over the workspace")
+    query_heights: tuple[float, ...] = spec((0.003, 0.007), help="heights (z) of the query grid layers")
+    query_margin: float = spec(0.015, ge=0.0, help="the query grid extends this far beyond the workspace")
+    density_min_scale: float = spec(0.004, ge=0.0, help="s_min: covariance floor Sigma + s_min^2 I")
+    density_cutoff_sigmas: float = spec(5.0, gt=0.0, help="k: a Gaussian's support is its m <= k ellipsoid")
+    density_cutoff_radius: float = spec(0.0, ge=0.0, help="> 0: fixed support radius (m) instead of k sigma")
+
+    def check(self) -> str | None:
+        if sum(self.init_mix) <= 0:
+            return "init_mix needs a positive share"
+        if not self.query_heights:
+            return "query_heights needs at least one height"
+        return None
 
 
 @dataclass

@@ -93,70 +93,52 @@ def precisions(g: Gaussians, min_scale: float = 0.0) -> torch.Tensor:
 
 
 class _PairKernel(torch.autograd.Function):
-    """Fused sum of sigma_i * max(exp(-m^2/2) - floor, 0) over (Gaussian, point) pairs.
+    """Fused sum of sigma_i * max(exp(-m^2/2) - floor, 0) over a flat list of (Gaussian, point)
+    pairs (the generic, hashed path).
 
-    Inputs: means (N, 3), prec (N, 6) [xx, yy, zz, xy, xz, yz], opac (N,) -- the differentiable
-    ones -- and, per pair q: gi (Q,) Gaussian index, px, py (Q,) point x/y, pz (Q, H) or (1, H)
-    heights, idx (Q, H) flat output index (-1 = drop), out_size, floor (scalar or (Q, 1)), mask
-    (Q, H) bool or None. Returns (out_size,). The backward is written out by hand: autograd over the
-    same expression needs about three times the memory traffic.
+    Differentiable inputs: means (N, 3), prec (N, 6) [xx, yy, zz, xy, xz, yz], opac (N,). Per pair q:
+    gi (Q,) Gaussian index, px, py, pz (Q,) point coordinates, idx (Q,) flat output index; floor is a
+    scalar or (Q,). Returns (out_size,). The backward is written out by hand.
     """
 
     @staticmethod
-    def forward(ctx, means, prec, opac, gi, px, py, pz, idx, out_size, floor, mask):
-        mx, my, mz = means[gi, 0], means[gi, 1], means[gi, 2]
-        p = prec[gi]
-        dx, dy = px - mx, py - my
-        dz = pz - mz[:, None]  # (Q, H)
-        qxy = dx * dx * p[:, 0] + dy * dy * p[:, 1] + 2.0 * dx * dy * p[:, 3]
-        lin = 2.0 * (dx * p[:, 4] + dy * p[:, 5])
-        m2 = qxy[:, None] + dz * (lin[:, None] + p[:, 2, None] * dz)
+    def forward(ctx, means, prec, opac, gi, px, py, pz, idx, out_size, floor):
+        mu = means.t().contiguous()
+        mx, my, mz = (mu[i].index_select(0, gi) for i in range(3))
+        pT = prec.t().contiguous()
+        p = [pT[i].index_select(0, gi) for i in range(6)]
+        o = opac.index_select(0, gi)
+        dx, dy, dz = px - mx, py - my, pz - mz
+        lin = 2.0 * (dx * p[4] + dy * p[5])
+        m2 = dx * dx * p[0] + dy * dy * p[1] + 2.0 * dx * dy * p[3] + dz * (lin + p[2] * dz)
         e = torch.exp(-0.5 * m2)
         w = (e - floor).clamp_min(0.0)
-        if mask is not None:
-            w = w * mask
-        o = opac[gi]
-        val = o[:, None] * w
-        valid = idx >= 0
-        flat_idx = torch.where(valid, idx, torch.zeros_like(idx)).reshape(-1)
-        val_v = (val * valid).reshape(-1)
-        out = torch.zeros(out_size, dtype=means.dtype, device=means.device).index_add_(0, flat_idx, val_v)
-        ctx.save_for_backward(means, prec, opac, gi, dx, dy, dz, lin, e, w, flat_idx, valid)
+        out = torch.zeros(out_size, dtype=means.dtype, device=means.device).index_add_(0, idx, o * w)
+        ctx.save_for_backward(gi, dx, dy, dz, lin, e, w, o, idx, *p)
         ctx.n = means.shape[0]
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        means, prec, opac, gi, dx, dy, dz, lin, e, w, flat_idx, valid = ctx.saved_tensors
-        G = grad_out[flat_idx].view_as(w) * valid  # (Q, H)
-        o = opac[gi]
-        g_o = (G * w).sum(1)
-        # d val / d m2 = -o e / 2 where the kernel is positive (w > 0)
-        W = G * torch.where(w > 0, -0.5 * e, torch.zeros_like(e)) * o[:, None]
-        Wq = W.sum(1)
-        Wl = (W * dz).sum(1)
-        Wzz = (W * dz * dz).sum(1)
-        p = prec[gi]
-        g_dx = 2.0 * (Wq * (dx * p[:, 0] + dy * p[:, 3]) + Wl * p[:, 4])
-        g_dy = 2.0 * (Wq * (dy * p[:, 1] + dx * p[:, 3]) + Wl * p[:, 5])
-        g_mz = -(Wq * lin + 2.0 * p[:, 2] * Wl)
-        cols = torch.stack([
-            -g_dx, -g_dy, g_mz, g_o,
-            Wq * dx * dx, Wq * dy * dy, Wzz, 2.0 * Wq * dx * dy, 2.0 * Wl * dx, 2.0 * Wl * dy,
-        ], 1)
-        acc = torch.zeros(ctx.n, 10, dtype=cols.dtype, device=cols.device).index_add_(0, gi, cols)
-        return acc[:, 0:3], acc[:, 4:10], acc[:, 3], None, None, None, None, None, None, None, None
-
-
-def _pair_sum(g: Gaussians, prec, gi, px, py, pz, idx, out_size, floor, mask=None) -> torch.Tensor:
-    return _PairKernel.apply(g.means, prec, g.opacities, gi, px, py, pz, idx, out_size, floor, mask)
+        gi, dx, dy, dz, lin, e, w, o, idx, pxx, pyy, pzz, pxy, pxz, pyz = ctx.saved_tensors
+        G = grad_out.index_select(0, idx)
+        W = G * torch.where(w > 0, e, torch.zeros_like(e)) * (-0.5 * o)  # d out / d m2
+        g_dx = 2.0 * W * (dx * pxx + dy * pxy + dz * pxz)
+        g_dy = 2.0 * W * (dy * pyy + dx * pxy + dz * pyz)
+        g_dz = W * (lin + 2.0 * pzz * dz)
+        cols = [-g_dx, -g_dy, -g_dz, G * w,
+                W * dx * dx, W * dy * dy, W * dz * dz, 2.0 * W * dx * dy, 2.0 * W * dx * dz, 2.0 * W * dy * dz]
+        z = lambda: torch.zeros(ctx.n, dtype=G.dtype, device=G.device)  # noqa: E731
+        acc = [z().index_add_(0, gi, c) for c in cols]
+        return (torch.stack(acc[0:3], 1), torch.stack(acc[4:10], 1), acc[3],
+                None, None, None, None, None, None, None)
 
 
 class DensityField:
-    """Sparse evaluator of d(x) on a fixed query set P (M, 3); build once, call many times.
+    """Sparse evaluator of d(x) on an arbitrary fixed query set P (M, 3); build once, call often.
 
-    ``field(gaussians) -> (num_scenes, M)``. ``cell`` is the hash cell size (m); the default 1 cm
-    suits Gaussians of a few mm with k = 5.
+    ``field(gaussians) -> (num_scenes, M)``. Pairs are found through a uniform-grid hash of P with
+    cell size ``cell`` (m). For a regular grid use the faster :class:`GridDensityField`.
     """
 
     def __init__(self, points: torch.Tensor, *, min_scale: float = 0.004, cutoff_sigmas: float = 5.0,
@@ -165,14 +147,13 @@ class DensityField:
             raise ValueError(f"query points must be (M, 3), got {tuple(points.shape)}")
         if cutoff_sigmas <= 0 or cell <= 0 or min_scale < 0 or cutoff_radius < 0:
             raise ValueError("cutoff_sigmas and cell must be > 0, min_scale and cutoff_radius >= 0")
-        self.points = points
+        self.points = points.detach()
         self.min_scale = float(min_scale)
         self.cutoff_sigmas = float(cutoff_sigmas)
         self.cutoff_radius = float(cutoff_radius)
         self.M = points.shape[0]
-        self._build_hash(points.detach(), float(cell))
+        self._build_hash(self.points, float(cell))
 
-    # -------------------------------------------------------------- hashing
     def _build_hash(self, P: torch.Tensor, cell: float) -> None:
         dev = P.device
         P64 = P.to(torch.float64)
@@ -185,8 +166,7 @@ class DensityField:
             self.cell_count = torch.zeros(1, dtype=torch.long, device=dev)
             return
         lo, hi = P64.min(0).values, P64.max(0).values
-        # keep the dense cell table small whatever the point spread
-        while True:
+        while True:  # keep the dense cell table small whatever the point spread
             dims = torch.floor((hi - lo) / cell).long() + 1
             if int(dims.prod()) <= 2_000_000:
                 break
@@ -194,9 +174,8 @@ class DensityField:
         self.origin, self.dims, self.cell = lo, dims, cell
         ijk = torch.minimum(torch.floor((P64 - lo) / cell).long(), dims - 1)
         key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-        order = torch.argsort(key, stable=True)
         count = torch.bincount(key, minlength=int(dims.prod()))
-        self.sorted_idx = order
+        self.sorted_idx = torch.argsort(key, stable=True)
         self.cell_count = count
         self.cell_start = torch.cumsum(count, 0) - count
 
@@ -221,192 +200,265 @@ class DensityField:
         r = torch.where(ok, r, torch.zeros_like(r))
         dims = self.dims
         big = float(dims.max())
-        lo_f = torch.floor((mu - r[:, None] - self.origin) / self.cell).clamp(-1.0, big)
-        hi_f = torch.floor((mu + r[:, None] - self.origin) / self.cell).clamp(-1.0, big)
-        lo_c = lo_f.long().clamp_min(0)
-        hi_c = torch.minimum(hi_f.long(), dims - 1)
+        lo_c = torch.floor((mu - r[:, None] - self.origin) / self.cell).clamp(-1.0, big).long().clamp_min(0)
+        hi_c = torch.minimum(torch.floor((mu + r[:, None] - self.origin) / self.cell).clamp(-1.0, big).long(), dims - 1)
         n_ax = (hi_c - lo_c + 1).clamp_min(0) * ok[:, None]
         ncell = n_ax.prod(1)
         total = int(ncell.sum())
         if total == 0:
             return empty
         gid = torch.repeat_interleave(torch.arange(len(g), device=dev), ncell)
-        first = torch.cumsum(ncell, 0) - ncell
-        local = torch.arange(total, device=dev) - torch.repeat_interleave(first, ncell)
+        local = torch.arange(total, device=dev) - torch.repeat_interleave(torch.cumsum(ncell, 0) - ncell, ncell)
         nz, ny = n_ax[gid, 2], n_ax[gid, 1]
-        oz = local % nz
-        oy = (local // nz) % ny
-        ox = local // (nz * ny)
-        c = lo_c[gid] + torch.stack([ox, oy, oz], 1)
+        c = lo_c[gid] + torch.stack([local // (nz * ny), (local // nz) % ny, local % nz], 1)
         key = (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
         cnt = self.cell_count[key]
         total2 = int(cnt.sum())
         if total2 == 0:
             return empty
         pg = torch.repeat_interleave(gid, cnt)
-        first2 = torch.cumsum(cnt, 0) - cnt
-        local2 = torch.arange(total2, device=dev) - torch.repeat_interleave(first2, cnt)
+        local2 = torch.arange(total2, device=dev) - torch.repeat_interleave(torch.cumsum(cnt, 0) - cnt, cnt)
         pidx = self.sorted_idx[torch.repeat_interleave(self.cell_start[key], cnt) + local2]
-        d2 = ((self.points.detach()[pidx].to(torch.float64) - mu[pg]) ** 2).sum(1)
+        d2 = ((self.points[pidx].to(torch.float64) - mu[pg]) ** 2).sum(1)
         keep = d2 < r[pg] ** 2
         return pg[keep], pidx[keep]
 
-    # -------------------------------------------------------------- evaluation
     def __call__(self, g: Gaussians) -> torch.Tensor:
         """(num_scenes, M) density of every scene of ``g`` at the query points."""
         S = g.num_scenes if g.batch is not None else 1
         gi, pi = self.pairs(g)
-        out = torch.zeros(S * self.M, dtype=g.dtype, device=g.device)
-        if len(gi) == 0:
-            # keep the graph connected so .backward() works on a cost of an empty field
-            return (out + 0.0 * g.means.sum()).view(S, self.M)
+        if len(gi) == 0:  # keep the graph connected so .backward() works on an empty field
+            return torch.zeros(S, self.M, dtype=g.dtype, device=g.device) + 0.0 * g.means.sum()
         prec = precisions(g, self.min_scale)
         pts = self.points.to(g.dtype)[pi]
         if self.cutoff_radius > 0:
             s_max2 = (g.scales.detach().max(1).values ** 2 + self.min_scale**2)[gi]
-            floor = torch.exp(-0.5 * self.cutoff_radius**2 / s_max2)[:, None]
+            floor = torch.exp(-0.5 * self.cutoff_radius**2 / s_max2)
         else:
             floor = math.exp(-0.5 * self.cutoff_sigmas**2)
         idx = pi if g.batch is None else g.batch[gi] * self.M + pi
-        out = _pair_sum(g, prec, gi, pts[:, 0], pts[:, 1], pts[:, 2:3], idx[:, None], S * self.M, floor)
+        out = _PairKernel.apply(g.means, prec, g.opacities, gi, pts[:, 0], pts[:, 1], pts[:, 2], idx,
+                                S * self.M, floor)
         return out.view(S, self.M)
 
 
-class GridDensityField:
-    """Fast evaluator of d(x) on a regular grid P = xs x ys x zs (optionally a masked subset).
+class _BoxKernel(torch.autograd.Function):
+    """Fused density of n Gaussians over dense (Bx, By, H) boxes of grid points (the grid path).
 
-    Pairs are enumerated per (Gaussian, grid column (x, y)) over the tight xy bounding box of the
-    Gaussian's m <= k ellipsoid, with no hashing or filtering pass; all heights of a column are
-    evaluated together by completing the quadratic form in z. Point order and values match
-    :class:`DensityField` on ``self.points`` (``grid_query_points`` order: x slowest, z fastest).
+    Differentiable inputs: mu (n, 3), prec (n, 6) [xx, yy, zz, xy, xz, yz], opac (n,). ax (n, Bx) and
+    ay (n, By) are the x / y coordinates of each Gaussian's box columns, zs (H,) the heights, idx
+    (n, Bx, By, H) the flat output index of every box point (``out_size`` = a dummy slot for points
+    off the grid); floor is a scalar or (n, 1, 1, 1); mask None or (n, Bx, By, H). The quadratic form
+    is assembled from per-axis pieces and the backward reduces per axis, so the work per box point
+    is a handful of flops and no gathers of Gaussian parameters.
+    """
+
+    @staticmethod
+    def forward(ctx, mu, prec, opac, ax, ay, zs, idx, out_size, floor, mask):
+        pxx, pyy, pzz, pxy, pxz, pyz = (c[:, None] for c in prec.unbind(1))
+        dx = ax - mu[:, 0:1]  # (n, Bx)
+        dy = ay - mu[:, 1:2]  # (n, By)
+        dz = zs[None, :] - mu[:, 2:3]  # (n, H)
+        q = (2.0 * pxy * dx)[:, :, None] * dy[:, None, :] + (dx * dx * pxx)[:, :, None] + (dy * dy * pyy)[:, None, :]
+        lin = (2.0 * pxz * dx)[:, :, None] + (2.0 * pyz * dy)[:, None, :]  # (n, Bx, By)
+        m2 = q[..., None] + dz[:, None, None, :] * (lin[..., None] + (pzz * dz)[:, None, None, :])
+        e = torch.exp(m2.mul_(-0.5))
+        w = (e - floor).clamp_min_(0.0)
+        if mask is not None:
+            w = w * mask
+        val = w * opac[:, None, None, None]
+        out = torch.zeros(out_size + 1, dtype=mu.dtype, device=mu.device)
+        out.index_add_(0, idx.reshape(-1), val.reshape(-1))
+        ctx.save_for_backward(prec, opac, dx, dy, dz, e, w, idx)
+        return out[:out_size]
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        prec, opac, dx, dy, dz, e, w, idx = ctx.saved_tensors
+        gpad = torch.cat([grad_out, grad_out.new_zeros(1)])
+        G = gpad.index_select(0, idx.reshape(-1)).view_as(w)
+        g_o = (G * w).sum((1, 2, 3))
+        W = G * torch.where(w > 0, e, torch.zeros_like(e)) * (-0.5 * opac)[:, None, None, None]  # d / d m2
+        Wq = W.sum(3)  # (n, Bx, By)
+        Wl = (W * dz[:, None, None, :]).sum(3)
+        Wzz = (W * (dz * dz)[:, None, None, :]).sum((1, 2, 3))
+        Wq_a, Wq_b = Wq.sum(2), Wq.sum(1)  # (n, Bx), (n, By)
+        Wl_a, Wl_b = Wl.sum(2), Wl.sum(1)
+        Sx, Sy, Sl = (Wq_a * dx).sum(1), (Wq_b * dy).sum(1), Wl_a.sum(1)
+        pxx, pyy, pzz, pxy, pxz, pyz = prec.unbind(1)
+        g_prec = torch.stack([
+            (Wq_a * dx * dx).sum(1),
+            (Wq_b * dy * dy).sum(1),
+            Wzz,
+            2.0 * ((Wq * dy[:, None, :]).sum(2) * dx).sum(1),
+            2.0 * (Wl_a * dx).sum(1),
+            2.0 * (Wl_b * dy).sum(1),
+        ], 1)
+        g_mu = torch.stack([
+            -2.0 * (pxx * Sx + pxy * Sy + pxz * Sl),
+            -2.0 * (pyy * Sy + pxy * Sx + pyz * Sl),
+            -2.0 * (pxz * Sx + pyz * Sy + pzz * Sl),
+        ], 1)
+        return g_mu, g_prec, g_o, None, None, None, None, None, None, None
+
+
+# box sizes (grid columns per axis) are rounded up to one of these levels; Gaussians of one level
+# are evaluated together, so one very large Gaussian does not inflate everyone's box
+_BOX_LEVELS = (2, 3, 4, 6, 8, 11, 16, 23, 32, 45, 64, 91, 128, 181, 256, 362, 512, 724, 1024, 1448, 2048)
+
+
+class GridDensityField:
+    """Fast evaluator of d(x) on a regular grid P = xs x ys x zs, or a masked subset of one.
+
+    Each Gaussian visits the dense box of grid columns (x, y) covering the tight xy bounding box of
+    its m <= k ellipsoid (or of the ball of ``cutoff_radius``), all heights at once. Point order and
+    values match :class:`DensityField` on ``self.points`` (``grid_query_points`` order: x slowest,
+    z fastest).
     """
 
     def __init__(self, xs: torch.Tensor, ys: torch.Tensor, zs: torch.Tensor, *, keep: torch.Tensor | None = None,
                  min_scale: float = 0.004, cutoff_sigmas: float = 5.0, cutoff_radius: float = 0.0):
         if cutoff_sigmas <= 0 or min_scale < 0 or cutoff_radius < 0:
             raise ValueError("cutoff_sigmas must be > 0, min_scale and cutoff_radius >= 0")
-        self.xs, self.ys, self.zs = (t.to(torch.float64).reshape(-1) for t in (xs, ys, zs))
+        self.xs, self.ys, self.zs = (torch.as_tensor(t, dtype=torch.float64).reshape(-1).cpu() for t in (xs, ys, zs))
         for name, t in (("xs", self.xs), ("ys", self.ys)):
-            if len(t) > 1 and not torch.allclose(t[1:] - t[:-1], t[1] - t[0]):
-                raise ValueError(f"{name} must be evenly spaced")
+            if len(t) == 0:
+                raise ValueError(f"{name} is empty")
+            if len(t) > 1 and not torch.allclose(t[1:] - t[:-1], t[1] - t[0], rtol=1e-6, atol=1e-9):
+                raise ValueError(f"{name} must be evenly spaced and increasing")
+        if len(self.zs) == 0:
+            raise ValueError("zs is empty")
         self.nx, self.ny, self.nz = len(self.xs), len(self.ys), len(self.zs)
         self.hx = float(self.xs[1] - self.xs[0]) if self.nx > 1 else 1.0
         self.hy = float(self.ys[1] - self.ys[0]) if self.ny > 1 else 1.0
+        if self.hx <= 0 or self.hy <= 0:
+            raise ValueError("xs and ys must be increasing")
         self.min_scale = float(min_scale)
         self.cutoff_sigmas = float(cutoff_sigmas)
         self.cutoff_radius = float(cutoff_radius)
         X, Y, Z = torch.meshgrid(self.xs, self.ys, self.zs, indexing="ij")
         full = torch.stack([X, Y, Z], -1).reshape(-1, 3)
-        n_full = full.shape[0]
         if keep is None:
             self.col_map = None  # grid index == query index
             pts = full
         else:
-            keep = keep.reshape(-1).to(torch.bool).cpu()
-            if keep.shape[0] != n_full:
-                raise ValueError(f"keep mask has {keep.shape[0]} entries, the grid {n_full}")
-            self.col_map = torch.full((n_full,), -1, dtype=torch.long)
+            keep = torch.as_tensor(keep).reshape(-1).to(torch.bool).cpu()
+            if keep.shape[0] != full.shape[0]:
+                raise ValueError(f"keep mask has {keep.shape[0]} entries, the grid {full.shape[0]}")
+            self.col_map = torch.full((full.shape[0],), -1, dtype=torch.long)
             self.col_map[keep] = torch.arange(int(keep.sum()))
             pts = full[keep]
         self.points64 = pts
         self.points = pts.to(torch.float32)
         self.M = pts.shape[0]
+        self._cache: dict = {}
 
     @staticmethod
     def over(bounds: Bounds, spacing: float, heights=(0.003, 0.007), margin: float = 0.0, **kw) -> "GridDensityField":
         """The grid of :func:`grid_query_points` (same points, same order)."""
         P = grid_query_points(bounds, spacing, heights, margin, dtype=torch.float64)
-        nz = len(tuple(heights))
-        n = P.shape[0] // nz
-        xs = torch.unique(P[:, 0])
-        ys = torch.unique(P[:, 1])
-        assert len(xs) * len(ys) == n
-        return GridDensityField(xs, ys, torch.as_tensor(list(heights), dtype=torch.float64), **kw)
+        zs = torch.as_tensor(list(heights), dtype=torch.float64).reshape(-1)
+        xs = P[:: len(zs), 0].unique()
+        ys = P[:: len(zs), 1].unique()
+        return GridDensityField(xs, ys, zs, **kw)
 
     def near(self, scenes: list[Gaussians], radius: float) -> "GridDensityField":
-        """The same grid restricted to columns within ``radius`` (xy) of any mean of ``scenes``."""
-        means = torch.cat([s.means.detach()[:, :2].cpu().to(torch.float64) for s in scenes if len(s)])
+        """The same grid restricted to columns within ``radius`` (xy) of any mean of ``scenes``.
+        Material pushed out of this set is no longer seen by the cost: use a generous radius."""
+        means = [s.means.detach()[:, :2].cpu().to(torch.float64) for s in scenes if len(s)]
         X, Y = torch.meshgrid(self.xs, self.ys, indexing="ij")
         cols = torch.stack([X, Y], -1).reshape(-1, 2)
-        ok = torch.cdist(cols, means).min(1).values <= radius if len(means) else torch.ones(len(cols), dtype=torch.bool)
+        if means:
+            ok = torch.cdist(cols, torch.cat(means)).min(1).values <= radius
+        else:
+            ok = torch.ones(len(cols), dtype=torch.bool)
         keep = ok[:, None].expand(-1, self.nz).reshape(-1)
         return GridDensityField(self.xs, self.ys, self.zs, keep=keep, min_scale=self.min_scale,
                                 cutoff_sigmas=self.cutoff_sigmas, cutoff_radius=self.cutoff_radius)
 
-    def _half_extent(self, g: Gaussians) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.cutoff_radius > 0:
-            r = torch.full((len(g),), self.cutoff_radius, dtype=torch.float64, device=g.device)
-            return r, r
-        R = quat_to_matrix(g.quats.detach().to(torch.float64))
-        v = g.scales.detach().to(torch.float64) ** 2 + self.min_scale**2
-        sxx = (R[:, 0, :] ** 2 * v).sum(1)
-        syy = (R[:, 1, :] ** 2 * v).sum(1)
-        return self.cutoff_sigmas * sxx.sqrt(), self.cutoff_sigmas * syy.sqrt()
+    def _consts(self, dev, dt):
+        key = (str(dev), dt)
+        if key not in self._cache:
+            cm = self.col_map.to(dev) if self.col_map is not None else None
+            self._cache[key] = (self.zs.to(dev, dt), cm)
+        return self._cache[key]
 
     @torch.no_grad()
-    def pairs(self, g: Gaussians) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(gaussian index, ix, iy) of every (Gaussian, grid column) pair inside its footprint box."""
-        dev = g.device
-        z = torch.zeros(0, dtype=torch.long, device=dev)
-        if len(g) == 0 or self.M == 0:
-            return z, z, z
+    def boxes(self, g: Gaussians) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per Gaussian: (ok, ix0, iy0, wx, wy), its box of grid columns clipped to the grid."""
         mu = g.means.detach().to(torch.float64)
-        ex, ey = self._half_extent(g)
+        if self.cutoff_radius > 0:
+            ex = ey = torch.full((len(g),), self.cutoff_radius, dtype=torch.float64, device=g.device)
+        else:
+            R = quat_to_matrix(g.quats.detach().to(torch.float64))
+            v = g.scales.detach().to(torch.float64) ** 2 + self.min_scale**2
+            ex = self.cutoff_sigmas * (R[:, 0, :] ** 2 * v).sum(1).sqrt()
+            ey = self.cutoff_sigmas * (R[:, 1, :] ** 2 * v).sum(1).sqrt()
         ok = torch.isfinite(mu[:, :2]).all(1) & torch.isfinite(ex) & torch.isfinite(ey)
         mu = torch.where(ok[:, None], mu, torch.zeros_like(mu))
-        x0, y0 = float(self.xs[0]), float(self.ys[0])
         lim = float(max(self.nx, self.ny) + 1)
+        x0, y0 = float(self.xs[0]), float(self.ys[0])
         ix0 = torch.ceil((mu[:, 0] - ex - x0) / self.hx).clamp(-1, lim).long().clamp_min(0)
         ix1 = torch.floor((mu[:, 0] + ex - x0) / self.hx).clamp(-1, lim).long().clamp_max(self.nx - 1)
         iy0 = torch.ceil((mu[:, 1] - ey - y0) / self.hy).clamp(-1, lim).long().clamp_min(0)
         iy1 = torch.floor((mu[:, 1] + ey - y0) / self.hy).clamp(-1, lim).long().clamp_max(self.ny - 1)
-        wx = (ix1 - ix0 + 1).clamp_min(0)
-        wy = (iy1 - iy0 + 1).clamp_min(0)
-        cnt = wx * wy * ok
-        total = int(cnt.sum())
-        if total == 0:
-            return z, z, z
-        gid = torch.repeat_interleave(torch.arange(len(g), device=dev), cnt)
-        first = torch.cumsum(cnt, 0) - cnt
-        local = torch.arange(total, device=dev) - torch.repeat_interleave(first, cnt)
-        wyg = wy[gid]
-        ox = torch.div(local, wyg, rounding_mode="floor")
-        ix = ix0[gid] + ox
-        iy = iy0[gid] + (local - ox * wyg)
-        if self.col_map is not None:
-            q = self.col_map.to(dev)[(ix * self.ny + iy) * self.nz]
-            k = q >= 0
-            gid, ix, iy = gid[k], ix[k], iy[k]
-        return gid, ix, iy
+        wx, wy = ix1 - ix0 + 1, iy1 - iy0 + 1
+        ok = ok & (wx > 0) & (wy > 0)
+        return ok, ix0, iy0, wx.clamp_min(0), wy.clamp_min(0)
+
+    def num_pairs(self, g: Gaussians) -> int:
+        """Number of (Gaussian, grid point) pairs actually evaluated (box padding included)."""
+        ok, _, _, wx, wy = self.boxes(g)
+        return int(((wx * wy) * ok).sum()) * self.nz
 
     def __call__(self, g: Gaussians) -> torch.Tensor:
         """(num_scenes, M) density of every scene of ``g`` at the grid points."""
         S = g.num_scenes if g.batch is not None else 1
         dt, dev = g.dtype, g.device
-        gi, ix, iy = self.pairs(g)
-        out = torch.zeros(S * self.M, dtype=dt, device=dev)
-        if len(gi) == 0:
-            return (out + 0.0 * g.means.sum()).view(S, self.M)
-        prec = precisions(g, self.min_scale)  # (N, 6) with grad
-        xs, ys, zs = self.xs.to(dev, dt), self.ys.to(dev, dt), self.zs.to(dev, dt)
-        px, py = xs[ix], ys[iy]
-        mask = None
-        if self.cutoff_radius > 0:
-            s_max2 = (g.scales.detach().max(1).values ** 2 + self.min_scale**2)[gi]
-            floor = torch.exp(-0.5 * self.cutoff_radius**2 / s_max2)[:, None]
-            with torch.no_grad():
-                mu = g.means.detach()[gi]
-                mask = ((px - mu[:, 0]) ** 2 + (py - mu[:, 1]) ** 2)[:, None] + (zs[None, :] - mu[:, 2, None]) ** 2 \
-                    < self.cutoff_radius**2
-        else:
-            floor = math.exp(-0.5 * self.cutoff_sigmas**2)
-        col = (ix * self.ny + iy) * self.nz  # grid index of the column's first height
-        idx = col[:, None] + torch.arange(self.nz, device=dev)[None, :]
-        if self.col_map is not None:
-            idx = self.col_map.to(dev)[idx]
-        if g.batch is not None:
-            idx = torch.where(idx >= 0, idx + (g.batch[gi] * self.M)[:, None], idx)
-        out = _pair_sum(g, prec, gi, px, py, zs[None, :], idx, S * self.M, floor, mask)
+        out = torch.zeros(S * self.M, dtype=dt, device=dev) + 0.0 * g.means.sum()  # graph stays connected
+        if len(g) == 0 or self.M == 0:
+            return out.view(S, self.M)
+        zs, col_map = self._consts(dev, dt)
+        ok, ix0, iy0, wx, wy = self.boxes(g)
+        if not bool(ok.any()):
+            return out.view(S, self.M)
+        prec = precisions(g, self.min_scale)  # (N, 6), differentiable
+        levels = torch.as_tensor(_BOX_LEVELS, device=dev)
+        lvl = torch.bucketize(torch.maximum(wx, wy), levels)
+        lvl = torch.where(ok, lvl, torch.full_like(lvl, -1))
+        hz = torch.arange(self.nz, device=dev)
+        x0, y0 = float(self.xs[0]), float(self.ys[0])
+        for L in torch.unique(lvl[ok]).tolist():
+            sel = torch.nonzero(lvl == L).squeeze(1)
+            bx, by = int(wx[sel].max()), int(wy[sel].max())
+            ix = ix0[sel, None] + torch.arange(bx, device=dev)  # (n, bx)
+            iy = iy0[sel, None] + torch.arange(by, device=dev)  # (n, by)
+            ax = (x0 + ix.to(torch.float64) * self.hx).to(dt)
+            ay = (y0 + iy.to(torch.float64) * self.hy).to(dt)
+            valid = ((ix < self.nx)[:, :, None] & (iy < self.ny)[:, None, :])[..., None]  # (n, bx, by, 1)
+            idx = ((ix.clamp_max(self.nx - 1) * self.ny)[:, :, None] + iy.clamp_max(self.ny - 1)[:, None, :])
+            idx = idx[..., None] * self.nz + hz  # (n, bx, by, H) grid index
+            if col_map is not None:
+                idx = col_map[idx]
+                valid = valid & (idx >= 0)
+            if g.batch is not None:
+                idx = idx + (g.batch[sel] * self.M)[:, None, None, None]
+            idx = torch.where(valid, idx, torch.full_like(idx, S * self.M))
+            mask = None
+            if self.cutoff_radius > 0:
+                sm2 = g.scales.detach()[sel].max(1).values ** 2 + self.min_scale**2
+                floor = torch.exp(-0.5 * self.cutoff_radius**2 / sm2)[:, None, None, None]
+                mu = g.means.detach()[sel]
+                d2 = (((ax - mu[:, 0:1]) ** 2)[:, :, None, None] + ((ay - mu[:, 1:2]) ** 2)[:, None, :, None]
+                      + ((zs[None, :] - mu[:, 2:3]) ** 2)[:, None, None, :])
+                mask = d2 < self.cutoff_radius**2
+            else:
+                floor = math.exp(-0.5 * self.cutoff_sigmas**2)
+            one = len(sel) == len(g)
+            means = g.means if one else g.means.index_select(0, sel)
+            pr = prec if one else prec.index_select(0, sel)
+            op = g.opacities if one else g.opacities.index_select(0, sel)
+            out = out + _BoxKernel.apply(means, pr, op, ax, ay, zs, idx, S * self.M, floor, mask)
         return out.view(S, self.M)
 
 
@@ -455,10 +507,10 @@ def density_slice_image(g: Gaussians, bounds: Bounds, z: float = 0.005, pixel: f
     W = max(1, int(round((x1 - x0) / pixel)))
     H = max(1, int(round((y1 - y0) / pixel)))
     xs = x0 + (torch.arange(W, dtype=torch.float64) + 0.5) * (x1 - x0) / W
-    ys = y1 - (torch.arange(H, dtype=torch.float64) + 0.5) * (y1 - y0) / H
-    Y, X = torch.meshgrid(ys, xs, indexing="ij")
-    P = torch.stack([X, Y, torch.full_like(X, z)], -1).reshape(-1, 3).to(g.dtype)
+    ys = y0 + (torch.arange(H, dtype=torch.float64) + 0.5) * (y1 - y0) / H
     one = g.scene(scene) if g.batch is not None else g
+    field = GridDensityField(xs, ys, torch.tensor([float(z)]), min_scale=min_scale, cutoff_sigmas=cutoff_sigmas)
     with torch.no_grad():
-        d = DensityField(P, min_scale=min_scale, cutoff_sigmas=cutoff_sigmas)(one.detach())[0]
-    return d.reshape(H, W).cpu().numpy().astype(np.float32)
+        d = field(one.detach())[0].reshape(W, H)  # (x, y)
+    img = d.t().flip(0)  # row 0 = largest y
+    return img.cpu().numpy().astype(np.float32)

@@ -43,6 +43,8 @@ def sample_push(rng: np.random.Generator, positions: np.ndarray, sim: SimConfig,
             start = rng.uniform(lo, hi)
         if np.any(start < lo) or np.any(start > hi):
             continue
+        if footprint_hits(start, d, positions, sim):
+            continue  # a person would not put the pusher down on top of the material
         # shorten the push so that it ends inside the workspace
         with np.errstate(divide="ignore", invalid="ignore"):
             t_hi = np.where(d > 0, (hi - start) / d, np.where(d < 0, (lo - start) / d, np.inf))
@@ -53,6 +55,17 @@ def sample_push(rng: np.random.Generator, positions: np.ndarray, sim: SimConfig,
         return np.concatenate([start, end])
     c = (lo + hi) / 2
     return np.concatenate([c - [min_len / 2, 0], c + [min_len / 2, 0]])
+
+
+def footprint_hits(start: np.ndarray, d: np.ndarray, positions: np.ndarray, sim: SimConfig) -> bool:
+    """Whether the pusher, put down at ``start`` facing ``d``, would land on a particle."""
+    if len(positions) == 0:
+        return False
+    rel = positions[:, :2] - start
+    along = rel @ d
+    across = rel @ np.array([-d[1], d[0]])
+    r = sim.particle_size * (0.75 if sim.particle_shape != "capsule" else 0.5 * sim.particle_aspect + 0.25)
+    return bool(np.any((np.abs(along) < sim.pusher_thickness / 2 + r) & (np.abs(across) < sim.pusher_length / 2 + r)))
 
 
 def collect_episode(recipe_toml: str, index: int) -> dict:

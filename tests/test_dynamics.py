@@ -1,0 +1,319 @@
+"""Tests of the GNN dynamics: radius graph, Chamfer losses, model symmetries and locality, training."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from workbench.dynamics.config import ModelConfig, TrainConfig
+from workbench.dynamics.dataset import GSDataset
+from workbench.dynamics.graph import radius_graph
+from workbench.dynamics.loss import gaussian_chamfer, gaussian_chamfer_per_scene, position_chamfer
+from workbench.dynamics.model import GaussianDynamics
+from workbench.errors import DataError
+from workbench.perception.gaussians import Gaussians
+
+PILE_LO = torch.tensor([0.46, -0.04, 0.0])
+PILE_SIZE = torch.tensor([0.08, 0.08, 0.02])
+
+
+def random_scene(n: int, gen: torch.Generator, lo=PILE_LO, size=PILE_SIZE) -> Gaussians:
+    means = torch.rand(n, 3, generator=gen) * size + lo
+    q = torch.randn(n, 4, generator=gen)
+    q = q / q.norm(dim=-1, keepdim=True)
+    scales = torch.rand(n, 3, generator=gen) * 0.004 + 0.001
+    return Gaussians(means, q, scales, torch.rand(n, generator=gen), torch.rand(n, 3, generator=gen))
+
+
+def model(seed: int = 0, **kw) -> GaussianDynamics:
+    torch.manual_seed(seed)
+    return GaussianDynamics(ModelConfig(**kw)).eval()
+
+
+THROUGH = torch.tensor([0.42, 0.0, 0.53, 0.01])  # sweeps through the pile
+
+
+# ---------------------------------------------------------------------------- graph
+
+
+def brute_force_graph(pos: torch.Tensor, batch: torch.Tensor, r: float, k: int) -> set[tuple[int, int]]:
+    p = pos.double()
+    edges = set()
+    for i in range(len(p)):
+        d = (p - p[i]).norm(dim=-1)
+        cand = [(float(d[j]), j) for j in range(len(p)) if j != i and batch[j] == batch[i] and d[j] < r]
+        for _, j in sorted(cand)[:k]:
+            edges.add((j, i))
+    return edges
+
+
+@pytest.mark.parametrize("k", [4, 100])
+def test_radius_graph_matches_brute_force(k):
+    gen = torch.Generator().manual_seed(1)
+    scenes = [random_scene(n, gen).means for n in (60, 1, 35, 80)]
+    pos = torch.cat(scenes)
+    batch = torch.cat([torch.full((len(s),), i) for i, s in enumerate(scenes)])
+    perm = torch.randperm(len(pos), generator=gen)  # non-contiguous batch vector
+    pos, batch = pos[perm], batch[perm]
+    e = radius_graph(pos, batch, 0.02, k)
+    got = {(int(a), int(b)) for a, b in e.t()}
+    assert len(got) == e.shape[1], "duplicate edges"
+    assert got == brute_force_graph(pos, batch, 0.02, k)
+    assert all(a != b for a, b in got)
+
+
+def test_radius_graph_identical_scenes_and_edge_cases():
+    gen = torch.Generator().manual_seed(2)
+    z = random_scene(50, gen)
+    zk = z.repeat(3)  # identical scenes take a shortcut
+    e = radius_graph(zk.means, zk.batch, 0.02, 8)
+    assert {(int(a), int(b)) for a, b in e.t()} == brute_force_graph(zk.means, zk.batch, 0.02, 8)
+    assert radius_graph(z.means[:1], None, 0.02, 8).shape == (2, 0)
+    assert radius_graph(z.means[:0], None, 0.02, 8).shape == (2, 0)
+    far = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    assert radius_graph(far, None, 0.02, 8).shape == (2, 0)
+
+
+# ---------------------------------------------------------------------------- loss
+
+
+def test_chamfer_zero_for_identical_and_symmetric():
+    gen = torch.Generator().manual_seed(3)
+    a, b = random_scene(40, gen), random_scene(55, gen)
+    assert float(gaussian_chamfer(a, a, 0.5)) == pytest.approx(0.0, abs=1e-7)
+    flipped = a.replace(quats=-a.quats)  # q and -q are the same rotation
+    assert float(gaussian_chamfer(a, flipped, 0.5)) == pytest.approx(0.0, abs=1e-7)
+    assert float(gaussian_chamfer(a, b, 0.5)) == pytest.approx(float(gaussian_chamfer(b, a, 0.5)), rel=1e-6)
+    assert float(gaussian_chamfer(a, b, 0.5)) > float(gaussian_chamfer(a, b, 0.0)) > 0
+    assert float(position_chamfer(a.means, b.means)) == pytest.approx(float(position_chamfer(b.means, a.means)))
+    pa = torch.zeros(1, 3)
+    pb = torch.tensor([[1.0, 0, 0], [2.0, 0, 0]])
+    assert float(position_chamfer(pa, pb)) == pytest.approx(1.0 + 1.5)
+
+
+def test_chamfer_batched_is_mean_of_scenes_and_differentiable():
+    gen = torch.Generator().manual_seed(4)
+    preds = [random_scene(n, gen) for n in (20, 30, 25)]
+    targets = [random_scene(n, gen) for n in (22, 18, 25)]
+    singles = torch.stack([gaussian_chamfer(p, t, 0.1) for p, t in zip(preds, targets)])
+    pb, tb = Gaussians.collate(preds), Gaussians.collate(targets)
+    assert torch.allclose(gaussian_chamfer_per_scene(pb, tb, 0.1), singles, atol=1e-6)
+    means = pb.means.clone().requires_grad_()
+    loss = gaussian_chamfer(pb.replace(means=means), tb, 0.1)
+    loss.backward()
+    assert torch.isfinite(means.grad).all() and means.grad.abs().sum() > 0
+    same = gaussian_chamfer(pb.replace(means=means), pb.detach(), 0.1)
+    (g,) = torch.autograd.grad(same, means)
+    assert torch.isfinite(g).all()
+
+
+# ---------------------------------------------------------------------------- model
+
+
+def test_rotations_stay_unit_and_appearance_is_carried():
+    gen = torch.Generator().manual_seed(5)
+    z = random_scene(120, gen)
+    m = model()
+    with torch.no_grad():
+        for p in m.decoder[-1].parameters():  # make rotations non-trivial
+            p.normal_(0, 1.0)
+        outs = m.rollout(z, torch.stack([THROUGH, THROUGH + 0.01, THROUGH - 0.01]))
+    assert len(outs) == 3
+    for o in outs:
+        assert torch.allclose(o.quats.norm(dim=-1), torch.ones(len(o)), atol=1e-6)
+        assert torch.equal(o.colors, z.colors) and torch.equal(o.scales, z.scales)
+        assert torch.equal(o.opacities, z.opacities)
+    assert not torch.allclose(outs[0].quats.abs(), z.quats.abs(), atol=1e-4)
+
+
+def test_translation_in_table_plane_is_equivariant():
+    gen = torch.Generator().manual_seed(6)
+    z = random_scene(200, gen)
+    m = model()
+    shift = torch.tensor([0.071, -0.043, 0.0])
+    z2 = z.replace(means=z.means + shift)
+    u2 = THROUGH + shift[[0, 1, 0, 1]]
+    with torch.no_grad():
+        a = m(z, THROUGH)
+        b = m(z2, u2)
+    assert (a.means - z.means).abs().max() > 1e-4  # the push does move things
+    assert torch.allclose(b.means, a.means + shift, atol=1e-5)
+    assert torch.allclose(b.quats, a.quats, atol=1e-5)
+
+
+def test_push_gradient_is_local():
+    gen = torch.Generator().manual_seed(7)
+    z = random_scene(150, gen)
+    m = model()
+    u = THROUGH.clone().requires_grad_()
+    (g,) = torch.autograd.grad(m(z, u).means.sum(), u)
+    assert g.abs().max() > 1e-3
+    # Pusher covers y in [0.15, 0.25]: every Gaussian (y <= 0.04) is more than 10 cm from the sweep.
+    far = torch.tensor([0.40, 0.20, 0.60, 0.20], requires_grad=True)
+    out = m(z, far)
+    (g_far,) = torch.autograd.grad(out.means.sum() + out.quats.sum(), far)
+    assert torch.equal(g_far, torch.zeros(4))
+    assert torch.equal(out.means, z.means)
+
+
+def test_batched_forward_equals_single_forwards():
+    gen = torch.Generator().manual_seed(8)
+    scenes = [random_scene(n, gen) for n in (90, 60, 120, 75)]
+    us = torch.stack([THROUGH, THROUGH + 0.01, torch.tensor([0.55, 0.05, 0.47, -0.02]), THROUGH - 0.005])
+    m = model()
+    with torch.no_grad():
+        batched = m(Gaussians.collate(scenes), us).split()
+        for s, u, b in zip(scenes, us, batched):
+            single = m(s, u)
+            assert torch.allclose(single.means, b.means, atol=1e-6)
+            assert torch.allclose(single.quats, b.quats, atol=1e-6)
+        # the planner's K candidates of one scene
+        rep = m(scenes[0].repeat(4), us).split()
+        for u, b in zip(us, rep):
+            assert torch.allclose(m(scenes[0], u).means, b.means, atol=1e-6)
+    with pytest.raises(ValueError):
+        m(Gaussians.collate(scenes), us[:2])
+
+
+def test_gradient_reaches_every_candidate_push():
+    gen = torch.Generator().manual_seed(9)
+    z = random_scene(80, gen)
+    m = model()
+    us = torch.stack([THROUGH, THROUGH + 0.005]).requires_grad_()
+    traj = m.rollout(z.repeat(2), us[:, None].expand(2, 2, 4))
+    (g,) = torch.autograd.grad(traj[-1].means.sum(), us)
+    assert torch.isfinite(g).all() and (g.abs().sum(dim=1) > 0).all()
+
+
+# ---------------------------------------------------------------------------- data + training
+
+
+def make_synthetic_dgs(root: Path, episodes: int = 30, pushes: int = 4, cubes: int = 20, per_cube: int = 4,
+                       seed: int = 0) -> Path:
+    """A tiny D_GS: cubes of 4 Gaussians in a pile; a push translates every cube whose centre lies
+    in the swept rectangle (10 cm pusher) by the push vector."""
+    root.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    names = []
+    for e in range(episodes):
+        name = f"episode_{e:05d}"
+        names.append(name)
+        d = root / name
+        d.mkdir()
+        centres = np.stack([rng.uniform(0.46, 0.54, cubes), rng.uniform(-0.04, 0.04, cubes), np.full(cubes, 0.005)], 1)
+        offs = rng.uniform(-0.004, 0.004, (cubes, per_cube, 3))
+        n = cubes * per_cube
+        q = rng.normal(size=(n, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        rest = [torch.tensor(x, dtype=torch.float32) for x in
+                (q, rng.uniform(0.002, 0.004, (n, 3)), rng.uniform(0.5, 1.0, n), rng.uniform(0, 1, (n, 3)))]
+
+        def save(t: int) -> None:
+            m = torch.tensor((centres[:, None, :] + offs).reshape(-1, 3), dtype=torch.float32)
+            Gaussians(m, *rest).save(d / f"z_{t:03d}.safetensors")
+
+        us, parts = [], [centres.copy()]
+        save(0)
+        for t in range(pushes):
+            ang = rng.uniform(0, 2 * math.pi)
+            e_dir = np.array([math.cos(ang), math.sin(ang)])
+            start = centres[:, :2].mean(0) - e_dir * rng.uniform(0.05, 0.08) + rng.normal(0, 0.02, 2)
+            length = rng.uniform(0.04, 0.10)
+            rel = centres[:, :2] - start
+            along, across = rel @ e_dir, rel @ np.array([-e_dir[1], e_dir[0]])
+            inside = (along >= 0) & (along <= length) & (np.abs(across) <= 0.05)
+            centres[inside, :2] += e_dir * length
+            us.append([*start, *(start + e_dir * length)])
+            parts.append(centres.copy())
+            save(t + 1)
+        (d / "episode.json").write_text(json.dumps({"pushes": us, "num_frames": pushes + 1}))
+        np.save(d / "particles.npy", np.stack(parts).astype(np.float32))
+    (root / "manifest.json").write_text(json.dumps({"episodes": names, "source": "synthetic"}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory) -> Path:
+    return make_synthetic_dgs(tmp_path_factory.mktemp("dgs") / "gs")
+
+
+def test_training_beats_no_motion_baseline(synthetic, tmp_path):
+    from workbench.dynamics.train import load_checkpoint, train
+
+    seen = []
+    cfg = TrainConfig(epochs=15, lr=3e-3, batch_size=16, progress=False, eval_horizons=[1, 3])
+    res = train(synthetic, tmp_path / "run", ModelConfig(), cfg, on_metrics=lambda s, m: seen.append((s, m)))
+    assert res["epoch"] == 15
+    assert res["val/chamfer_h1"] < 0.75 * res["val/baseline_h1"], res
+    assert res["val/chamfer_h3"] < res["val/baseline_h3"], res
+    assert res["val/particles_h1"] < res["val/particles_baseline_h1"], res
+    assert any("train/loss" in m for _, m in seen) and any("val/chamfer_h1" in m for _, m in seen)
+    m, meta = load_checkpoint(tmp_path / "run")
+    assert meta["epoch"] == 15 and meta["data"]["manifest_sha256"]
+    assert meta["code"]["dynamics_source_sha256"]
+    assert (tmp_path / "run" / "checkpoints" / "best.safetensors").exists()
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["final"]["epoch"] == 15
+
+
+def test_resume_and_checkpoint_compatibility(synthetic, tmp_path):
+    from safetensors.torch import save_file
+
+    from workbench.dynamics.train import load_checkpoint, read_checkpoint_meta, train
+
+    cfg = TrainConfig(epochs=1, batch_size=32, progress=False, eval_horizons=[1])
+    small = ModelConfig(hidden=16, message_hidden=8, message_passing_steps=1)
+    out = tmp_path / "run"
+    train(synthetic, out, small, cfg)
+    with pytest.raises(DataError, match="already holds a checkpoint"):
+        train(synthetic, out, small, cfg)
+    with pytest.raises(DataError, match="different \\[model\\] config"):
+        train(synthetic, out, ModelConfig(hidden=32, message_hidden=8, message_passing_steps=1), cfg, resume=True)
+    res = train(synthetic, out, small, TrainConfig(epochs=2, batch_size=32, progress=False, eval_horizons=[1]),
+                resume=True)
+    assert res["epoch"] == 2
+    hist = json.loads((out / "metrics.json").read_text())["history"]
+    assert [h["epoch"] for h in hist] == [1, 2]
+
+    ckpt = out / "checkpoints" / "last.safetensors"
+    with pytest.raises(DataError, match="differs from the requested"):
+        load_checkpoint(ckpt, expected=ModelConfig())
+    m, _ = load_checkpoint(ckpt, expected=small)
+    meta = read_checkpoint_meta(ckpt)
+    state = {k: v.contiguous() for k, v in m.state_dict().items()}
+    bad = tmp_path / "bad.safetensors"
+    save_file(state, str(bad), metadata={"workbench": json.dumps(dict(meta, model_config=dict(
+        meta["model_config"], bogus=1)))})
+    with pytest.raises(DataError, match="incompatible model config"):
+        load_checkpoint(bad)
+    save_file(state, str(bad), metadata={"workbench": json.dumps(dict(meta, model_config=dict(
+        meta["model_config"], hidden=24)))})
+    with pytest.raises(DataError, match="weights do not match"):
+        load_checkpoint(bad)
+    save_file(state, str(bad))
+    with pytest.raises(DataError, match="not a workbench dynamics checkpoint"):
+        load_checkpoint(bad)
+
+
+def test_dataset_errors(synthetic, tmp_path):
+    ds = GSDataset(synthetic)
+    train_eps, val_eps = ds.split(0.2, seed=0)
+    assert len(val_eps) == 6 and not set(train_eps) & set(val_eps)
+    assert ds.split(0.2, seed=0) == (train_eps, val_eps)
+    ep = ds.episode(train_eps[0])
+    assert len(ep.frames) == ep.num_pushes + 1 and ep.particles.shape[0] == ep.num_pushes + 1
+    with pytest.raises(DataError, match="D_GS directory not found"):
+        GSDataset(tmp_path / "nope")
+    root = tmp_path / "broken"
+    (root / "episode_00000").mkdir(parents=True)
+    (root / "manifest.json").write_text(json.dumps({"episodes": ["episode_00000"]}))
+    (root / "episode_00000" / "episode.json").write_text(json.dumps({"pushes": [[0.4, 0, 0.5, 0]], "num_frames": 3}))
+    with pytest.raises(DataError, match="num_frames"):
+        GSDataset(root).episode("episode_00000")
+    (root / "episode_00000" / "episode.json").write_text(json.dumps({"pushes": [[0.4, 0, 0.5, 0]], "num_frames": 2}))
+    with pytest.raises(DataError, match="missing frame"):
+        GSDataset(root).episode("episode_00000")

@@ -1,0 +1,181 @@
+"""Reader for the Gaussian-splatting dataset D_GS and the training/validation samples drawn from it.
+
+Layout on disk::
+
+    GS_DIR/manifest.json                 {"episodes": ["episode_00000", ...], ...}
+    GS_DIR/episode_XXXXX/episode.json    {"pushes": [[x0, y0, x1, y1], ...] (T), "num_frames": T + 1, ...}
+    GS_DIR/episode_XXXXX/z_000.safetensors ... z_T.safetensors   (Gaussians.save)
+    GS_DIR/episode_XXXXX/particles.npy   (T + 1, P, 3) ground-truth particle centres (metrics only)
+
+Every problem with the files raises :class:`~workbench.errors.DataError` naming the file.
+Frame files may be named ``z_000`` or ``z_0000`` etc.; any zero padding is accepted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.errors import DataError
+from workbench.perception.gaussians import Gaussians
+
+
+@dataclass
+class Episode:
+    name: str
+    frames: list[Gaussians]          # T + 1 states Z_0 .. Z_T
+    pushes: torch.Tensor             # (T, 4)
+    particles: torch.Tensor | None   # (T + 1, P, 3) or None when particles.npy is absent
+
+    @property
+    def num_pushes(self) -> int:
+        return self.pushes.shape[0]
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        raise DataError(f"{path}: missing") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise DataError(f"{path}: unreadable JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a JSON object")
+    return data
+
+
+def _frame_path(ep_dir: Path, t: int) -> Path:
+    for width in (3, 4, 5, 2, 1):
+        p = ep_dir / f"z_{t:0{width}d}.safetensors"
+        if p.exists():
+            return p
+    raise DataError(f"{ep_dir}: missing frame z_{t:03d}.safetensors")
+
+
+class GSDataset:
+    """Lazy, caching reader of a D_GS directory."""
+
+    def __init__(self, gs_dir: str | Path):
+        self.root = Path(gs_dir)
+        if not self.root.is_dir():
+            raise DataError(f"{self.root}: D_GS directory not found")
+        self.manifest_path = self.root / "manifest.json"
+        self.manifest = _read_json(self.manifest_path)
+        eps = self.manifest.get("episodes")
+        if not isinstance(eps, list) or not all(isinstance(e, str) for e in eps):
+            raise DataError(f"{self.manifest_path}: 'episodes' must be a list of episode directory names")
+        if not eps:
+            raise DataError(f"{self.manifest_path}: no episodes")
+        if len(set(eps)) != len(eps):
+            raise DataError(f"{self.manifest_path}: duplicate episode names")
+        self.episode_names: list[str] = list(eps)
+        self._cache: dict[str, Episode] = {}
+
+    def manifest_sha256(self) -> str:
+        return hashlib.sha256(self.manifest_path.read_bytes()).hexdigest()
+
+    def provenance(self) -> dict:
+        extra = {k: v for k, v in self.manifest.items() if k != "episodes"}
+        return {
+            "gs_dir": str(self.root.resolve()),
+            "manifest_sha256": self.manifest_sha256(),
+            "num_episodes": len(self.episode_names),
+            "manifest": extra,
+        }
+
+    def split(self, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+        """Seeded train/validation split by episode. With val_fraction > 0 and at least two
+        episodes, at least one episode is held out."""
+        names = sorted(self.episode_names)
+        random.Random(seed).shuffle(names)
+        n_val = int(round(val_fraction * len(names)))
+        if val_fraction > 0 and len(names) >= 2:
+            n_val = min(max(n_val, 1), len(names) - 1)
+        else:
+            n_val = 0
+        val = sorted(names[:n_val])
+        train = sorted(names[n_val:])
+        return train, val
+
+    def episode(self, name: str) -> Episode:
+        if name in self._cache:
+            return self._cache[name]
+        ep_dir = self.root / name
+        if not ep_dir.is_dir():
+            raise DataError(f"{ep_dir}: episode directory listed in the manifest is missing")
+        meta = _read_json(ep_dir / "episode.json")
+        pushes = meta.get("pushes")
+        try:
+            pushes_t = torch.tensor(pushes, dtype=torch.float32)
+        except (TypeError, ValueError):
+            raise DataError(f"{ep_dir / 'episode.json'}: 'pushes' must be a list of [x0, y0, x1, y1]") from None
+        if pushes_t.dim() != 2 or pushes_t.shape[1] != 4 or pushes_t.shape[0] == 0:
+            raise DataError(f"{ep_dir / 'episode.json'}: 'pushes' must be a non-empty list of [x0, y0, x1, y1]")
+        if not bool(torch.isfinite(pushes_t).all()):
+            raise DataError(f"{ep_dir / 'episode.json'}: non-finite push")
+        t_len = pushes_t.shape[0]
+        num_frames = meta.get("num_frames", t_len + 1)
+        if num_frames != t_len + 1:
+            raise DataError(f"{ep_dir / 'episode.json'}: num_frames = {num_frames} but {t_len} pushes "
+                            f"(expected num_frames = pushes + 1)")
+        frames = []
+        for t in range(num_frames):
+            p = _frame_path(ep_dir, t)
+            try:
+                z = Gaussians.load(p)
+            except Exception as e:  # safetensors raises several types
+                raise DataError(f"{p}: unreadable Gaussians ({e})") from None
+            if len(z) == 0:
+                raise DataError(f"{p}: no Gaussians")
+            if not z.is_finite():
+                raise DataError(f"{p}: non-finite values")
+            frames.append(z)
+        particles = None
+        pp = ep_dir / "particles.npy"
+        if pp.exists():
+            try:
+                arr = np.load(pp, allow_pickle=False)
+            except (OSError, ValueError) as e:
+                raise DataError(f"{pp}: unreadable ({e})") from None
+            if arr.ndim != 3 or arr.shape[0] != num_frames or arr.shape[2] != 3:
+                raise DataError(f"{pp}: shape {arr.shape}, expected ({num_frames}, P, 3)")
+            particles = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))
+        ep = Episode(name=name, frames=frames, pushes=pushes_t, particles=particles)
+        self._cache[name] = ep
+        return ep
+
+
+@dataclass
+class Batch:
+    """A batch of multi-step samples: start states, R pushes per scene and the R observed states."""
+
+    z0: Gaussians                 # batched, B scenes
+    pushes: torch.Tensor          # (B, R, 4)
+    targets: list[Gaussians]      # R batched states Z_{t+1} .. Z_{t+R}
+
+    def to(self, device) -> "Batch":
+        return Batch(self.z0.to(device), self.pushes.to(device), [t.to(device) for t in self.targets])
+
+
+def samples(ds: GSDataset, episodes: list[str], steps: int) -> list[tuple[str, int]]:
+    """All (episode, t) with t + steps <= T: the start points of ``steps``-step samples."""
+    out = []
+    for name in episodes:
+        ep = ds.episode(name)
+        out.extend((name, t) for t in range(ep.num_pushes - steps + 1))
+    return out
+
+
+def collate(ds: GSDataset, items: list[tuple[str, int]], steps: int) -> Batch:
+    eps = [ds.episode(name) for name, _ in items]
+    z0 = Gaussians.collate([ep.frames[t] for ep, (_, t) in zip(eps, items)])
+    pushes = torch.stack([ep.pushes[t:t + steps] for ep, (_, t) in zip(eps, items)])
+    targets = [Gaussians.collate([ep.frames[t + k + 1] for ep, (_, t) in zip(eps, items)]) for k in range(steps)]
+    return Batch(z0, pushes, targets)

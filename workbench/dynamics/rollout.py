@@ -1,0 +1,117 @@
+"""Open-loop rollouts of dynamics checkpoints on D_GS episodes, and side-by-side comparison.
+
+``rollout_episode`` starts from the observed Z_0 of an episode and applies the episode's recorded
+pushes with the model only (no re-observation). Errors per step t (metres):
+
+* ``chamfer_obs``  — position Chamfer between predicted Gaussians and the observed (fitted) Z_t;
+* ``chamfer_gt``   — position Chamfer between predicted Gaussian centres and ground-truth particle
+  centres (evaluation only);
+* ``no_motion``    — the same Chamfer for the no-motion baseline Z_t := Z_0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.data.rgbd import read_json
+from workbench.dynamics.loss import position_chamfer
+from workbench.errors import DataError
+from workbench.perception.gaussians import Gaussians
+
+
+@dataclass
+class Rollout:
+    name: str
+    predicted: list[Gaussians]  # Z_hat_0 .. Z_hat_T (Z_hat_0 = observed Z_0)
+    errors: list[dict]  # per step 1..T
+
+
+def load_gs_episode(gs_dir: str | Path, episode: int | str):
+    root = Path(gs_dir)
+    if not (root / "manifest.json").is_file():
+        raise DataError(f"not a D_GS directory (no manifest.json): {root}")
+    names = read_json(root / "manifest.json")["episodes"]
+    if isinstance(episode, int) or (isinstance(episode, str) and episode.isdigit()):
+        i = int(episode)
+        name = f"episode_{i:05d}"
+        if name not in names:
+            raise DataError(f"episode {i} is not in {root} (has {len(names)}: {names[:3]}...)")
+    else:
+        name = episode
+    meta = read_json(root / name / "episode.json")
+    zs = [Gaussians.load(root / name / f"z_{t:03d}.safetensors") for t in range(meta["num_frames"])]
+    particles = np.load(root / name / "particles.npy")
+    pushes = torch.tensor(meta["pushes"], dtype=torch.float32).reshape(-1, 4)
+    return name, zs, pushes, particles
+
+
+def _chamfer(a: torch.Tensor, b: torch.Tensor) -> float:
+    if len(a) == 0 or len(b) == 0:
+        return float("nan")
+    return float(position_chamfer(a, b))
+
+
+@torch.no_grad()
+def rollout_episode(model, name: str, zs: list[Gaussians], pushes: torch.Tensor, particles: np.ndarray,
+                    steps: int | None = None) -> Rollout:
+    steps = len(pushes) if steps is None else min(steps, len(pushes))
+    z = zs[0]
+    pred = [z]
+    errors = []
+    for t in range(steps):
+        z = model(z, pushes[t : t + 1])
+        pred.append(z)
+        gt = torch.as_tensor(particles[t + 1], dtype=torch.float32)
+        errors.append({
+            "step": t + 1,
+            "chamfer_obs": _chamfer(z.means, zs[t + 1].means),
+            "chamfer_gt": _chamfer(z.means, gt),
+            "no_motion": _chamfer(zs[0].means, zs[t + 1].means),
+        })
+    return Rollout(name, pred, errors)
+
+
+def error_table(rollouts: dict[str, Rollout]) -> str:
+    """Markdown table: rows = checkpoints, columns = errors at each step."""
+    first = next(iter(rollouts.values()))
+    steps = [e["step"] for e in first.errors]
+    head = "| checkpoint | " + " | ".join(f"obs@{s}" for s in steps) + " | " + " | ".join(f"gt@{s}" for s in steps) + " |"
+    sep = "|" + "---|" * (1 + 2 * len(steps))
+    rows = [head, sep]
+    base = "| no-motion | " + " | ".join(f"{e['no_motion'] * 1000:.2f}" for e in first.errors) + " | " + \
+        " | ".join("" for _ in steps) + " |"
+    for name, r in rollouts.items():
+        rows.append(f"| {name} | " + " | ".join(f"{e['chamfer_obs'] * 1000:.2f}" for e in r.errors) + " | "
+                    + " | ".join(f"{e['chamfer_gt'] * 1000:.2f}" for e in r.errors) + " |")
+    rows.append(base)
+    return "Position Chamfer (mm) of open-loop predictions vs observed Z_t (obs) and ground-truth particles (gt)\n\n" + \
+        "\n".join(rows)
+
+
+def record_rollouts(recorder, rollouts: dict[str, Rollout], zs: list[Gaussians], particles: np.ndarray,
+                    pushes: torch.Tensor, particle_size: float, table: str) -> None:
+    """One recording, each checkpoint under world/rollouts/<name>, beside observed Z and GT particles."""
+    from workbench.recording.layout import ROLLOUTS, SPLATS
+
+    palette = [(230, 90, 60), (60, 140, 230), (120, 200, 80), (200, 80, 200), (240, 200, 60)]
+    T = len(next(iter(rollouts.values())).predicted)
+    for t in range(T):
+        recorder.set_time(push=t)
+        recorder.log_splats(zs[t], path=SPLATS)
+        quats = np.tile([1.0, 0, 0, 0], (particles.shape[1], 1))
+        recorder.log_particles(particles[t], quats, particle_size, colors=np.full((particles.shape[1], 3), 0.6))
+        if t < len(pushes):
+            recorder.log_push(pushes[t].numpy())
+        for k, (name, r) in enumerate(rollouts.items()):
+            recorder.log_splats(r.predicted[t], path=f"{ROLLOUTS}/{name}", color_override=palette[k % len(palette)])
+            if t >= 1:
+                e = r.errors[t - 1]
+                recorder.log_scalars(f"rollout/{name}", {"chamfer_obs_mm": 1000 * e["chamfer_obs"],
+                                                         "chamfer_gt_mm": 1000 * e["chamfer_gt"]})
+        if t >= 1:
+            recorder.log_scalar("rollout/no_motion_mm", 1000 * next(iter(rollouts.values())).errors[t - 1]["no_motion"])
+    recorder.log_text("tables", table, static=True)

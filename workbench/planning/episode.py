@@ -1,0 +1,194 @@
+"""Closed-loop episodes: observe -> fit Z_t -> gradient MPC -> execute the first push -> repeat.
+
+``run_episode`` is the main job of the workbench (``workbench episode --task split``). Per push it
+records the camera frames, the fitted splats, the target (splats and regions), every candidate's
+cost over the optimisation iterations, density slices (current / target / predicted), the chosen
+plan's predicted rollout, the candidate pushes (dimmed) and the chosen push, and the executed
+result with the cost before and after. The summary holds ``task, seed, success,
+fraction_in_target, state_error, steps, wall_s, plan_s`` (per step) and the checkpoint id.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.errors import PushError
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+DEFAULT_CHECKPOINT = ASSETS / "default-model.safetensors"
+
+
+def clip_push(u: np.ndarray, sim) -> np.ndarray:
+    """Project a push onto the simulator's limits (workspace box, length range)."""
+    x0, x1, y0, y1 = sim.workspace
+    lo, hi = np.array([x0, y0]), np.array([x1, y1])
+    s = np.clip(u[:2], lo, hi)
+    d = u[2:] - s
+    L = float(np.linalg.norm(d))
+    if L < 1e-9:
+        d, L = np.array([1.0, 0.0]), 0.0
+    e = d / max(L, 1e-9)
+    L = float(np.clip(L, sim.min_push_length, sim.max_push_length))
+    end = np.clip(s + L * e, lo, hi)
+    if np.linalg.norm(end - s) < sim.min_push_length:  # hit a wall: push the other way
+        end = np.clip(s - sim.min_push_length * 1.01 * e, lo, hi)
+    return np.concatenate([s, end])
+
+
+def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, progress: bool = True,
+                policy: str = "mpc") -> dict:
+    """Run one closed-loop episode for ``recipe.task`` (name, seed); returns the summary dict.
+
+    ``policy``: ``mpc`` (the method), ``random`` or ``heuristic`` (baselines, no model needed).
+    """
+    from workbench.dynamics.train import load_checkpoint
+    from workbench.perception.fitting import fit_frame
+    from workbench.planning.density import GridDensityField, density_cost, density_slice_image
+    from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
+    from workbench.planning.mpc import GradientMPC
+    from workbench.recording.layout import PLAN, TARGET
+    from workbench.sim.cameras import workspace_center
+    from workbench.sim.scene import Scene
+    from workbench.sim.tasks import make_task, task_metrics
+
+    wall0 = time.perf_counter()
+    sim, tcfg, pcfg, ecfg = recipe.sim, recipe.task, recipe.plan, recipe.episode
+    ckpt_id = None
+    model = None
+    if policy == "mpc":
+        ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+        model, ckpt_meta = load_checkpoint(ckpt)
+        model.eval()
+        ckpt_id = ckpt_meta.get("id", ckpt.stem)
+    rng = np.random.default_rng([tcfg.seed, 104729])
+    gen = torch.Generator().manual_seed(int(tcfg.seed))
+    timings = {"splat_s": [], "plan_s": [], "sim_s": []}
+    steps_log = []
+    with Scene(sim, recipe.cameras) as scene:
+        task = make_task(scene, tcfg, tcfg.seed)
+        cams = scene.cameras
+        bg = scene.render_background()
+        background = (bg.rgb, bg.depth)
+        bounds = sim.workspace
+        rec = recorder if (recorder is not None and recorder.enabled) else None
+
+        t0 = time.perf_counter()
+        z_target, m_target = fit_frame(task.target_obs.rgb, task.target_obs.depth, cams, recipe.splat, bounds,
+                                       background=background)
+        obs = scene.render()
+        z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background)
+        timings["splat_s"].append(time.perf_counter() - t0)
+
+        field = GridDensityField.over(bounds, pcfg.query_spacing, heights=tuple(pcfg.query_heights))
+        d_target = field(z_target).reshape(-1)
+
+        def cost_of(g) -> float:
+            with torch.no_grad():
+                return float(density_cost(field(g).reshape(1, -1), d_target)[0])
+
+        if rec:
+            rec.log_workspace(sim.workspace, workspace_center(sim), sim.table_half_extent, sim.table_color)
+            rec.log_cameras(cams)
+            rec.log_regions(task.regions, static=True)
+            rec.log_splats(z_target, path=f"{TARGET}/splats", static=True)
+            rec.log_particles(task.target_positions, task.target_quats, sim.particle_size, path=f"{TARGET}/particles",
+                              static=True)
+            rec.log_image("density/target", density_slice_image(z_target, bounds), colormap=True)
+            for v, cam in enumerate(cams):
+                rec.log(f"{TARGET}/observation/{cam.name}", __import__("rerun").Image(task.target_obs.rgb[v]).compress(
+                    jpeg_quality=recipe.record.jpeg_quality), static=True)
+
+        heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
+        centers = np.array([r.center() for r in task.regions])
+        planner = GradientMPC(model, pcfg, bounds, sim.max_push_length, sim.min_push_length) if model else None
+        iter_base = 0
+        pos, quat = scene.particle_states()
+        metrics = task_metrics(pos, task, tcfg)
+        for step in range(ecfg.max_pushes + 1):
+            cost_now = cost_of(z)
+            if rec:
+                rec.set_time(push=step)
+                rec.log_observation(obs, cams, frame_index=step)
+                rec.log_splats(z)
+                rec.log_particles(pos, quat, sim.particle_size)
+                rec.log_image("density/current", density_slice_image(z, bounds), colormap=True)
+                rec.log_scalars("episode", {"cost": cost_now, "fraction_in_target": metrics["fraction_in_target"],
+                                            "state_error": metrics["state_error"]})
+            if progress:
+                print(f"push {step:2d}: in-target {metrics['fraction_in_target']:.2f}  state error "
+                      f"{metrics['state_error'] * 1000:.1f} mm  density cost {cost_now:.4g}", flush=True)
+            if metrics["success"] or step == ecfg.max_pushes:
+                break
+            t0 = time.perf_counter()
+            plan = None
+            if planner is not None:
+                plan = planner.plan(z, z_target, gen)
+                u = clip_push(np.asarray(plan.best_sequence[0], dtype=np.float64), sim)
+            else:
+                u = heur.act(z.means.detach().numpy(), task.contains, centers, bounds, sim.max_push_length, rng)
+                u = clip_push(np.asarray(u, dtype=np.float64), sim)
+            plan_s = time.perf_counter() - t0
+            timings["plan_s"].append(plan_s)
+            if rec and plan is not None:
+                hist = np.asarray(plan.cost_history)  # (N+1, K)
+                for i in range(hist.shape[0]):
+                    rec.set_time(iter=iter_base + i)
+                    for k in range(hist.shape[1]):
+                        rec.log_scalar(f"plan/candidate_{k:02d}", hist[i, k])
+                iter_base += hist.shape[0]
+                rec.set_time(push=step)
+                rec.log_push(np.asarray(plan.final_sequences)[:, 0], path=f"{PLAN}/candidates", color=(180, 180, 180, 90))
+                rec.log_push(u, path=f"{PLAN}/chosen", color=(255, 200, 0), z=0.012, label=f"u{step}")
+                for h, zp in enumerate(plan.rollout[1:]):
+                    rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
+                rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
+            t0 = time.perf_counter()
+            try:
+                res = scene.push(u)
+            except PushError as e:  # the planner clips, so this means a bug: report it, do not crash
+                steps_log.append({"step": step, "push": u.tolist(), "error": str(e)})
+                break
+            timings["sim_s"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            obs = scene.render()
+            z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background, init=z)
+            timings["splat_s"].append(time.perf_counter() - t0)
+            pos, quat = scene.particle_states()
+            prev_metrics, metrics = metrics, task_metrics(pos, task, tcfg)
+            cost_after = cost_of(z)
+            entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
+                     "cost_after": cost_after, "predicted_cost": float(plan.best_cost) if plan is not None else None,
+                     "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
+                     "physics_issues": res.issues, "splat_psnr": m_fit.get("psnr_mean")}
+            steps_log.append(entry)
+            if rec:
+                rec.set_time(push=step)
+                rec.log_push(u, label=f"u{step}")
+                rec.log_scalars("episode", {"cost_before": cost_now, "cost_after": cost_after,
+                                            "predicted_cost": entry["predicted_cost"], "plan_s": plan_s})
+        summary = {
+            "task": tcfg.name,
+            "seed": tcfg.seed,
+            "policy": policy,
+            "success": bool(metrics["success"]),
+            "fraction_in_target": metrics["fraction_in_target"],
+            "state_error": metrics["state_error"],
+            "region_fractions": metrics["region_fractions"],
+            "steps": len([s for s in steps_log if "error" not in s]),
+            "wall_s": time.perf_counter() - wall0,
+            "plan_s": timings["plan_s"],
+            "splat_s": timings["splat_s"],
+            "sim_s": timings["sim_s"],
+            "checkpoint": ckpt_id,
+            "plan": {"K": pcfg.num_samples, "N": pcfg.num_iters, "T": pcfg.horizon, "lr": pcfg.lr},
+            "log": steps_log,
+        }
+        if rec:
+            rec.log_text("summary", "```json\n" + json.dumps({k: v for k, v in summary.items() if k != "log"}, indent=1)
+                         + "\n```", static=True)
+    return summary

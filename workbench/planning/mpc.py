@@ -1,0 +1,381 @@
+"""Gradient-based visual MPC over Gaussian states (the paper's Algorithm 1).
+
+``GradientMPC.plan(z0, z_target)`` samples K push sequences of horizon T near the material, rolls
+all K out together through the dynamics f (one *batched* call per horizon step: the K candidates
+are the K scenes of one batched :class:`Gaussians`), scores c(Z_T, Z_target) with the density-field
+cost of :mod:`workbench.planning.density`, and takes N Adam steps on every sequence at once; the
+best (sequence, iterate) seen is returned.
+
+Pushes are ``u = (x0, y0, x1, y1)`` in metres and are optimised directly in those units (so an
+Adam step moves an end point by about ``lr`` metres), with a projection onto the simulator's limits
+after every step: both end points inside the workspace (``bounds = (x_min, x_max, y_min, y_max)``,
+shrunk by a 10 um safety margin) and ``min_push_length <= |end - start| <= max_push_length``. Every
+sequence that is ever evaluated -- hence the returned one -- satisfies the limits.
+
+The dynamics is any callable ``f(z: Gaussians with num_scenes = K, u: (K, 4)) -> Gaussians`` that is
+differentiable in ``u``; :class:`ToyPushDynamics` is an analytic stand-in for tests and smoke runs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from workbench.perception.gaussians import Gaussians
+from workbench.planning.config import PlanConfig
+from workbench.planning.density import Bounds, GridDensityField, density_cost
+
+Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
+
+LIMIT_MARGIN = 1e-5  # metres: projected pushes stay this far inside the simulator's limits
+INIT_KINDS = ("transfer", "through_gaussian", "through_centroid")
+
+
+# ---------------------------------------------------------------------------- limits
+
+
+@torch.no_grad()
+def project_pushes(u: torch.Tensor, bounds: Bounds, max_push_length: float, min_push_length: float = 0.0,
+                   margin: float = LIMIT_MARGIN) -> torch.Tensor:
+    """Project pushes (..., 4) onto the feasible set: both end points inside ``bounds`` (shrunk by
+    ``margin``), length in [min_push_length, max_push_length] (tightened by ``margin``).
+
+    Too long: the end point slides towards the start along the push (stays inside: the workspace
+    is convex). Too short: the push is extended symmetrically about its midpoint, which is first
+    pulled far enough inside. Non-finite pushes become a minimal push at the workspace centre.
+    """
+    x0, x1, y0, y1 = bounds
+    lo = u.new_tensor([x0 + margin, y0 + margin])
+    hi = u.new_tensor([x1 - margin, y1 - margin])
+    u = u.clone()
+    bad = ~torch.isfinite(u).all(-1)
+    if bad.any():
+        c = (lo + hi) / 2
+        u[bad] = torch.cat([c, c]).to(u.dtype)
+    s = torch.maximum(torch.minimum(u[..., :2], hi), lo)
+    e = torch.maximum(torch.minimum(u[..., 2:], hi), lo)
+    lmax = max(max_push_length - margin, 0.0)
+    lmin = min(max(min_push_length + margin, 0.0), lmax) if min_push_length > 0 else 0.0
+    d = e - s
+    L = d.norm(dim=-1, keepdim=True)
+    long_ = L > lmax
+    e = torch.where(long_, s + d * (lmax / L.clamp_min(1e-12)), e)
+    if lmin > 0:
+        d = e - s
+        L = d.norm(dim=-1, keepdim=True)
+        short = L < lmin
+        if short.any():
+            unit = torch.where(L > 1e-9, d / L.clamp_min(1e-12), torch.zeros_like(d) + u.new_tensor([1.0, 0.0]))
+            half = 0.5 * lmin
+            mid = torch.maximum(torch.minimum((s + e) / 2, hi - half), lo + half)
+            s = torch.where(short, mid - unit * half, s)
+            e = torch.where(short, mid + unit * half, e)
+    return torch.cat([s, e], -1)
+
+
+def pushes_feasible(u: torch.Tensor, bounds: Bounds, max_push_length: float, min_push_length: float = 0.0,
+                    eps: float = 1e-6) -> bool:
+    """Whether every push in (..., 4) passes the simulator's checks (with its 1e-6 tolerance)."""
+    u = u.detach().to(torch.float64).reshape(-1, 4)
+    x0, x1, y0, y1 = bounds
+    inside = ((u[:, [0, 2]] >= x0 - eps) & (u[:, [0, 2]] <= x1 + eps)
+              & (u[:, [1, 3]] >= y0 - eps) & (u[:, [1, 3]] <= y1 + eps)).all()
+    L = (u[:, 2:] - u[:, :2]).norm(dim=1)
+    return bool(inside and torch.isfinite(u).all() and (L <= max_push_length + eps).all()
+                and (L >= min_push_length - eps).all())
+
+
+# ---------------------------------------------------------------------------- toy dynamics
+
+
+class ToyPushDynamics:
+    """Analytic, differentiable stand-in for f(Z, u) -- for tests, timing and smoke runs, not a
+    physical model. Gaussians whose centre lies in the rectangle swept by a ``width`` pusher
+    moving from (x0, y0) to (x1, y1) are carried to the end line of the push; membership is a
+    product of sigmoids of softness ``tau`` (m), so the result is smooth in ``u``. Heights,
+    shapes, colours and opacities are unchanged."""
+
+    def __init__(self, width: float = 0.10, tau: float = 0.002):
+        self.width = width
+        self.tau = tau
+
+    def __call__(self, z: Gaussians, u: torch.Tensor) -> Gaussians:
+        u = u.reshape(-1, 4).to(z.dtype)
+        b = z.batch_vector()
+        if u.shape[0] != (z.num_scenes if z.batch is not None else 1):
+            raise ValueError(f"{u.shape[0]} pushes for {z.num_scenes} scenes")
+        s, e = u[b, :2], u[b, 2:]
+        d = e - s
+        L = d.norm(dim=1, keepdim=True).clamp_min(1e-6)
+        t = d / L
+        n = torch.stack([-t[:, 1], t[:, 0]], 1)
+        rel = z.means[:, :2] - s
+        a = (rel * t).sum(1, keepdim=True)
+        c = (rel * n).sum(1, keepdim=True)
+        h, tau = self.width / 2, self.tau
+        w = (torch.sigmoid(a / tau) * torch.sigmoid((L - a) / tau)
+             * torch.sigmoid((h - c) / tau) * torch.sigmoid((h + c) / tau))
+        xy = z.means[:, :2] + w * (L - a) * t
+        return z.replace(means=torch.cat([xy, z.means[:, 2:]], 1))
+
+
+# ---------------------------------------------------------------------------- result
+
+
+@dataclass
+class PlanResult:
+    actions: torch.Tensor  # (T, 4) the chosen sequence
+    cost: float  # its predicted cost c(Z_T, Z_target)
+    cost_now: float  # c(Z_0, Z_target): the cost of not pushing at all
+    cost_history: torch.Tensor  # (N + 1, K): row i = cost of every candidate before step i (row N: final)
+    initial_actions: torch.Tensor  # (K, T, 4) after projection
+    final_actions: torch.Tensor  # (K, T, 4) the last iterate of every candidate
+    best_index: int  # candidate k of the chosen sequence
+    best_iter: int  # iterate (row of cost_history) it was taken from
+    rollout: list[Gaussians]  # [Z_0, Z_1, ..., Z_T] predicted under `actions` (single scenes)
+    init_kinds: list[str]  # the heuristic that seeded every candidate
+    plan_s: float  # wall time of plan()
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def action(self) -> np.ndarray:
+        """The first push, (4,) float64, ready for the simulator."""
+        return self.actions[0].detach().cpu().to(torch.float64).numpy()
+
+
+# ---------------------------------------------------------------------------- planner
+
+
+def _padded(z: Gaussians) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(S, Nmax, 3) means, (S, Nmax) opacities and (S, Nmax) validity of a (batched) Gaussians."""
+    S = z.num_scenes if z.batch is not None else 1
+    b = z.batch_vector()
+    cnt = torch.bincount(b, minlength=S)
+    nmax = int(cnt.max()) if len(b) else 0
+    pos = torch.arange(len(b), device=z.device) - (torch.cumsum(cnt, 0) - cnt)[b]
+    means = z.means.new_zeros(S, nmax, 3)
+    opac = z.means.new_zeros(S, nmax)
+    valid = torch.zeros(S, nmax, dtype=torch.bool, device=z.device)
+    means[b, pos] = z.means.detach()
+    opac[b, pos] = z.opacities.detach()
+    valid[b, pos] = True
+    return means, opac, valid
+
+
+def _split_counts(k: int, mix) -> list[int]:
+    w = np.asarray(mix, dtype=np.float64)
+    w = w / w.sum()
+    raw = w * k
+    n = np.floor(raw).astype(int)
+    for i in np.argsort(-(raw - n))[: k - n.sum()]:
+        n[i] += 1
+    return n.tolist()
+
+
+class GradientMPC:
+    """K x N x T gradient MPC with a density-field cost (Algorithm 1, batched over K)."""
+
+    def __init__(self, dynamics: Dynamics, cfg: PlanConfig | None = None, bounds: Bounds = (0.35, 0.65, -0.15, 0.15),
+                 max_push_length: float = 0.15, min_push_length: float = 0.005):
+        self.dynamics = dynamics
+        self.cfg = cfg if cfg is not None else PlanConfig()
+        self.bounds = tuple(float(b) for b in bounds)
+        self.max_push_length = float(max_push_length)
+        self.min_push_length = float(min_push_length)
+        c = self.cfg
+        self.field = GridDensityField.over(self.bounds, c.query_spacing, c.query_heights, c.query_margin,
+                                           min_scale=c.density_min_scale, cutoff_sigmas=c.density_cutoff_sigmas,
+                                           cutoff_radius=c.density_cutoff_radius)
+
+    # -------------------------------------------------------------- pieces
+    def project(self, u: torch.Tensor) -> torch.Tensor:
+        return project_pushes(u, self.bounds, self.max_push_length, self.min_push_length)
+
+    def density(self, z: Gaussians) -> torch.Tensor:
+        """(num_scenes, M) density of z on the query grid."""
+        return self.field(z)
+
+    def cost(self, z: Gaussians, d_target: torch.Tensor) -> torch.Tensor:
+        """(num_scenes,) c(Z, Z_target) given the target's density ``d_target`` (M,)."""
+        return density_cost(self.field(z), d_target)
+
+    def rollout(self, z: Gaussians, u: torch.Tensor) -> list[Gaussians]:
+        """[Z_0, ..., Z_T] for batched Z_0 (num_scenes = K) and u (K, T, 4): T batched calls of f."""
+        out = [z]
+        for t in range(u.shape[1]):
+            z = self.dynamics(z, u[:, t])
+            out.append(z)
+        return out
+
+    # -------------------------------------------------------------- initial samples
+    @torch.no_grad()
+    def sample_initial(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None = None
+                       ) -> tuple[torch.Tensor, list[str]]:
+        """K initial sequences (K, T, 4) "as a person would push", and the heuristic of each.
+
+        Step 0 is drawn from z0; step t > 0 from each candidate's own state predicted (one
+        batched call of f per step) under its steps < t.
+        """
+        c = self.cfg
+        K, T = c.num_samples, c.horizon
+        counts = _split_counts(K, c.init_mix)
+        kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)]).to(z0.device)
+        u = z0.means.new_zeros(K, T, 4)
+        z = z0.repeat(K)
+        for t in range(T):
+            means, opac, valid = _padded(z)
+            u[:, t] = self.project(self._sample_step(means, opac, valid, z_target, kinds, generator))
+            if t + 1 < T:
+                z = self.dynamics(z, u[:, t]).detach()
+        return u, [INIT_KINDS[int(k)] for k in kinds]
+
+    def _sample_step(self, means, opac, valid, z_target: Gaussians, kinds, gen) -> torch.Tensor:
+        """One push per scene (K, 4) from padded scene tensors (K, N, 3)/(K, N)."""
+        c = self.cfg
+        K = means.shape[0]
+        dev, dt = means.device, means.dtype
+        x0, x1, y0, y1 = self.bounds
+        rnd = lambda *s: torch.rand(*s, generator=gen, device=dev, dtype=dt)  # noqa: E731
+        nrm = lambda *s: torch.randn(*s, generator=gen, device=dev, dtype=dt)  # noqa: E731
+        centre = means.new_tensor([(x0 + x1) / 2, (y0 + y1) / 2])
+        lmax, lmin = self.max_push_length, max(self.min_push_length, 1e-3)
+
+        mat = valid & (opac >= 0.05)
+        mat = torch.where(mat.any(1, keepdim=True), mat, valid)
+        has = mat.any(1)  # (K,)
+        xy = means[..., :2]
+        wm = mat.to(dt)
+        cnt = wm.sum(1).clamp_min(1.0)
+        cen = (xy * wm[..., None]).sum(1) / cnt[:, None]  # (K, 2)
+        cen = torch.where(has[:, None], cen, centre.expand(K, 2))
+        rms = (((xy - cen[:, None]) ** 2).sum(-1) * wm).sum(1).div(cnt).sqrt()
+        radius = (1.41 * rms).clamp(0.01, 0.1)
+
+        def pick(w: torch.Tensor) -> torch.Tensor:
+            """Row-wise index drawn with weights w (K, N); uniform over material where w is all 0."""
+            w = torch.where(w.sum(1, keepdim=True) > 0, w, wm + (~has[:, None]).to(dt))
+            return torch.multinomial(w, 1, generator=gen).squeeze(1)
+
+        rows = torch.arange(K, device=dev)
+        th = 2 * math.pi * rnd(K)
+        rand_dir = torch.stack([torch.cos(th), torch.sin(th)], 1)
+        app = c.approach_distance
+
+        # through a random Gaussian, random direction
+        p = xy[rows, pick(wm)]
+        L1 = lmin + (lmax - lmin) * (0.2 + 0.8 * rnd(K))
+        u_g = torch.cat([p - app * rand_dir, p - app * rand_dir + L1[:, None] * rand_dir], 1)
+
+        # through the centroid, towards the target's centroid half of the time
+        tgt = z_target.means.detach()[:, :2].to(dt)
+        to_t = (tgt.mean(0) if len(tgt) else centre) - cen
+        to_t = to_t / to_t.norm(dim=1, keepdim=True).clamp_min(1e-9)
+        toward = (rnd(K) < 0.5) if len(tgt) else torch.zeros(K, dtype=torch.bool, device=dev)
+        dc = torch.where(toward[:, None], to_t, rand_dir)
+        back = radius + app
+        L2 = back + radius * (0.5 + rnd(K)) + 0.01
+        u_c = torch.cat([cen - back[:, None] * dc, cen - back[:, None] * dc + L2[:, None] * dc], 1)
+
+        # stray material (far from the target) -> nearest unfilled part of the target
+        if len(tgt):
+            tol = 0.01
+            d_mt = torch.cdist(xy.reshape(-1, 2), tgt).min(1).values.reshape(K, -1)  # (K, N)
+            excess = (d_mt - tol).clamp_min(0) * wm
+            a_i = pick(excess)
+            a = xy[rows, a_i]
+            d_tm = torch.cdist(tgt[None].expand(K, -1, -1), xy)  # (K, Nt, N)
+            d_tm = torch.where(mat[:, None, :], d_tm, torch.full_like(d_tm, float("inf"))).min(2).values
+            deficit = (d_tm - tol).clamp_min(0)
+            deficit = torch.where(torch.isfinite(deficit), deficit, torch.ones_like(deficit))
+            near = torch.exp(-(torch.cdist(a[:, None], tgt[None].expand(K, -1, -1))[:, 0]) / 0.05)
+            wb = deficit * near
+            wb = torch.where(wb.sum(1, keepdim=True) > 0, wb, near + 1e-12)
+            bpt = tgt[torch.multinomial(wb, 1, generator=gen).squeeze(1)]
+            dv = bpt - a
+            dist = dv.norm(dim=1, keepdim=True)
+            dtr = torch.where(dist > 1e-6, dv / dist.clamp_min(1e-9), rand_dir)
+            u_t = torch.cat([a - app * dtr, bpt + 0.0 * dtr], 1)
+        else:
+            u_t = u_g
+
+        u = torch.where((kinds == 0)[:, None], u_t, torch.where((kinds == 1)[:, None], u_g, u_c))
+        if c.init_jitter > 0:
+            u = u + c.init_jitter * nrm(K, 4)
+        return u
+
+    # -------------------------------------------------------------- Algorithm 1
+    def plan(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None = None,
+             warm_start: torch.Tensor | None = None) -> PlanResult:
+        """Optimise K sequences for N steps and return the best. ``warm_start`` (T', 4), e.g. the
+        previous plan shifted by one step, replaces the last sampled candidate."""
+        if z0.batch is not None or z_target.batch is not None:
+            raise ValueError("plan expects single (unbatched) scenes")
+        t_start = time.perf_counter()
+        c = self.cfg
+        K, N, T = c.num_samples, c.num_iters, c.horizon
+        z0 = z0.detach()
+        z_target = z_target.detach().to(z0.device, z0.dtype)
+        with torch.no_grad():
+            d_target = self.field(z_target)[0]
+            cost_now = float(density_cost(self.field(z0), d_target)[0])
+        u0, kinds = self.sample_initial(z0, z_target, generator)
+        if warm_start is not None:
+            ws = warm_start.detach().to(u0.device, u0.dtype).reshape(-1, 4)[:T]
+            u0[-1, : len(ws)] = self.project(ws)
+            kinds[-1] = "warm"
+        u0 = self.project(u0)
+        t_init = time.perf_counter()
+
+        u = u0.clone().requires_grad_(True)
+        opt = torch.optim.Adam([u], lr=c.lr)
+        zK = z0.repeat(K)
+        hist = torch.empty(N + 1, K, dtype=z0.dtype)
+        best_cost = torch.full((K,), float("inf"), dtype=z0.dtype)
+        best_iter = torch.zeros(K, dtype=torch.long)
+        best_u = u0.clone()
+        for i in range(N + 1):
+            with torch.set_grad_enabled(i < N):
+                z = zK
+                for t in range(T):
+                    z = self.dynamics(z, u[:, t])
+                cost = density_cost(self.field(z), d_target)
+            cd = cost.detach().cpu()
+            hist[i] = cd
+            score = torch.where(torch.isfinite(cd), cd, torch.full_like(cd, float("inf")))
+            better = score < best_cost
+            if better.any():
+                best_cost = torch.where(better, score, best_cost)
+                best_iter[better] = i
+                best_u[better.to(u.device)] = u.detach()[better.to(u.device)]
+            if i == N:
+                break
+            opt.zero_grad(set_to_none=True)
+            torch.where(torch.isfinite(cost), cost, torch.zeros_like(cost)).sum().backward()
+            if u.grad is not None:
+                u.grad.nan_to_num_(0.0, 0.0, 0.0)
+            if N > 1:  # cosine annealing lr -> lr * lr_decay
+                f = c.lr_decay + (1 - c.lr_decay) * 0.5 * (1 + math.cos(math.pi * i / (N - 1)))
+                for gr in opt.param_groups:
+                    gr["lr"] = c.lr * f
+            opt.step()
+            with torch.no_grad():
+                u.copy_(self.project(u))
+        t_opt = time.perf_counter()
+
+        k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
+        actions = best_u[k].detach().clone()
+        with torch.no_grad():
+            traj = self.rollout(z0.repeat(1), actions[None])
+        rollout = [z0] + [s.scene(0).detach() for s in traj[1:]]
+        t_end = time.perf_counter()
+        return PlanResult(
+            actions=actions, cost=float(best_cost[k]), cost_now=cost_now, cost_history=hist,
+            initial_actions=u0.detach().clone(), final_actions=u.detach().clone(), best_index=k,
+            best_iter=int(best_iter[k]), rollout=rollout, init_kinds=kinds, plan_s=t_end - t_start,
+            timings={"init_s": t_init - t_start, "optimise_s": t_opt - t_init, "rollout_s": t_end - t_opt},
+        )
