@@ -194,9 +194,10 @@ def test_gradient_reaches_every_candidate_push():
 
 
 def make_synthetic_dgs(root: Path, episodes: int = 30, pushes: int = 4, cubes: int = 20, per_cube: int = 4,
-                       seed: int = 0) -> Path:
+                       seed: int = 0, carry: bool = False) -> Path:
     """A tiny D_GS: cubes of 4 Gaussians in a pile; a push translates every cube whose centre lies
-    in the swept rectangle (10 cm pusher) by the push vector."""
+    in the swept rectangle (10 cm pusher) by the push vector (``carry``: to the pusher's final
+    face instead, as a real pusher would)."""
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     names = []
@@ -227,7 +228,10 @@ def make_synthetic_dgs(root: Path, episodes: int = 30, pushes: int = 4, cubes: i
             rel = centres[:, :2] - start
             along, across = rel @ e_dir, rel @ np.array([-e_dir[1], e_dir[0]])
             inside = (along >= 0) & (along <= length) & (np.abs(across) <= 0.05)
-            centres[inside, :2] += e_dir * length
+            if carry:
+                centres[inside, :2] += e_dir * (length - along[inside] + 0.005)[:, None]
+            else:
+                centres[inside, :2] += e_dir * length
             us.append([*start, *(start + e_dir * length)])
             parts.append(centres.copy())
             save(t + 1)
@@ -239,28 +243,37 @@ def make_synthetic_dgs(root: Path, episodes: int = 30, pushes: int = 4, cubes: i
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory) -> Path:
-    return make_synthetic_dgs(tmp_path_factory.mktemp("dgs") / "gs")
+    return make_synthetic_dgs(tmp_path_factory.mktemp("dgs") / "gs", carry=True)
 
 
-def test_training_beats_no_motion_baseline(synthetic, tmp_path):
+@pytest.fixture
+def one_thread():
+    # Small ops: one thread is as fast, and far faster when other processes load the cores.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_training_beats_no_motion_baseline(synthetic, tmp_path, one_thread):
     from workbench.dynamics.train import load_checkpoint, train
 
     seen = []
-    cfg = TrainConfig(epochs=15, lr=3e-3, batch_size=16, progress=False, eval_horizons=[1, 3])
+    cfg = TrainConfig(epochs=12, lr=3e-3, batch_size=16, progress=False, eval_horizons=[1, 3])
     res = train(synthetic, tmp_path / "run", ModelConfig(), cfg, on_metrics=lambda s, m: seen.append((s, m)))
-    assert res["epoch"] == 15
-    assert res["val/chamfer_h1"] < 0.75 * res["val/baseline_h1"], res
+    assert res["epoch"] == 12
+    assert res["val/chamfer_h1"] < 0.7 * res["val/baseline_h1"], res
     assert res["val/chamfer_h3"] < res["val/baseline_h3"], res
     assert res["val/particles_h1"] < res["val/particles_baseline_h1"], res
     assert any("train/loss" in m for _, m in seen) and any("val/chamfer_h1" in m for _, m in seen)
     m, meta = load_checkpoint(tmp_path / "run")
-    assert meta["epoch"] == 15 and meta["data"]["manifest_sha256"]
+    assert meta["epoch"] == 12 and meta["data"]["manifest_sha256"]
     assert meta["code"]["dynamics_source_sha256"]
     assert (tmp_path / "run" / "checkpoints" / "best.safetensors").exists()
-    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["final"]["epoch"] == 15
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["final"]["epoch"] == 12
 
 
-def test_resume_and_checkpoint_compatibility(synthetic, tmp_path):
+def test_resume_and_checkpoint_compatibility(synthetic, tmp_path, one_thread):
     from safetensors.torch import save_file
 
     from workbench.dynamics.train import load_checkpoint, read_checkpoint_meta, train

@@ -17,7 +17,9 @@ class ModelConfig:
     layer_norm: bool = spec(True, help="LayerNorm after the encoder and every message-passing step")
     # Input / output normalisation.
     pos_scale: float = spec(0.05, gt=0.0, help="positions and push offsets are divided by this (m)")
-    delta_scale: float = spec(0.01, gt=0.0, help="network translation output unit (m): cm-ish outputs")
+    delta_scale: float = spec(0.02, gt=0.0,
+                              help="network translation output unit (m): 2 cm, so pushes of up to ~10 cm "
+                                   "are outputs of a few units (0.02 learnt faster than 0.01 in tests)")
     rot_scale: float = spec(0.1, gt=0.0, help="network rotation output unit (rad)")
     # Push geometry and its locality kernel.
     pusher_width: float = spec(0.10, gt=0.0, help="length of the pusher's long side, across the motion (m)")

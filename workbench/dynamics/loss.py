@@ -3,8 +3,9 @@
 The training loss is the paper's L_dyna: a Chamfer distance whose ground cost between a predicted
 Gaussian n_hat and an observed one n is L_gaussian(n, n_hat) = ||g - g_hat||_2 + lambda (1 - |r . r_hat|)
 (the absolute value makes q and -q the same rotation). Both directions are a mean of minima and are
-summed; for a batch the per-scene values are averaged. Distances are computed exactly per scene
-(padded ``(B, N, M)`` blocks, no matmul trick, which would lose ~0.1 mm to cancellation at 0.5 m).
+summed; for a batch the per-scene values are averaged. Scenes are padded into ``(B, N, M)`` cost
+blocks to find nearest partners (no gradient); the costs of the matched pairs are then recomputed
+exactly and differentiably, so backward is linear in the number of Gaussians.
 """
 
 from __future__ import annotations
@@ -35,19 +36,51 @@ def _pad(x: torch.Tensor, batch: torch.Tensor | None, num_scenes: int) -> tuple[
     return out, mask
 
 
-def _chamfer_from_cost(cost: torch.Tensor, ma: torch.Tensor, mb: torch.Tensor) -> torch.Tensor:
-    """Per-scene symmetric Chamfer (B,) from a (B, N, M) cost block and the two masks."""
+def _check_nonempty(ma: torch.Tensor, mb: torch.Tensor) -> None:
     if bool((ma.sum(1) == 0).any()) or bool((mb.sum(1) == 0).any()):
         raise ValueError("Chamfer distance of an empty scene is undefined")
-    invalid = ~(ma[:, :, None] & mb[:, None, :])
-    cost = cost.masked_fill(invalid, _PAD)
-    a_to_b = cost.min(dim=2).values.masked_fill(~ma, 0.0).sum(1) / ma.sum(1)
-    b_to_a = cost.min(dim=1).values.masked_fill(~mb, 0.0).sum(1) / mb.sum(1)
-    return a_to_b + b_to_a
 
 
-def _dist(pa: torch.Tensor, pb: torch.Tensor) -> torch.Tensor:
-    return torch.cdist(pa, pb, compute_mode="donot_use_mm_for_euclid_dist")
+def _nearest(pa, ma, pb, mb, qa=None, qb=None, rot_weight: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of the cheapest partner of every a in b (B, N) and of every b in a (B, M), found
+    without gradient. Both sets are shifted by the mean of a so that the fast matmul distance form
+    is accurate (~1e-8 m) whatever the absolute position."""
+    with torch.no_grad():
+        w = ma.to(pa.dtype)[..., None]
+        centre = (pa * w).sum(1, keepdim=True) / w.sum(1, keepdim=True)
+        cost = torch.cdist(pa - centre, pb - centre)
+        if qa is not None and rot_weight > 0:
+            cost = cost + rot_weight * (1.0 - torch.bmm(qa, qb.transpose(1, 2)).abs())
+        cost.masked_fill_(~(ma[:, :, None] & mb[:, None, :]), _PAD)
+        return cost.argmin(dim=2), cost.argmin(dim=1)
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return x.gather(1, idx[..., None].expand(-1, -1, x.shape[-1]))
+
+
+def _pair_cost(pa, pb, qa=None, qb=None, rot_weight: float = 0.0) -> torch.Tensor:
+    """Exact, differentiable L_gaussian of matched pairs (same shapes (B, N, .))."""
+    c = (pa - pb).norm(dim=-1)
+    if qa is not None and rot_weight > 0:
+        c = c + rot_weight * (1.0 - (qa * qb).sum(-1).abs())
+    return c
+
+
+def _masked_mean(c: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    return c.masked_fill(~m, 0.0).sum(1) / m.sum(1)
+
+
+def _chamfer(pa, ma, pb, mb, qa=None, qb=None, rot_weight: float = 0.0) -> torch.Tensor:
+    """Per-scene symmetric Chamfer (B,). The minimum is found without gradient and its cost then
+    recomputed for the matched pairs only: the same value and gradient as differentiating the
+    minimum of the full (B, N, M) cost, at O(N + M) backward cost instead of O(N M)."""
+    _check_nonempty(ma, mb)
+    ia, ib = _nearest(pa, ma, pb, mb, qa, qb, rot_weight)
+    use_rot = qa is not None and rot_weight > 0
+    ca = _pair_cost(pa, _gather(pb, ia), qa, _gather(qb, ia) if use_rot else None, rot_weight)
+    cb = _pair_cost(pb, _gather(pa, ib), qb, _gather(qa, ib) if use_rot else None, rot_weight)
+    return _masked_mean(ca, ma) + _masked_mean(cb, mb)
 
 
 def gaussian_chamfer_per_scene(pred: Gaussians, target: Gaussians, rot_weight: float) -> torch.Tensor:
@@ -57,12 +90,11 @@ def gaussian_chamfer_per_scene(pred: Gaussians, target: Gaussians, rot_weight: f
     b = pred.num_scenes
     pa, ma = _pad(pred.means, pred.batch, b)
     pb, mb = _pad(target.means, target.batch, b)
-    cost = _dist(pa, pb)
     if rot_weight > 0:
         qa, _ = _pad(pred.quats, pred.batch, b)
         qb, _ = _pad(target.quats, target.batch, b)
-        cost = cost + rot_weight * (1.0 - torch.bmm(qa, qb.transpose(1, 2)).abs())
-    return _chamfer_from_cost(cost, ma, mb)
+        return _chamfer(pa, ma, pb, mb, qa, qb, rot_weight)
+    return _chamfer(pa, ma, pb, mb)
 
 
 def gaussian_chamfer(pred: Gaussians, target: Gaussians, rot_weight: float) -> torch.Tensor:
@@ -75,7 +107,7 @@ def position_chamfer_batched(a: torch.Tensor, a_batch: torch.Tensor | None, b: t
     """(num_scenes,) symmetric position Chamfer (metres) between two batched point sets."""
     pa, ma = _pad(a, a_batch, num_scenes)
     pb, mb = _pad(b, b_batch, num_scenes)
-    return _chamfer_from_cost(_dist(pa, pb), ma, mb)
+    return _chamfer(pa, ma, pb, mb)
 
 
 def position_chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -15,10 +15,16 @@ direction, L the push length and n = (-e_y, e_x):
 * push, relative to the node, all divided by ``pos_scale``:
   push start minus node (2), push end minus node (2), e (2), L (1),
   a = (g_i - start) . e (along the sweep), b = (g_i - start) . n (across it), a - L (3),
-  the "swept displacement" w = sigmoid(a / 3 mm) * relu(L - a) * inside_i, i.e. how far the
-  pusher face would carry the node if it were a free particle (1), and w * e (2), where inside_i
-  is a soft indicator that |b| < pusher_width / 2;
+  a soft indicator inside_i that |b| < pusher_width / 2 (1), the "swept displacement"
+  w = sigmoid(a / 3 mm) * relu(L - a) * inside_i, i.e. how far the pusher face would carry the
+  node if it were a free particle (1), and w * e (2);
 * the push gate k_i itself (1).
+
+Why relative: the dynamics of a pile on a uniform table do not depend on where the pile is, so
+feeding absolute x, y would only let the network overfit to the training workspace. Offsets to the
+push ends and the along / across coordinates let it decide which nodes the pusher touches; w and
+w * e give it, in one linear step, the kinematic answer "carried to the pusher's final face".
+Height stays absolute (support from the table vs. from other cubes matters).
 
 Locality. k_i is a smooth, compactly supported kernel of the node's distance to the swept
 rectangle (a in [0, L], |b| <= pusher_width / 2): 1 within ``gate_margin``, then
@@ -30,10 +36,11 @@ no motion and has exactly zero gradient, and "far nodes do not move" needs no le
 
 Edges carry (g_j - g_i) / radius and |g_j - g_i| / radius (translation invariant).
 
-Network: f_enc (MLP) -> Gamma rounds of q_i <- LN(q_i + f_msg([q_i, mean_j m(q_i, q_j, e_ij)]))
--> f_dec (MLP) plus a linear skip from the push features -> (dg, da) per node.
-m is a one-hidden-layer MLP whose output layer is folded into f_msg (mean and a linear map
-commute), so the per-edge cost is a gather, an add and an activation only.
+Network: f_enc (MLP) -> Gamma rounds of mean-aggregation message passing
+q_i <- LN(q_i + f_msg([q_i, mean_{j in N(i)} m(q_j, g_j - g_i)])), with a one-hidden-layer
+message m(q_j, e_ij) = SiLU(A q_j + C e_ij) of width ``message_hidden`` (its output layer is folded
+into f_msg: mean and a linear map commute), so per edge there is only a gather, an add and an
+activation -> f_dec (MLP) plus a linear skip from the push features -> (dg, da) per node.
 Delta g = k_i * delta_scale * dg (metres; the network predicts in cm-ish units);
 Delta r = normalise(1, k_i * rot_scale * da / 2), a unit quaternion near identity (first-order
 exponential map of the axis-angle vector). g' = g + Delta g, r' = normalise(Delta r * r);
@@ -50,7 +57,7 @@ from workbench.dynamics.graph import radius_graph
 from workbench.perception.gaussians import Gaussians, quat_multiply, quat_to_matrix
 
 NODE_DIM = 16  # colour 3, opacity 1, rotation 9, log-scale 3
-PUSH_DIM = 16  # start-rel 2, end-rel 2, dir 2, length 1, along/across/along-L 3, w 1, w*e 2, gate 1, z 1, inside 1
+PUSH_DIM = 16  # start 2, end 2, dir 2, length 1, along/across/along-L 3, inside 1, w 1, w*e 2, gate 1, z 1
 EDGE_DIM = 4
 SCALE_REF = 0.005  # metres; log-scale features are log(s / SCALE_REF)
 SOFT_STEP = 0.003  # metres; softness of the sweep's start edge and side edges

@@ -200,7 +200,8 @@ def load_checkpoint(path: str | Path, expected: ModelConfig | None = None,
     except ConfigError as e:
         raise DataError(f"{path}: incompatible model config in checkpoint: {e}") from None
     if expected is not None and cfg != expected:
-        raise DataError(f"{path}: checkpoint model config differs from the requested one ({_config_diff(cfg, expected)})")
+        raise DataError(f"{path}: checkpoint model config differs from the requested one "
+                        f"({_config_diff(cfg, expected)})")
     model = GaussianDynamics(cfg)
     state = load_file(str(path))
     try:
@@ -342,7 +343,8 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
             raise DataError(f"{sp}: training state missing, cannot resume")
         state = torch.load(sp, map_location=device, weights_only=True)
         if state.get("epoch") != meta.get("epoch"):
-            raise DataError(f"{sp}: training state is from epoch {state.get('epoch')}, weights from {meta.get('epoch')}")
+            raise DataError(f"{sp}: training state is from epoch {state.get('epoch')}, "
+                            f"weights from epoch {meta.get('epoch')}")
         opt.load_state_dict(state["optimizer"])
         start_epoch, step = int(meta["epoch"]), int(meta["step"])
         best = float(state.get("best", math.inf))

@@ -19,16 +19,21 @@ Conventions (gsplat 1.5.3 / graphdeco-inria, see ``REFERENCE.md``):
   the camera-frame depth of the Gaussian centre; no background term when ``background_depth`` is None),
   alpha ``1 - T``, where ``w_i = alpha_i prod_{j<i}(1 - alpha_j)`` and ``T`` is the final transmittance.
 
-Design of :func:`render` (cost ~ number of (Gaussian, pixel) overlaps, not N x pixels):
+Design of :func:`render` (cost grows with the number of (Gaussian, pixel) overlaps, not N x pixels):
 
-1. project all (view, Gaussian) instances; sort the instances by (image, depth);
-2. enumerate every (instance, pixel) pair in each footprint box (no-grad integer work), drop pairs with
-   ``alpha < 1/255``, then stable-sort the pairs by pixel, which keeps the depth order inside a pixel;
-3. transmittance per pair from a segment-wise exclusive sum of ``log(1 - alpha)``, computed as a global
-   float64 cumulative sum minus its value at the segment start (float32 loses ~1e-2 over ~1e5 pairs);
-   the ``T < 1e-4`` stop is a mask (``T`` is monotone inside a segment, so "this pair would bring T
-   below 1e-4" equals "this and every later pair of the pixel are dropped");
-4. scatter-add the weighted colours and depths into the images. Autograd does the backward pass.
+1. project all (view, Gaussian) instances and sort them by (image, depth) (a few thousand items);
+2. bin each instance's footprint box into 4 x 4-pixel tiles: one (instance, tile) entry per tile the box
+   touches, stable-sorted by tile, so every tile holds a depth-ordered list (the per-entry sort is ~16x
+   smaller than a sort of all (Gaussian, pixel) pairs);
+3. enumerate the candidate pairs pixel-major (each pixel against its tile's list: pixel-contiguous and
+   depth-ordered without sorting the pairs), evaluate alpha and compact away the ``alpha < 1/255`` pairs;
+4. transmittance per pair from a segment-wise (per-pixel) exclusive sum of ``log(1 - alpha)``, computed
+   as ONE global float64 cumulative sum minus its value at the pixel's first pair (a float32 global
+   sum loses ~1e-2 over ~1e5 pairs); the ``T < 1e-4`` stop is a mask (``T`` is monotone inside a pixel,
+   so "this pair would bring T below 1e-4" means "this and every later pair of the pixel are dropped");
+5. index-add the weighted colours and depths into the images. The backward pass of this compositing
+   step is hand-written (:class:`_Composite`, reverse suffix sums in float64); projection and
+   everything else use autograd.
 
 :func:`render_dense` is a straightforward N x pixels reference (loop over depth-sorted Gaussians, the
 Inria per-pixel loop vectorised over pixels) used by the tests and the benchmark.
@@ -55,7 +60,7 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.999
 T_MIN = 1e-4
 EXTEND_MAX = 3.33
-TILE = 8  # pixels per side of the tiles that group the per-pixel candidate lists
+TILE = 4  # pixels per side of the tiles that group the per-pixel candidate lists
 
 
 @dataclass
@@ -199,7 +204,7 @@ class _Composite(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, table, cz, tile_list, first, cnt0, pix_xy):
+    def forward(ctx, table, cz, tile_list, first, cnt0, pix_xy, stats):
         dt, dev = table.dtype, table.device
         npix = cnt0.shape[0]
         P0 = int(cnt0.sum())
@@ -238,7 +243,7 @@ class _Composite(torch.autograd.Function):
         log_t = torch.zeros(npix, dtype=torch.float64, device=dev).index_add_(0, pix, torch.where(live, la, 0.0))
         T = torch.exp(log_t).to(dt)
         ctx.save_for_backward(table, czk, inst, pix, dx, dy, alpha, raw, log_t_excl, w, cnt, T)
-        ctx.num_pairs = int(live.sum()) if P else 0
+        stats["pairs"] = int(live.sum()) if P else 0
         return out, T
 
     @staticmethod
@@ -275,7 +280,7 @@ class _Composite(torch.autograd.Function):
         )
         g_table = torch.zeros(6, M, dtype=dt, device=dev).index_add_(1, inst, grads)
         g_cz = torch.zeros(4, M, dtype=dt, device=dev).index_add_(1, inst, w * gc)
-        return g_table, g_cz, None, None, None, None
+        return g_table, g_cz, None, None, None, None, None
 
 
 def render(
@@ -359,8 +364,9 @@ def render(
         ]
     )
     cz = torch.cat([g.colors.index_select(0, ni).T, proj.depths.reshape(-1).index_select(0, inst)[None]], 0)
-    out, T = _Composite.apply(table, cz, tile_list, first, cnt0, pix_xy)
-    return _finish(out[:3].T, out[3], T, V, S, H, W, bg, bgd, batched, -1)
+    stats: dict = {}
+    out, T = _Composite.apply(table, cz, tile_list, first, cnt0, pix_xy, stats)
+    return _finish(out[:3].T, out[3], T, V, S, H, W, bg, bgd, batched, stats.get("pairs", 0))
 
 
 _PIX_CACHE: dict = {}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from workbench.config import spec
 
@@ -25,8 +26,11 @@ class PlanConfig:
     approach_distance: float = spec(0.025, ge=0.0, help="initial pushes start this far behind the material")
     init_jitter: float = spec(0.005, ge=0.0, help="std of the random offset of initial start/end points")
     # -- density field d(x) and cost c = mean_P |d - d_target|^2
-    query_spacing: float = spec(0.0075, gt=0.0, help="pitch of the query grid P over the workspace")
-    query_heights: tuple[float, ...] = spec((0.003, 0.007), help="heights (z) of the query grid layers")
+    query_spacing: float = spec(
+        0.01, gt=0.0, help="pitch of the query grid P over the workspace; keep it <= ~2.5 density_min_scale "
+                           "or the sampled field aliases")
+    query_heights: tuple[float, ...] = spec(
+        (0.005,), help="heights (z) of the query grid layers; e.g. (0.005, 0.015) also sees a second layer")
     query_margin: float = spec(0.015, ge=0.0, help="the query grid extends this far beyond the workspace")
     density_min_scale: float = spec(0.004, ge=0.0, help="s_min: covariance floor Sigma + s_min^2 I")
     density_cutoff_sigmas: float = spec(5.0, gt=0.0, help="k: a Gaussian's support is its m <= k ellipsoid")
@@ -43,5 +47,7 @@ class PlanConfig:
 @dataclass
 class EpisodeConfig:
     max_pushes: int = spec(10, ge=1)
+    policy: Literal["mpc", "random", "heuristic"] = spec(
+        "mpc", help="mpc = gradient MPC with the GNN; random / heuristic = baselines without a model")
     checkpoint: str = spec("", help="'' = the checkpoint shipped with the package")
     summary: str = spec("", help="write the summary JSON here")

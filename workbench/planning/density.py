@@ -21,14 +21,21 @@ both exposed as parameters / recipe fields:
   down by its value at the cut-off so the field stays *continuous* in every Gaussian parameter
   (pairs entering or leaving the support do not make it jump, which keeps finite differences and the
   optimiser well behaved); the error against the exact field is at most sigma_i exp(-k^2/2) per
-  Gaussian (k = 5: 3.7e-6). Pairs are found through a uniform-grid hash of the query points: a
-  Gaussian only visits the cells overlapping the ball of radius k * sqrt(max_j s_j^2 + s_min^2)
-  (which contains its whole m <= k ellipsoid), or of a fixed ``cutoff_radius`` if one is given (the
-  kernel is then cut at that radius instead, with the same shift applied per Gaussian).
+  Gaussian (k = 5: 3.7e-6; measured relative L1 error on a 300-Gaussian pile: 6e-5). With a fixed
+  ``cutoff_radius`` instead, the kernel is cut at that ball and shifted by its largest value on it.
 
-Everything is differentiable with torch autograd w.r.t. means, quaternions, scales and opacities
-(the pair search itself is integer work without gradients). Batched scenes (a ``batch`` vector)
-share one query set: :meth:`DensityField.__call__` returns ``(num_scenes, M)``.
+Two evaluators, both differentiable w.r.t. means, quaternions, scales and opacities through a fused
+kernel with a hand-written backward (the pair search is integer work without gradients):
+
+* :class:`GridDensityField` -- the planner's: a regular grid (``grid_query_points`` order) or a
+  masked subset of one. Each Gaussian visits the dense box of grid columns covering the tight xy
+  bounding box of its m <= k ellipsoid, all heights at once; no hashing, no gathers per point.
+* :class:`DensityField` -- any point set, through a uniform-grid hash of the points: a Gaussian
+  visits the cells overlapping the ball of radius k * sqrt(max_j s_j^2 + s_min^2) (which contains
+  its m <= k ellipsoid).
+
+Batched scenes (a ``batch`` vector) share one query set; both return ``(num_scenes, M)``.
+:func:`density_dense` is the brute-force reference used by the tests.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     """
     from workbench.dynamics.train import load_checkpoint
     from workbench.perception.fitting import fit_frame
-    from workbench.planning.density import GridDensityField, density_cost, density_slice_image
+    from workbench.planning.density import density_slice_image
     from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
     from workbench.planning.mpc import GradientMPC
     from workbench.recording.layout import PLAN, TARGET
@@ -84,12 +84,14 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background)
         timings["splat_s"].append(time.perf_counter() - t0)
 
-        field = GridDensityField.over(bounds, pcfg.query_spacing, heights=tuple(pcfg.query_heights))
-        d_target = field(z_target).reshape(-1)
+        # one density field / query set for the planner and the logged costs
+        planner = GradientMPC(model, pcfg, bounds, sim.max_push_length, sim.min_push_length)
+        with torch.no_grad():
+            d_target = planner.density(z_target).reshape(-1)
 
         def cost_of(g) -> float:
             with torch.no_grad():
-                return float(density_cost(field(g).reshape(1, -1), d_target)[0])
+                return float(planner.cost(g, d_target).reshape(-1)[0])
 
         if rec:
             rec.log_workspace(sim.workspace, workspace_center(sim), sim.table_half_extent, sim.table_color)
@@ -105,7 +107,6 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
 
         heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
         centers = np.array([r.center() for r in task.regions])
-        planner = GradientMPC(model, pcfg, bounds, sim.max_push_length, sim.min_push_length) if model else None
         iter_base = 0
         pos, quat = scene.particle_states()
         metrics = task_metrics(pos, task, tcfg)
@@ -126,9 +127,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 break
             t0 = time.perf_counter()
             plan = None
-            if planner is not None:
+            if model is not None:
                 plan = planner.plan(z, z_target, gen)
-                u = clip_push(np.asarray(plan.best_sequence[0], dtype=np.float64), sim)
+                u = clip_push(plan.action, sim)
             else:
                 u = heur.act(z.means.detach().numpy(), task.contains, centers, bounds, sim.max_push_length, rng)
                 u = clip_push(np.asarray(u, dtype=np.float64), sim)
@@ -142,7 +143,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                         rec.log_scalar(f"plan/candidate_{k:02d}", hist[i, k])
                 iter_base += hist.shape[0]
                 rec.set_time(push=step)
-                rec.log_push(np.asarray(plan.final_sequences)[:, 0], path=f"{PLAN}/candidates", color=(180, 180, 180, 90))
+                rec.log_push(plan.final_actions[:, 0].detach().numpy(), path=f"{PLAN}/candidates", color=(180, 180, 180, 90))
                 rec.log_push(u, path=f"{PLAN}/chosen", color=(255, 200, 0), z=0.012, label=f"u{step}")
                 for h, zp in enumerate(plan.rollout[1:]):
                     rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
@@ -162,7 +163,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             prev_metrics, metrics = metrics, task_metrics(pos, task, tcfg)
             cost_after = cost_of(z)
             entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
-                     "cost_after": cost_after, "predicted_cost": float(plan.best_cost) if plan is not None else None,
+                     "cost_after": cost_after, "predicted_cost": float(plan.cost) if plan is not None else None,
                      "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
                      "physics_issues": res.issues, "splat_psnr": m_fit.get("psnr_mean")}
             steps_log.append(entry)

@@ -100,14 +100,16 @@ class FarthestToTargetPolicy:
         v = c - p
         L = float(np.linalg.norm(v))
         d = v / L if L > 1e-9 else _unit(rng.uniform(0, 2 * np.pi))
-        start = p - self.approach * d
+        x0, x1, y0, y1 = bounds
+        start = np.clip(p - self.approach * d, [x0, y0], [x1, y1])  # behind the particle, in the workspace
         if (~inside).any():
             end = c + self.overshoot * d
         else:
-            end = start + (self.approach + min(self.tidy_length, L)) * d
-        # keep the start (behind the particle) and shorten the push if it is too long
-        u = np.concatenate([start, end])
-        length = float(np.linalg.norm(end - start))
+            end = p + min(self.tidy_length, L) * d
+        # keep the start and shorten the push if it is too long
+        v = end - start
+        length = float(np.linalg.norm(v))
         if length > max_push_length:
-            u[2:] = start + d * max_push_length
+            end = start + v * (max_push_length / length)
+        u = np.concatenate([start, end])
         return clip_push(u, bounds, max_push_length, min_push_length)

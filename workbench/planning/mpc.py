@@ -147,6 +147,23 @@ class PlanResult:
         """The first push, (4,) float64, ready for the simulator."""
         return self.actions[0].detach().cpu().to(torch.float64).numpy()
 
+    # aliases
+    @property
+    def best_sequence(self) -> torch.Tensor:
+        return self.actions
+
+    @property
+    def best_cost(self) -> float:
+        return self.cost
+
+    @property
+    def initial_sequences(self) -> torch.Tensor:
+        return self.initial_actions
+
+    @property
+    def final_sequences(self) -> torch.Tensor:
+        return self.final_actions
+
 
 # ---------------------------------------------------------------------------- planner
 
@@ -243,6 +260,9 @@ class GradientMPC:
         rnd = lambda *s: torch.rand(*s, generator=gen, device=dev, dtype=dt)  # noqa: E731
         nrm = lambda *s: torch.randn(*s, generator=gen, device=dev, dtype=dt)  # noqa: E731
         centre = means.new_tensor([(x0 + x1) / 2, (y0 + y1) / 2])
+        if means.shape[1] == 0:  # nothing to push: a placeholder "Gaussian" at the workspace centre
+            means = torch.cat([centre, centre.new_tensor([0.005])]).expand(K, 1, 3)
+            opac, valid = means.new_ones(K, 1), torch.ones(K, 1, dtype=torch.bool, device=dev)
         lmax, lmin = self.max_push_length, max(self.min_push_length, 1e-3)
 
         mat = valid & (opac >= 0.05)

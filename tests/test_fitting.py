@@ -1,0 +1,207 @@
+"""h(O_t) on a synthetic RGB-D frame rendered with the workbench rasterizer."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from workbench.errors import DataError
+from workbench.geometry import PinholeCamera, intrinsics_from_fov, look_at
+from workbench.perception.config import SplatConfig
+from workbench.perception.fitting import farthest_point_sample, fit_frame, plane_background
+from workbench.perception.gaussians import Gaussians
+from workbench.perception.rasterizer import cameras_to_tensors, render
+
+CENTER = np.array([0.5, 0.0, 0.0])
+BOUNDS = (0.35, 0.65, -0.15, 0.15)
+RES = 128
+
+
+def ring(n=4, res=RES, dist=0.5, elev=60.0, fov=40.0, az0=0.0):
+    cams = []
+    for k in range(n):
+        az = math.radians(az0 + 360.0 * k / n)
+        el = math.radians(elev)
+        eye = CENTER + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        cams.append(PinholeCamera(f"cam{k}", intrinsics_from_fov(res, res, fov), look_at(eye, CENTER), res, res))
+    return cams
+
+
+def table_background(cams):
+    """Empty workspace: the textured table plane z = 0 (analytic depth, 2 cm checker colours)."""
+    V = len(cams)
+    rgb = np.zeros((V, RES, RES, 3), np.uint8)
+    depth = np.zeros((V, RES, RES), np.float32)
+    for v, cam in enumerate(cams):
+        rays = cam.pixel_rays()
+        R, t = cam.world_from_camera[:3, :3], cam.world_from_camera[:3, 3]
+        lam = -t[2] / (rays @ R[2])
+        p = (rays * lam[..., None]) @ R.T + t
+        check = ((np.floor(p[..., 0] / 0.02) + np.floor(p[..., 1] / 0.02)) % 2)[..., None]
+        col = np.array([0.35, 0.38, 0.42]) + 0.08 * check
+        rgb[v] = np.round(np.clip(col, 0, 1) * 255).astype(np.uint8)
+        depth[v] = lam
+    return rgb, depth
+
+
+def cube_pile(n_cubes=40, seed=0, size=0.01, radius=0.04):
+    """A pile of small cubes (two layers near the middle), each a 3 x 3 x 3 block of Gaussians.
+
+    Returns (Gaussians, (n, 3) cube centres)."""
+    rng = np.random.default_rng(seed)
+    centres = []
+    tries = 0
+    while len(centres) < n_cubes and tries < 100000:
+        tries += 1
+        c = CENTER[:2] + rng.uniform(-radius, radius, 2)
+        if np.linalg.norm(c - CENTER[:2]) > radius:
+            continue
+        layer = [d for d in centres if np.linalg.norm(c - d[:2]) < 1.05 * size]
+        if not layer:
+            centres.append(np.array([c[0], c[1], size / 2]))
+        elif len(layer) == 1 and layer[0][2] < size and np.linalg.norm(c - CENTER[:2]) < radius / 2:
+            centres.append(np.array([layer[0][0], layer[0][1], 1.5 * size]))  # stacked on top
+    centres = np.array(centres)
+    palette = np.clip(np.array([0.9, 0.55, 0.15]) + rng.uniform(-0.25, 0.25, (len(centres), 3)), 0, 1)
+    g = np.linspace(-size / 3, size / 3, 3)
+    offs = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    means = (centres[:, None, :] + offs[None]).reshape(-1, 3)
+    cols = np.repeat(palette, len(offs), axis=0)
+    n = len(means)
+    gs = Gaussians(
+        torch.tensor(means, dtype=torch.float32),
+        torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        torch.full((n, 3), size / 6),
+        torch.full((n,), 0.97),
+        torch.tensor(cols, dtype=torch.float32),
+    )
+    return gs, centres
+
+
+def observe(gs, cams, bg):
+    vm, K = cameras_to_tensors(cams)
+    with torch.no_grad():
+        out = render(gs, vm, K, RES, RES, torch.tensor(bg[0] / 255.0, dtype=torch.float32),
+                     torch.tensor(bg[1]))
+    rgb = np.round(out.rgb.clamp(0, 1).numpy() * 255).astype(np.uint8)
+    return rgb, out.depth.numpy().astype(np.float32)
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) / 255 - b.astype(np.float64) / 255) ** 2)
+    return 10 * math.log10(1 / mse)
+
+
+def render_uint8(z, cams, bg):
+    return observe(z, cams, bg)[0]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cams = ring(4)
+    held = ring(1, elev=45.0, az0=45.0)
+    gs, centres = cube_pile()
+    bg = table_background(cams)
+    bg_held = table_background(held)
+    rgb, depth = observe(gs, cams, bg)
+    rgb_held, _ = observe(gs, held, bg_held)
+    return dict(cams=cams, held=held, gs=gs, centres=centres, bg=bg, bg_held=bg_held, rgb=rgb, depth=depth,
+                rgb_held=rgb_held)
+
+
+@pytest.fixture(scope="module")
+def cold_fit(scene):
+    torch.manual_seed(0)
+    cfg = SplatConfig()
+    log = []
+    z, m = fit_frame(scene["rgb"], scene["depth"], scene["cams"], cfg, BOUNDS, background=scene["bg"],
+                     on_iter=lambda i, d: log.append(d))
+    return z, m, log
+
+
+def test_cold_fit_reconstructs_views_and_centres(scene, cold_fit):
+    z, m, log = cold_fit
+    assert z.is_finite() and 0 < len(z) <= SplatConfig().num_points
+    assert m["iters"] == SplatConfig().iters_cold and len(log) == m["iters"]
+    assert log[-1]["loss"] < log[0]["loss"]
+    assert min(m["psnr"]) >= 30.0, m
+    held = render_uint8(z, scene["held"], scene["bg_held"])[0]
+    assert psnr(held, scene["rgb_held"][0]) >= 25.0
+    assert m["depth_l1"] < 0.002
+    # every kept centre lies on (or just around) a true cube, and every cube is covered
+    c = torch.tensor(scene["centres"], dtype=torch.float32)
+    d_box = (z.means[:, None, :] - c[None]).abs().amax(-1)  # Chebyshev distance to each cube centre
+    assert float((d_box.min(1).values < 0.005 + 0.003).float().mean()) >= 0.95
+    assert bool((d_box.min(0).values < 0.005).all())
+    assert float(z.means[:, 2].min()) >= SplatConfig().min_height
+
+
+def test_warm_start_tracks_a_moved_cube(scene, cold_fit):
+    z0, _, _ = cold_fit
+    gs = scene["gs"]
+    moved = gs.means.clone()
+    moved[:27] += torch.tensor([0.012, 0.0, 0.0])  # push the first cube 12 mm along x
+    rgb, depth = observe(gs.replace(means=moved), scene["cams"], scene["bg"])
+    cfg = SplatConfig()
+    z1, m = fit_frame(rgb, depth, scene["cams"], cfg, BOUNDS, background=scene["bg"], init=z0)
+    assert m["iters"] == cfg.iters_warm
+    assert min(m["psnr"]) >= 30.0, m
+    new_c = scene["centres"][0] + np.array([0.012, 0, 0])
+    near_new = (z1.means - torch.tensor(new_c, dtype=torch.float32)).abs().amax(1) < 0.005
+    assert int(near_new.sum()) >= 3
+
+
+def test_fit_without_background_uses_the_table_plane(scene):
+    cfg = SplatConfig(iters_cold=30, num_points=150)
+    z, m = fit_frame(scene["rgb"], scene["depth"], scene["cams"], cfg, BOUNDS)
+    assert z.is_finite() and len(z) > 0 and m["iters"] == 30
+    bg_rgb, bg_depth = plane_background(scene["cams"], scene["rgb"], scene["depth"], BOUNDS, 0.002)
+    assert np.allclose(bg_depth, scene["bg"][1], atol=1e-4)
+
+
+def test_degenerate_inputs(scene):
+    cfg = SplatConfig(iters_cold=5, num_points=50)
+    rgb, depth, cams = scene["rgb"], scene["depth"].copy(), scene["cams"]
+    bad = depth.copy()
+    bad[2] = 0.0
+    with pytest.raises(DataError, match="no valid depth"):
+        fit_frame(rgb, bad, cams, cfg, BOUNDS)
+    nan = depth.copy()
+    nan[2] = np.nan
+    with pytest.raises(DataError):
+        fit_frame(rgb, nan, cams, cfg, BOUNDS)
+    with pytest.raises(DataError):
+        fit_frame(rgb[:3], depth[:3], cams, cfg, BOUNDS)
+    # scattered NaN pixels are simply invalid
+    some = depth.copy()
+    some[:, ::7, ::5] = np.nan
+    z, m = fit_frame(rgb, some, cams, cfg, BOUNDS, background=scene["bg"])
+    assert z.is_finite() and all(np.isfinite(m["psnr"]))
+    # empty workspace: the background itself
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        z, m = fit_frame(scene["bg"][0], scene["bg"][1], cams, cfg, BOUNDS, background=scene["bg"])
+    assert len(z) == 0 and m["num_gaussians"] == 0 and any("no material" in str(x.message) for x in w)
+    # warm start into an empty workspace
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        z2, _ = fit_frame(scene["bg"][0], scene["bg"][1], cams, cfg, BOUNDS, background=scene["bg"],
+                          init=scene["gs"])
+    assert z2.is_finite()
+
+
+def test_farthest_point_sample_spreads_points():
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.rand(2000, 3, generator=gen)
+    idx = farthest_point_sample(pts, 50)
+    assert len(set(idx.tolist())) == 50
+    sub = pts[idx]
+    d = torch.cdist(sub, sub) + torch.eye(50) * 10
+    rnd = pts[torch.randperm(2000, generator=gen)[:50]]
+    dr = torch.cdist(rnd, rnd) + torch.eye(50) * 10
+    assert float(d.min()) > 2 * float(dr.min())  # far more even than random sampling
+    assert torch.equal(farthest_point_sample(pts[:10], 50), torch.arange(10))

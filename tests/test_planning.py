@@ -1,0 +1,383 @@
+"""Tests of the planning stage: density field and cost, gradient MPC on a toy problem, baselines."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from workbench.config import from_dict
+from workbench.errors import ConfigError
+from workbench.perception.gaussians import Gaussians, quat_multiply
+from workbench.planning.config import PlanConfig
+from workbench.planning.density import (
+    DensityField,
+    GridDensityField,
+    density_cost,
+    density_dense,
+    density_slice_image,
+    grid_query_points,
+    material_query_points,
+)
+from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
+from workbench.planning.mpc import GradientMPC, ToyPushDynamics, project_pushes, pushes_feasible
+
+BOUNDS = (0.35, 0.65, -0.15, 0.15)
+MAX_LEN, MIN_LEN = 0.15, 0.005
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Many small tensor ops: on a busy 2-core machine torch's thread pool makes them far slower
+    (oversubscribed OpenMP barriers), so these tests run single-threaded."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def pile(n: int, centre=(0.5, 0.0), radius=0.03, seed=0, dtype=torch.float32) -> Gaussians:
+    """A disc-shaped pile of n randomly rotated anisotropic Gaussians of 2-5 mm."""
+    g = torch.Generator().manual_seed(seed)
+    th = torch.rand(n, generator=g) * 2 * math.pi
+    r = radius * torch.sqrt(torch.rand(n, generator=g))
+    means = torch.stack([centre[0] + r * torch.cos(th), centre[1] + r * torch.sin(th),
+                         0.005 + 0.0015 * torch.randn(n, generator=g)], 1)
+    q = torch.randn(n, 4, generator=g)
+    q = q / q.norm(dim=1, keepdim=True)
+    scales = 0.002 + 0.003 * torch.rand(n, 3, generator=g)
+    opac = 0.4 + 0.6 * torch.rand(n, generator=g)
+    colors = torch.rand(n, 3, generator=g)
+    return Gaussians(*(t.to(dtype) for t in (means, q, scales, opac, colors)))
+
+
+def with_anisotropic(g: Gaussians) -> Gaussians:
+    """Append one long thin Gaussian, yawed 30 deg and tilted 20 deg about x."""
+    a, b = math.radians(30) / 2, math.radians(20) / 2
+    qz = torch.tensor([math.cos(a), 0.0, 0.0, math.sin(a)])
+    qx = torch.tensor([math.cos(b), math.sin(b), 0.0, 0.0])
+    q = quat_multiply(qz, qx)[None].to(g.dtype)
+    extra = Gaussians(torch.tensor([[0.505, 0.004, 0.006]], dtype=g.dtype), q,
+                      torch.tensor([[0.012, 0.0015, 0.003]], dtype=g.dtype), torch.tensor([0.9], dtype=g.dtype),
+                      torch.zeros(1, 3, dtype=g.dtype))
+    return Gaussians(**{k: torch.cat([getattr(g, k), getattr(extra, k)]) for k in
+                        ("means", "quats", "scales", "opacities", "colors")})
+
+
+def chamfer(a: torch.Tensor, b: torch.Tensor) -> float:
+    d = torch.cdist(a.double(), b.double())
+    return 0.5 * float(d.min(1).values.mean() + d.min(0).values.mean())
+
+
+# ---------------------------------------------------------------------------- density field
+
+
+def test_grid_query_points_cover_the_workspace():
+    P = grid_query_points(BOUNDS, 0.01, heights=(0.003, 0.007), margin=0.02)
+    assert P.shape[1] == 3 and P.dtype == torch.float32
+    assert torch.allclose(torch.unique(P[:, 2]), torch.tensor([0.003, 0.007]))
+    assert P[:, 0].min() >= BOUNDS[0] - 0.02 - 1e-6 and P[:, 0].max() <= BOUNDS[1] + 0.02 + 1e-6
+    assert P[:, 1].min() >= BOUNDS[2] - 0.02 - 1e-6 and P[:, 1].max() <= BOUNDS[3] + 0.02 + 1e-6
+    assert P[:, 0].min() <= BOUNDS[0] - 0.01  # the margin is used
+    f = GridDensityField.over(BOUNDS, 0.01, (0.003, 0.007), margin=0.02)
+    assert torch.allclose(f.points, P, atol=1e-7)
+
+
+@pytest.mark.parametrize("min_scale", [0.0, 0.003])
+def test_density_matches_brute_force(min_scale):
+    g = with_anisotropic(pile(40, radius=0.02, seed=1, dtype=torch.float64))
+    gen = torch.Generator().manual_seed(2)
+    pts = torch.rand(3000, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.08, 0.08, 0.012]) \
+        + torch.tensor([0.46, -0.04, 0.0])
+    dense = density_dense(g, pts, min_scale=min_scale)
+    # huge cut-off: the sparse evaluators must reproduce the exact field
+    exact = DensityField(pts, min_scale=min_scale, cutoff_sigmas=12.0, cell=0.007)(g)
+    assert torch.allclose(exact, dense, rtol=1e-9, atol=1e-12)
+    grid = GridDensityField.over((0.46, 0.54, -0.04, 0.04), 0.002, (0.002, 0.005, 0.009), min_scale=min_scale,
+                                 cutoff_sigmas=12.0)
+    dense_g = density_dense(g, grid.points64, min_scale=min_scale)
+    assert torch.allclose(grid(g), dense_g, rtol=1e-9, atol=1e-12)
+    # the anisotropic Gaussian matters: it changes the field by much more than the tolerance
+    assert (density_dense(g.index(torch.arange(40)), pts, min_scale) - dense).abs().max() > 0.1
+
+
+def test_batched_scenes_match_single_scenes():
+    scenes = [pile(30, seed=3, dtype=torch.float64), with_anisotropic(pile(25, seed=4, dtype=torch.float64)),
+              pile(10, centre=(0.6, 0.1), seed=5, dtype=torch.float64)]
+    batch = Gaussians.collate(scenes)
+    grid = GridDensityField.over(BOUNDS, 0.006, (0.003, 0.007))
+    hashed = DensityField(grid.points64)
+    out_g, out_h = grid(batch), hashed(batch)
+    assert out_g.shape == (3, grid.M)
+    for i, s in enumerate(scenes):
+        assert torch.allclose(out_g[i], grid(s)[0], atol=1e-12)
+        assert torch.allclose(out_h[i], out_g[i], atol=1e-12)
+
+
+@pytest.mark.parametrize("min_scale", [0.0, None])
+def test_default_cutoff_loses_less_than_1e4(min_scale):
+    cfg = PlanConfig()
+    ms = cfg.density_min_scale if min_scale is None else min_scale
+    g = with_anisotropic(pile(300, seed=6, dtype=torch.float64))
+    field = GridDensityField.over(BOUNDS, cfg.query_spacing, cfg.query_heights, cfg.query_margin, min_scale=ms,
+                                  cutoff_sigmas=cfg.density_cutoff_sigmas)
+    sparse = field(g)[0]
+    dense = density_dense(g, field.points64, min_scale=ms)[0]
+    err = (sparse - dense).abs()
+    assert float(err.sum() / dense.abs().sum()) < 1e-4
+    assert float(err.max() / dense.abs().max()) < 1e-4
+    assert torch.all(sparse <= dense + 1e-12)  # the cut-off only removes mass
+
+
+def test_fixed_cutoff_radius_grid_and_hash_agree():
+    g = with_anisotropic(pile(60, seed=7, dtype=torch.float64))
+    grid = GridDensityField.over(BOUNDS, 0.005, (0.004,), cutoff_radius=0.03)
+    hashed = DensityField(grid.points64, cutoff_radius=0.03)
+    assert torch.allclose(grid(g), hashed(g), atol=1e-12)
+    dense = density_dense(g, grid.points64, min_scale=0.004)
+    assert float((grid(g) - dense).abs().sum() / dense.sum()) < 0.05
+
+
+def test_cost_is_zero_for_identical_sets_and_positive_otherwise():
+    g = pile(120, seed=8)
+    field = GridDensityField.over(BOUNDS, 0.0075, (0.003, 0.007))
+    d = field(g)[0]
+    assert float(density_cost(field(g), d)[0]) == 0.0
+    K = field(g.repeat(5))
+    assert torch.equal(density_cost(K, d), torch.zeros(5))
+    moved = g.replace(means=g.means + torch.tensor([0.01, 0.0, 0.0]))
+    assert float(density_cost(field(moved), d)[0]) > 1e-3
+    assert density_cost(d, d).dim() == 0
+
+
+def test_cost_gradient_matches_finite_differences():
+    g = with_anisotropic(pile(50, radius=0.02, seed=9, dtype=torch.float64))
+    target = pile(50, centre=(0.51, 0.005), radius=0.02, seed=10, dtype=torch.float64)
+    field = GridDensityField.over((0.44, 0.56, -0.06, 0.06), 0.004, (0.003, 0.007))
+    d_t = field(target)[0]
+
+    def cost(means):
+        return density_cost(field(g.replace(means=means)), d_t)[0]
+
+    m = g.means.clone().requires_grad_(True)
+    cost(m).backward()
+    grad = m.grad
+    gen = torch.Generator().manual_seed(11)
+    coords = torch.randperm(m.numel(), generator=gen)[:24].tolist() + [m.numel() - 3, m.numel() - 2, m.numel() - 1]
+    h = 1e-6
+    fd = []
+    for c in coords:
+        e = torch.zeros(m.numel(), dtype=torch.float64)
+        e[c] = h
+        e = e.view_as(m)
+        fd.append(float((cost(g.means + e) - cost(g.means - e)) / (2 * h)))
+    fd = torch.tensor(fd, dtype=torch.float64)
+    an = grad.reshape(-1)[coords]
+    assert float((an - fd).norm() / fd.norm()) < 1e-5
+    assert torch.allclose(an, fd, rtol=1e-4, atol=1e-4 * float(fd.abs().max()))
+
+
+def test_gradcheck_all_gaussian_parameters():
+    g = with_anisotropic(pile(10, radius=0.01, seed=12, dtype=torch.float64))
+    grid = GridDensityField.over((0.48, 0.52, -0.02, 0.02), 0.004, (0.003, 0.007), min_scale=0.002, cutoff_sigmas=3.0)
+    hashed = DensityField(grid.points64, min_scale=0.002, cutoff_sigmas=3.0)
+    for f in (grid, hashed):
+        proj = torch.randn(f.M, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+
+        def fn(m, q, s, o):
+            return f(Gaussians(m, q, s, o, g.colors))[0] @ proj  # 3 random projections of the field
+
+        args = [t.clone().requires_grad_(True) for t in (g.means, g.quats, g.scales, g.opacities)]
+        assert torch.autograd.gradcheck(fn, args, eps=1e-7, atol=1e-5, rtol=1e-3)
+
+
+def test_material_query_points_and_near_grid():
+    g = pile(50, seed=13)
+    t = pile(50, centre=(0.6, 0.1), seed=14)
+    P = material_query_points([g, t], BOUNDS, 0.0075, radius=0.03)
+    full = GridDensityField.over(BOUNDS, 0.0075, (0.003, 0.007))
+    near = full.near([g, t], radius=0.03)
+    assert near.M == P.shape[0] and 0 < near.M < full.M
+    assert torch.allclose(near.points, P, atol=1e-7)
+    # the restricted field equals the full one at the kept points
+    d_full, d_near = full(g)[0], near(g)[0]
+    keep = torch.nonzero(near.col_map >= 0).squeeze(1)
+    assert torch.allclose(d_full[keep], d_near, atol=1e-6)
+
+
+def test_density_slice_image_orientation():
+    g = Gaussians(torch.tensor([[0.37, 0.13, 0.005]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.004),
+                  torch.ones(1), torch.zeros(1, 3))
+    img = density_slice_image(g, BOUNDS, z=0.005, pixel=0.005)
+    assert img.shape == (60, 60) and img.dtype == np.float32
+    i, j = np.unravel_index(np.argmax(img), img.shape)
+    assert i < 10 and j < 10  # near x_min (left) and y_max (top)
+    assert 0.5 < img.max() <= 1.0 + 1e-6
+
+
+# ---------------------------------------------------------------------------- limits
+
+
+def test_project_pushes_respects_limits():
+    gen = torch.Generator().manual_seed(15)
+    u = torch.rand(4000, 4, generator=gen, dtype=torch.float64) * 1.0 - 0.25
+    u[:, [0, 2]] += 0.5
+    u[:100, 2:] = u[:100, :2] + 1e-4  # too short
+    u[100:110] = u[100:110, :1]  # zero length
+    u[110:115, 0] = float("nan")
+    p = project_pushes(u, BOUNDS, MAX_LEN, MIN_LEN)
+    assert pushes_feasible(p, BOUNDS, MAX_LEN, MIN_LEN)
+    assert pushes_feasible(p.float(), BOUNDS, MAX_LEN, MIN_LEN)
+    assert torch.allclose(project_pushes(p, BOUNDS, MAX_LEN, MIN_LEN), p, atol=1e-12)
+    ok = torch.tensor([[0.4, 0.0, 0.5, 0.05]], dtype=torch.float64)
+    assert torch.equal(project_pushes(ok, BOUNDS, MAX_LEN, MIN_LEN), ok)
+    long = torch.tensor([[0.36, 0.0, 0.64, 0.0]], dtype=torch.float64)
+    pl = project_pushes(long, BOUNDS, MAX_LEN, MIN_LEN)[0]
+    assert pl[:2].tolist() == [0.36, 0.0] and pl[3] == 0.0 and pl[2] == pytest.approx(0.36 + MAX_LEN, abs=2e-5)
+
+
+# ---------------------------------------------------------------------------- MPC on a toy problem
+
+
+@pytest.fixture(scope="module")
+def toy_problem():
+    dyn = ToyPushDynamics()
+    z0 = pile(200, seed=16)
+    u_star = torch.tensor([[0.50, -0.01, 0.52, 0.09]])
+    with torch.no_grad():
+        zt = dyn(z0, u_star)
+    return dyn, z0, zt, u_star
+
+
+def test_toy_dynamics_is_batched_and_differentiable(toy_problem):
+    dyn, z0, _, _ = toy_problem
+    u = torch.tensor([[0.45, 0.0, 0.55, 0.0], [0.5, -0.05, 0.5, 0.05]], requires_grad=True)
+    z = dyn(z0.repeat(2), u)
+    assert z.num_scenes == 2 and len(z) == 2 * len(z0)
+    assert torch.allclose(z.scene(0).means, dyn(z0, u[:1]).means)
+    z.means.sum().backward()
+    assert torch.isfinite(u.grad).all() and u.grad.abs().sum() > 0
+
+
+def test_mpc_recovers_a_known_push(toy_problem):
+    dyn, z0, zt, u_star = toy_problem
+    calls = []
+
+    def counted(z, u):
+        calls.append(z.num_scenes)
+        return dyn(z, u)
+
+    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1)
+    mpc = GradientMPC(counted, cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
+    K, N, T = 16, 20, 1
+    # batched: one call per horizon step and iterate (+ the chosen rollout), never one per candidate
+    assert calls.count(K) == (N + 1) * T and calls.count(1) == T and len(calls) == (N + 1) * T + T
+    assert r.cost_history.shape == (N + 1, K) and torch.isfinite(r.cost_history).all()
+    assert r.initial_actions.shape == (K, T, 4) and r.final_actions.shape == (K, T, 4)
+    assert r.actions.shape == (T, 4) and len(r.rollout) == T + 1 and len(r.init_kinds) == K
+    assert r.best_sequence is r.actions and r.final_sequences is r.final_actions and r.best_cost == r.cost
+    assert r.cost == pytest.approx(float(r.cost_history.min()), rel=1e-6)
+    assert r.cost == pytest.approx(float(r.cost_history[r.best_iter, r.best_index]), rel=1e-6)
+    # far below the cost of doing nothing and of the best initial sample
+    assert r.cost < 0.01 * r.cost_now
+    assert r.cost < 0.2 * float(r.cost_history[0].min())
+    # the chosen push reproduces the effect of the hidden one
+    assert chamfer(z0.means, zt.means) > 0.015
+    assert chamfer(r.rollout[-1].means, zt.means) < 0.003
+    with torch.no_grad():
+        again = dyn(z0, torch.as_tensor(r.action, dtype=torch.float32)[None])
+    assert chamfer(again.means, zt.means) < 0.003
+    # limits hold for every candidate, before and after optimisation
+    for u in (r.initial_actions, r.final_actions, r.actions):
+        assert pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
+    assert r.plan_s > 0 and set(r.timings) == {"init_s", "optimise_s", "rollout_s"}
+
+
+def test_mpc_horizon_two_and_warm_start(toy_problem):
+    dyn, z0, zt, u_star = toy_problem
+    cfg = PlanConfig(num_samples=6, num_iters=5, horizon=2, lr=0.005)
+    mpc = GradientMPC(dyn, cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    warm = torch.tensor([[0.50, -0.01, 0.52, 0.09], [0.2, 0.0, 0.9, 0.0]])  # 2nd step infeasible: projected
+    r = mpc.plan(z0, zt, torch.Generator().manual_seed(1), warm_start=warm)
+    assert r.actions.shape == (2, 4) and len(r.rollout) == 3 and r.init_kinds[-1] == "warm"
+    for u in (r.initial_actions, r.final_actions):
+        assert pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
+    assert r.cost <= float(r.cost_history[0].min()) + 1e-9
+    assert r.cost < 0.1 * r.cost_now  # the warm start is already (nearly) optimal
+
+
+def test_mpc_survives_degenerate_inputs():
+    dyn = ToyPushDynamics()
+    cfg = PlanConfig(num_samples=4, num_iters=2)
+    mpc = GradientMPC(dyn, cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    z0 = pile(30, centre=(0.64, 0.14), radius=0.01, seed=17)  # a pile in a corner
+    r = mpc.plan(z0, Gaussians.empty(), torch.Generator().manual_seed(2))  # an empty target
+    assert pushes_feasible(r.final_actions, BOUNDS, MAX_LEN, MIN_LEN) and math.isfinite(r.cost)
+    r = mpc.plan(Gaussians.empty(), z0, torch.Generator().manual_seed(3))  # nothing to push
+    assert pushes_feasible(r.final_actions, BOUNDS, MAX_LEN, MIN_LEN)
+
+
+def test_plan_config_fields_from_recipe_tables():
+    cfg = from_dict(PlanConfig, {"num_samples": 8, "query_heights": [0.005], "init_mix": [1, 0, 0]})
+    assert cfg.query_heights == (0.005,) and cfg.init_mix == (1.0, 0.0, 0.0)
+    with pytest.raises(ConfigError):
+        from_dict(PlanConfig, {"init_mix": [0, 0, 0]})
+    with pytest.raises(ConfigError):
+        from_dict(PlanConfig, {"lr": 0})
+
+
+# ---------------------------------------------------------------------------- baselines
+
+
+def _disc(centre, r):
+    c = np.asarray(centre)
+    return lambda xy: np.linalg.norm(np.asarray(xy)[:, :2] - c, axis=1) <= r
+
+
+def test_baseline_policies_respect_limits():
+    rng = np.random.default_rng(0)
+    policies = [RandomPushPolicy(), FarthestToTargetPolicy()]
+    for trial in range(200):
+        n = int(rng.integers(1, 60))
+        pts = np.c_[rng.uniform(0.3, 0.7, n), rng.uniform(-0.2, 0.2, n), np.full(n, 0.005)]
+        centre = rng.uniform([0.4, -0.1], [0.6, 0.1])
+        for p in policies:
+            u = p.act(pts, _disc(centre, 0.04), centre[None], BOUNDS, MAX_LEN, rng)
+            assert u.shape == (4,) and u.dtype == np.float64
+            assert pushes_feasible(torch.as_tensor(u), BOUNDS, MAX_LEN, MIN_LEN)
+
+
+def test_farthest_to_target_pushes_the_stray_particle_home():
+    rng = np.random.default_rng(1)
+    centre = np.array([[0.45, -0.05], [0.58, 0.08]])
+    contains = lambda xy: _disc(centre[0], 0.03)(xy) | _disc(centre[1], 0.03)(xy)  # noqa: E731
+    pts = np.array([[0.45, -0.05, 0.005], [0.46, -0.04, 0.005], [0.52, 0.07, 0.005], [0.55, -0.08, 0.005]])
+    u = FarthestToTargetPolicy(approach=0.02).act(pts, contains, centre, BOUNDS, MAX_LEN, rng)
+    # (0.55, -0.08) is the farthest from its nearest centre (0.45, -0.05): push it there from behind
+    p, c = pts[3, :2], centre[0]
+    d = (c - p) / np.linalg.norm(c - p)
+    assert np.allclose(u[:2], p - 0.02 * d, atol=1e-4)
+    assert np.allclose(u[2:], c, atol=1e-4)
+    # everything inside: a short tidy push, still feasible
+    u2 = FarthestToTargetPolicy().act(pts[:2], contains, centre, BOUNDS, MAX_LEN, rng)
+    assert pushes_feasible(torch.as_tensor(u2), BOUNDS, MAX_LEN, MIN_LEN)
+    # a long way home: shortened to the limit, keeping the start behind the particle
+    far = np.array([[0.36, 0.14, 0.005]])
+    u3 = FarthestToTargetPolicy().act(far, _disc((0.64, -0.14), 0.03), np.array([[0.64, -0.14]]), BOUNDS, MAX_LEN, rng)
+    assert np.linalg.norm(u3[2:] - u3[:2]) == pytest.approx(MAX_LEN, abs=1e-4)
+    assert pushes_feasible(torch.as_tensor(u3), BOUNDS, MAX_LEN, MIN_LEN)
+
+
+def test_random_policy_goes_through_material():
+    rng = np.random.default_rng(2)
+    pts = np.array([[0.5, 0.0, 0.005]])
+    for _ in range(20):
+        u = RandomPushPolicy().act(pts, _disc((0.4, 0.1), 0.03), np.array([[0.4, 0.1]]), BOUNDS, MAX_LEN, rng)
+        s, e = u[:2], u[2:]
+        d = (e - s) / np.linalg.norm(e - s)
+        rel = pts[0, :2] - s
+        along, across = rel @ d, abs(rel @ np.array([-d[1], d[0]]))
+        assert across < 1e-6 and 0.02 - 1e-9 <= along <= 0.05 + 1e-9  # starts behind the particle
