@@ -95,6 +95,35 @@ def cameras_to_tensors(cams: list[PinholeCamera], device="cpu", dtype=torch.floa
 # ----------------------------------------------------------------------------------------- projection
 
 
+# R[i, j] = sum_kl q_k q_l C[k l, i j] for a unit quaternion q = (w, x, y, z): rotation entries are
+# quadratic forms of q (R00 = w^2 + x^2 - y^2 - z^2, R01 = 2 (xy - wz), ...)
+_QC = np.zeros((4, 4, 3, 3))
+for (_k, _l, _i, _j, _v) in [
+    (0, 0, 0, 0, 1), (1, 1, 0, 0, 1), (2, 2, 0, 0, -1), (3, 3, 0, 0, -1),
+    (0, 0, 1, 1, 1), (1, 1, 1, 1, -1), (2, 2, 1, 1, 1), (3, 3, 1, 1, -1),
+    (0, 0, 2, 2, 1), (1, 1, 2, 2, -1), (2, 2, 2, 2, -1), (3, 3, 2, 2, 1),
+    (1, 2, 0, 1, 2), (0, 3, 0, 1, -2), (1, 3, 0, 2, 2), (0, 2, 0, 2, 2),
+    (1, 2, 1, 0, 2), (0, 3, 1, 0, 2), (2, 3, 1, 2, 2), (0, 1, 1, 2, -2),
+    (1, 3, 2, 0, 2), (0, 2, 2, 0, -2), (2, 3, 2, 1, 2), (0, 1, 2, 1, 2),
+]:
+    _QC[_k, _l, _i, _j] += _v / (2.0 if _k != _l else 1.0)
+    if _k != _l:
+        _QC[_l, _k, _i, _j] += _v / 2.0
+_QC = _QC.reshape(16, 9)
+_QC_CACHE: dict = {}
+
+
+def _rotations(q: Tensor) -> Tensor:
+    """(N, 4) quaternions (w, x, y, z), normalised here, to (N, 3, 3) rotations (few autograd nodes)."""
+    key = (q.dtype, str(q.device))
+    C = _QC_CACHE.get(key)
+    if C is None:
+        C = _QC_CACHE[key] = torch.as_tensor(_QC, dtype=q.dtype, device=q.device)
+    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
+    qq = qq / qq[:, [0, 5, 10, 15]].sum(1, keepdim=True).clamp_min(1e-24)
+    return (qq @ C).reshape(-1, 3, 3)
+
+
 def project(
     g: Gaussians,
     viewmats: Tensor,
@@ -106,50 +135,39 @@ def project(
 ) -> Projection:
     """EWA projection of every Gaussian into every view (differentiable in means, quats, scales)."""
     R = viewmats[:, :3, :3]  # (V, 3, 3)
-    t = viewmats[:, :3, 3]  # (V, 3)
-    pc = torch.einsum("vij,nj->vni", R, g.means) + t[:, None, :]  # (V, N, 3)
-    tx, ty, tz = pc.unbind(-1)
-    fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
-    cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
-
+    pc = g.means @ R.transpose(1, 2) + viewmats[:, None, :3, 3]  # (V, N, 3) camera frame
+    z = pc[..., 2]
+    zs = torch.where(z.abs() > 1e-6, z, torch.full_like(z, 1e-6))  # guards the division only
+    inv_z = 1.0 / zs
+    f = torch.stack([Ks[:, 0, 0], Ks[:, 1, 1]], -1)[:, None]  # (V, 1, 2)
+    c = Ks[:, None, :2, 2]  # (V, 1, 2)
+    xy = pc[..., :2] * inv_z[..., None]  # (V, N, 2) normalised image coordinates
+    means2d = f * xy + c
     # the Jacobian is evaluated with x/z, y/z clamped to 1.3x the image extent (gsplat / Inria)
-    tzs = torch.where(tz.abs() > 1e-6, tz, torch.full_like(tz, 1e-6))  # guard the division only
-    lim_xp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
-    lim_xn = cx / fx + 0.3 * (0.5 * width / fx)
-    lim_yp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
-    lim_yn = cy / fy + 0.3 * (0.5 * height / fy)
-    xz = torch.minimum(torch.maximum(tx / tzs, -lim_xn), lim_xp)
-    yz = torch.minimum(torch.maximum(ty / tzs, -lim_yn), lim_yp)
-    zero = torch.zeros_like(tz)
-    J = torch.stack([fx / tzs, zero, -fx * xz / tzs, zero, fy / tzs, -fy * yz / tzs], -1).reshape(*tz.shape, 2, 3)
-
-    # Sigma = (Rg S)(Rg S)^T, so J R Sigma R^T J^T = A A^T with A = J R Rg S
-    M = quat_to_matrix(g.quats) * g.scales[:, None, :]  # (N, 3, 3) = Rg diag(s)
-    A = J @ (R[:, None] @ M[None])  # (V, N, 2, 3)
-    cov2d = A @ A.transpose(-1, -2)
-    cov2d = cov2d + eps2d * torch.eye(2, dtype=cov2d.dtype, device=cov2d.device)
-    a, b, c = cov2d[..., 0, 0], 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0]), cov2d[..., 1, 1]
-    det = a * c - b * b
-    det_c = det.clamp_min(1e-10)
-    conics = torch.stack([c / det_c, -b / det_c, a / det_c], -1)
-
-    u = fx * tx / tzs + cx
-    v = fy * ty / tzs + cy
-    means2d = torch.stack([u, v], -1)
+    wh = torch.tensor([float(width), float(height)], dtype=pc.dtype, device=pc.device)
+    lim_pos = ((wh - c) + 0.15 * wh) / f
+    lim_neg = (c + 0.15 * wh) / f
+    xyc = torch.minimum(torch.maximum(xy, -lim_neg), lim_pos)
+    # Sigma = (Rg S)(Rg S)^T and J = diag(f / z) [I2 | -xyc], so J R Sigma R^T J^T = A A^T with
+    # A = diag(f / z) (T[:2] - xyc T[2]), T = R Rg S
+    T = R[:, None] @ (_rotations(g.quats) * g.scales[:, None, :])[None]  # (V, N, 3, 3)
+    A = (T[..., :2, :] - xyc[..., None] * T[..., 2:3, :]) * (f * inv_z[..., None])[..., None]
+    cov2d = A @ A.transpose(-1, -2) + eps2d * torch.eye(2, dtype=pc.dtype, device=pc.device)
+    a, b, cc = cov2d[..., 0, 0], cov2d[..., 0, 1], cov2d[..., 1, 1]
+    det = a * cc - b * b
+    conics = torch.stack([cc, -b, a], -1) / det.clamp_min(1e-10)[..., None]
 
     with torch.no_grad():
-        o = g.opacities.detach()[None].expand_as(tz)
-        ok_o = o >= ALPHA_MIN
+        o = g.opacities.detach()[None, :, None]
         extend = torch.sqrt(2.0 * torch.log((o / ALPHA_MIN).clamp_min(1.0))).clamp_max(EXTEND_MAX)
-        rx = torch.ceil(extend * torch.sqrt(a.detach().clamp_min(0)))
-        ry = torch.ceil(extend * torch.sqrt(c.detach().clamp_min(0)))
-        ud, vd = u.detach(), v.detach()
-        on_screen = (ud + rx > 0) & (ud - rx < width) & (vd + ry > 0) & (vd - ry < height)
-        valid = (tz.detach() > near_plane) & (det.detach() > 0) & ok_o & ((rx > 0) | (ry > 0)) & on_screen
-        valid &= torch.isfinite(means2d.detach()).all(-1) & torch.isfinite(conics.detach()).all(-1)
-        radii = torch.stack([rx, ry], -1).nan_to_num(0.0).clamp(0, 1e6).to(torch.int64)
-        radii = radii * valid[..., None]
-    return Projection(means2d=means2d, conics=conics, depths=tz, cov2d=cov2d, radii=radii, valid=valid)
+        diag = torch.stack([a, cc], -1).detach()
+        rad = torch.ceil(extend * diag.clamp_min(0).sqrt()).nan_to_num(0.0).clamp(0, 1e6)  # (V, N, 2)
+        m2 = means2d.detach()
+        valid = ((m2 + rad > 0) & (m2 - rad < wh)).all(-1) & (rad > 0).any(-1)  # footprint on screen
+        valid &= (z.detach() > near_plane) & (det.detach() > 0) & (o[..., 0] >= ALPHA_MIN)
+        valid &= torch.isfinite(m2).all(-1) & torch.isfinite(conics.detach()).all(-1)
+        radii = rad.to(torch.int64) * valid[..., None]
+    return Projection(means2d=means2d, conics=conics, depths=z, cov2d=cov2d, radii=radii, valid=valid)
 
 
 # ----------------------------------------------------------------------------------------- sparse render
@@ -320,31 +338,28 @@ def render(
         inst, ni, img = inst.index_select(0, order), ni.index_select(0, order), img.index_select(0, order)
         m2 = proj.means2d.detach().reshape(-1, 2).index_select(0, inst)
         rad = proj.radii.reshape(-1, 2).index_select(0, inst).to(m2.dtype)
-        # footprint box: the pixels whose centre (j + 0.5, i + 0.5) lies within radius of the mean
+        # footprint box: the pixels whose centre (j + 0.5, i + 0.5) lies within radius of the mean,
+        # columns (x, y); then the tiles that box touches
         ts = TILE
-        x0 = torch.ceil(m2[:, 0] - rad[:, 0] - 0.5).clamp(0, W).to(torch.int64)
-        x1 = torch.floor(m2[:, 0] + rad[:, 0] - 0.5).clamp(-1, W - 1).to(torch.int64)
-        y0 = torch.ceil(m2[:, 1] - rad[:, 1] - 0.5).clamp(0, H).to(torch.int64)
-        y1 = torch.floor(m2[:, 1] + rad[:, 1] - 0.5).clamp(-1, H - 1).to(torch.int64)
-        empty = (x1 < x0) | (y1 < y0)
-        ntx, nty = (W + ts - 1) // ts, (H + ts - 1) // ts
-        tx0 = torch.div(x0, ts, rounding_mode="floor")
-        ty0 = torch.div(y0, ts, rounding_mode="floor")
-        wtx = torch.div(x1, ts, rounding_mode="floor") - tx0 + 1
-        wty = torch.div(y1, ts, rounding_mode="floor") - ty0 + 1
-        ntile = torch.where(empty, torch.zeros_like(wtx), wtx * wty)
+        lim = torch.tensor([W, H], device=dev)
+        lo = torch.minimum(torch.ceil(m2 - rad - 0.5).clamp_min(0).to(torch.int64), lim)
+        hi = torch.minimum(torch.floor(m2 + rad - 0.5).clamp_min(-1).to(torch.int64), lim - 1)
+        t0 = torch.div(lo, ts, rounding_mode="floor")
+        wt = torch.div(hi, ts, rounding_mode="floor") - t0 + 1
+        ntile = torch.where((hi >= lo).all(1), wt[:, 0] * wt[:, 1], 0)
         E = int(ntile.sum())
     if E == 0:
         return _empty_output(g, I, HW, V, S, H, W, bg, bgd, batched)
     with torch.no_grad():
-        # (instance, tile) entries for the tiles the box touches, stable-sorted by tile: each tile's
-        # list stays depth-ordered. Every pixel is then tested against its tile's list.
+        # (instance, tile) entries, stable-sorted by tile: each tile's list stays depth-ordered.
+        # Every pixel is then tested against its tile's list.
+        ntx, nty = (W + ts - 1) // ts, (H + ts - 1) // ts
         ent = torch.repeat_interleave(torch.arange(inst.shape[0], device=dev), ntile, output_size=E)
         off = torch.arange(E, device=dev) - (torch.cumsum(ntile, 0) - ntile).index_select(0, ent)
-        wtx_e = wtx.index_select(0, ent)
+        base = (img * nty + t0[:, 1]) * ntx + t0[:, 0]  # tile of the box's top-left corner
+        wtx_e = wt[:, 0].index_select(0, ent)
         dty = torch.div(off, wtx_e, rounding_mode="floor")
-        tile = (img.index_select(0, ent) * nty + ty0.index_select(0, ent) + dty) * ntx
-        tile = tile + tx0.index_select(0, ent) + (off - dty * wtx_e)
+        tile = base.index_select(0, ent) + dty * (ntx - wtx_e) + off
         tile, srt = torch.sort(tile, stable=True)
         tile_list = ent.index_select(0, srt)
         L = torch.bincount(tile, minlength=I * ntx * nty)
@@ -353,17 +368,20 @@ def render(
         first = (torch.cumsum(L, 0) - L).index_select(0, pix_tile)
         del ent, off, wtx_e, dty, tile, srt
 
-    table = torch.stack(
+    # per-instance attributes, one gather: [u, v, conic a, b, c, opacity | r, g, b, z]
+    Vp, Np = proj.depths.shape
+    attrs = torch.cat(
         [
-            proj.means2d[..., 0].reshape(-1).index_select(0, inst),
-            proj.means2d[..., 1].reshape(-1).index_select(0, inst),
-            proj.conics[..., 0].reshape(-1).index_select(0, inst),
-            proj.conics[..., 1].reshape(-1).index_select(0, inst),
-            proj.conics[..., 2].reshape(-1).index_select(0, inst),
-            g.opacities.index_select(0, ni),
-        ]
-    )
-    cz = torch.cat([g.colors.index_select(0, ni).T, proj.depths.reshape(-1).index_select(0, inst)[None]], 0)
+            proj.means2d,
+            proj.conics,
+            g.opacities[None, :, None].expand(Vp, Np, 1),
+            g.colors[None].expand(Vp, Np, 3),
+            proj.depths[..., None],
+        ],
+        -1,
+    ).reshape(-1, 10)
+    packed = attrs.index_select(0, inst).T  # (10, M)
+    table, cz = packed[:6].contiguous(), packed[6:].contiguous()
     stats: dict = {}
     out, T = _Composite.apply(table, cz, tile_list, first, cnt0, pix_xy, stats)
     return _finish(out[:3].T, out[3], T, V, S, H, W, bg, bgd, batched, stats.get("pairs", 0))

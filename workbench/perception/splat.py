@@ -36,13 +36,14 @@ from workbench.recipe import recipe_from_toml_text, recipe_to_toml, save_resolve
 FORMAT = "gs-mpc-gs"
 
 
-def splat_episode(recipe_toml: str, src: str, name: str, progress_queue=None) -> dict:
+def splat_episode(recipe_toml: str, src: str, name: str, threads: int | None = None) -> dict:
     """Fit every frame of one episode and write it atomically. Runs in a worker process."""
     import torch
 
     from workbench.perception.fitting import fit_frame
 
-    torch.set_num_threads(1 if progress_queue is not None else torch.get_num_threads())
+    if threads:
+        torch.set_num_threads(threads)
     recipe = recipe_from_toml_text(recipe_toml)
     cfg = recipe.splat
     ds = rgbd.RGBDDataset(src)
@@ -71,8 +72,6 @@ def splat_episode(recipe_toml: str, src: str, name: str, progress_queue=None) ->
         frame_metrics.append(m)
         z.save(tmp / f"z_{t:03d}.safetensors", metadata={"episode": name, "frame": str(t)})
         prev = z
-        if progress_queue is not None:
-            progress_queue.put(1)
     np.save(tmp / "particles.npy", ep.particle_pos.astype(np.float32))
     meta = {"episode": ep.index, "name": name, "pushes": ep.pushes.tolist(), "num_frames": ep.steps + 1,
             "metrics": frame_metrics}
@@ -127,7 +126,8 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
         else:
             ctx = get_context("spawn")
             with ProcessPoolExecutor(max_workers=min(cfg.workers, len(todo)), mp_context=ctx) as ex:
-                futs = [ex.submit(splat_episode, text, str(src), n) for n in todo]
+                threads = max(1, (os.cpu_count() or 1) // cfg.workers)
+                futs = [ex.submit(splat_episode, text, str(src), n, threads) for n in todo]
                 try:
                     for f in as_completed(futs):
                         metas.append(f.result())

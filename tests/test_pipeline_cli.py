@@ -1,0 +1,123 @@
+"""Smoke test of every stage command on tiny data: collect -> splat -> train -> rollout/compare -> episode.
+
+The recordings each stage writes are read back and must hold the entities the stage promises.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from workbench.recording.readback import read_rrd
+
+from .conftest import TINY, run_cli
+
+SPLAT_TINY = ["--set", "splat.num_points=60", "--set", "splat.iters_cold=25", "--set", "splat.iters_warm=8"]
+TRAIN_TINY = ["--set", "train.epochs=2", "--set", "train.batch_size=4", "--set", "model.hidden=16",
+              "--set", "model.message_passing_steps=1", "--set", "train.val_fraction=0.34"]
+PLAN_TINY = ["--set", "plan.num_samples=3", "--set", "plan.num_iters=2", "--set", "episode.max_pushes=2"]
+
+
+def _verify(path: Path) -> None:
+    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(path)],
+                       capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipe")
+    rgbd, gs = root / "rgbd", root / "gs"
+    run_cli("collect", "--episodes", 3, "--steps", 2, "--out", rgbd, *TINY)
+    p = run_cli("splat", rgbd, "--out", gs, *TINY, *SPLAT_TINY, "--record", root / "splat.rrd")
+    run_cli("train", gs, "--out", root / "runA", *TINY, *TRAIN_TINY, "--record", root / "train.rrd")
+    run_cli("train", gs, "--out", root / "runB", *TINY, *TRAIN_TINY, "--set", "train.seed=1")
+    return {"root": root, "rgbd": rgbd, "gs": gs, "splat_stdout": p.stdout}
+
+
+def test_splat_outputs_and_recording(pipeline):
+    gs = pipeline["gs"]
+    m = json.loads((gs / "manifest.json").read_text())
+    assert m["episodes"] == ["episode_00000", "episode_00001", "episode_00002"]
+    ep = json.loads((gs / "episode_00000" / "episode.json").read_text())
+    assert ep["num_frames"] == 3 and len(ep["metrics"]) == 3
+    assert all(k in ep["metrics"][0] for k in ("psnr", "depth_l1", "num_gaussians", "iters", "seconds"))
+    assert (gs / "episode_00000" / "z_002.safetensors").is_file() and (gs / "config.toml").is_file()
+    rrd = pipeline["root"] / "splat.rrd"
+    _verify(rrd)
+    s = read_rrd(rrd)
+    assert s.has("world/splats", "Ellipsoids3D:centers") and s.has("world/splats", "Ellipsoids3D:quaternions")
+    assert s.has("render/cam0/rendered", "EncodedImage:blob") and s.has("render/cam0/observed")
+    assert s.has("metrics/fit/loss", "Scalars:scalars") and s.has("world/cameras/cam1/rgb")
+    assert "push" in s.timelines["/world/splats"]
+
+
+def test_splat_resume_is_a_no_op(pipeline):
+    p = run_cli("splat", pipeline["rgbd"], "--out", pipeline["gs"], *TINY, *SPLAT_TINY, "--resume")
+    assert "episodes: 0" in p.stdout
+
+
+def test_train_outputs(pipeline):
+    run = pipeline["root"] / "runA"
+    assert (run / "checkpoints" / "last.safetensors").is_file() and (run / "config.toml").is_file()
+    s = read_rrd(pipeline["root"] / "train.rrd")
+    assert any(e.startswith("/metrics/train") for e in s.entities()), s.entities()
+    assert any(e.startswith("/metrics/val") for e in s.entities()), s.entities()
+
+
+def test_rollout_and_compare(pipeline):
+    root = pipeline["root"]
+    p = run_cli("rollout", root / "runA", "--data", pipeline["gs"], "--episode", 1, "--record", root / "roll.rrd")
+    assert "no-motion" in p.stdout
+    p = run_cli("compare", root / "runA", root / "runB", "--data", pipeline["gs"], "--episode", 0,
+                "--record", root / "cmp.rrd")
+    assert "runA" in p.stdout and "runB" in p.stdout
+    _verify(root / "cmp.rrd")
+    s = read_rrd(root / "cmp.rrd")
+    assert s.has("world/rollouts/runA", "Ellipsoids3D:centers") and s.has("world/rollouts/runB", "Ellipsoids3D:centers")
+    assert s.has("world/splats") and s.has("world/particles") and s.has("tables", "TextDocument:text")
+    assert (root / "cmp.md").read_text().count("|") > 10
+
+
+def test_episode_smoke(pipeline):
+    root = pipeline["root"]
+    rrd, summary = root / "ep.rrd", root / "ep.json"
+    p = run_cli("episode", "--task", "split", "--seed", 3, "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+                *PLAN_TINY, "--record", rrd, "--summary", summary)
+    assert "episode split seed 3" in p.stdout
+    s = json.loads(summary.read_text())
+    for k in ("task", "seed", "success", "fraction_in_target", "state_error", "steps", "wall_s", "plan_s", "checkpoint"):
+        assert k in s
+    assert s["task"] == "split" and 1 <= s["steps"] <= 2 and len(s["plan_s"]) == s["steps"]
+    _verify(rrd)
+    r = read_rrd(rrd)
+    for entity, comp in [("world/cameras/cam0/rgb", "EncodedImage"), ("world/splats", "Ellipsoids3D"),
+                         ("world/target/splats", "Ellipsoids3D"), ("world/target/regions", "LineStrips3D"),
+                         ("world/plan/chosen", "Arrows3D"), ("world/plan/candidates", "Arrows3D"),
+                         ("world/plan/rollout/t1", "Ellipsoids3D"), ("density/current", "Image"),
+                         ("density/target", "Image"), ("density/predicted", "Image"),
+                         ("metrics/plan/candidate_00", "Scalars"), ("metrics/episode/cost_after", "Scalars"),
+                         ("world/push", "Arrows3D"), ("summary", "TextDocument")]:
+        assert r.has(entity, comp), (entity, r.entities())
+
+
+@pytest.mark.parametrize("policy", ["random", "heuristic"])
+def test_baseline_episode(pipeline, policy):
+    root = pipeline["root"]
+    p = run_cli("episode", "--task", "collect", "--seed", 1, "--policy", policy, *TINY, *SPLAT_TINY, *PLAN_TINY,
+                "--record", root / f"{policy}.rrd")
+    s = json.loads((root / f"{policy}.json").read_text())
+    assert s["policy"] == policy and s["checkpoint"] is None
+
+
+def test_bad_inputs(pipeline, tmp_path):
+    p = run_cli("episode", "--task", "fold", check=False)
+    assert p.returncode == 2 and "task.name" in p.stderr and "Traceback" not in p.stderr
+    p = run_cli("splat", tmp_path / "missing", check=False)
+    assert p.returncode == 2 and "not found" in p.stderr
+    p = run_cli("compare", pipeline["root"] / "runA", tmp_path, "--data", pipeline["gs"], check=False)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    p = run_cli("rollout", pipeline["root"] / "runA", "--data", pipeline["gs"], "--episode", 99, check=False)
+    assert p.returncode == 2 and "episode 99" in p.stderr
