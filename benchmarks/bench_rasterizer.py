@@ -1,10 +1,11 @@
 """Forward + backward time of the sparse rasterizer vs the dense reference, and of SSIM.
 
-    python benchmarks/bench_rasterizer.py [--repeats 10] [--threads 0]
+    python benchmarks/bench_rasterizer.py [--repeats 10] [--threads 1,2]
 
 Scene: a pile-like cloud of Gaussians (centres within ~4 cm of (0.5, 0, 0.01), std 2-6 mm, the sizes a
 fit of 1 cm cubes produces) seen by 4 cameras at 0.5 m, elevation 60 deg, fov 40 deg, 128 x 128.
-Times are wall-clock minima over the repeats (the machine may be shared; minima are the most stable).
+Times are wall-clock minima (and medians) over the repeats, for each torch intra-op thread count
+given; on a shared 2-core machine the 2-thread numbers can stall when another process holds a core.
 """
 
 from __future__ import annotations
@@ -67,38 +68,30 @@ def timeit(f, repeats):
     return min(ts), float(np.median(ts))
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--dense-repeats", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = leave the default)")
-    args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+def run(threads: int, repeats: int, dense_repeats: int) -> None:
+    torch.set_num_threads(threads)
     res, V = 128, 4
-    cams = cameras(V, res)
-    vm, K = cameras_to_tensors(cams)
+    vm, K = cameras_to_tensors(cameras(V, res))
     bg = torch.full((V, res, res, 3), 0.4)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; {V} views at {res}x{res}; "
-          f"min (median) of the repeats")
+    print(f"--- {torch.get_num_threads()} thread(s); {V} views at {res}x{res}; min (median) of the repeats")
 
     g300 = pile(300)
     out = fwd_bwd(render, g300, vm, K, res, bg)
     ref = fwd_bwd(render_dense, g300, vm, K, res, bg)
     err = float((out.rgb - ref.rgb).detach().abs().max())
-    sp, sp_med = timeit(lambda: fwd_bwd(render, g300, vm, K, res, bg), args.repeats)
-    de, de_med = timeit(lambda: fwd_bwd(render_dense, g300, vm, K, res, bg), args.dense_repeats)
+    sp, sp_med = timeit(lambda: fwd_bwd(render, g300, vm, K, res, bg), repeats)
+    de, de_med = timeit(lambda: fwd_bwd(render_dense, g300, vm, K, res, bg), dense_repeats)
     with torch.no_grad():
-        fw, fw_med = timeit(lambda: render(g300, vm, K, res, res, background_rgb=bg), args.repeats)
+        fw, _ = timeit(lambda: render(g300, vm, K, res, res, background_rgb=bg), repeats)
     print(f"N=300   sparse fwd+bwd {sp * 1e3:8.1f} ms ({sp_med * 1e3:.1f})   fwd only {fw * 1e3:.1f} ms   "
-          f"pairs {out.num_pairs}  ({sp / max(out.num_pairs, 1) * 1e9:.0f} ns/pair)")
+          f"{out.num_pairs} pairs ({sp / max(out.num_pairs, 1) * 1e9:.0f} ns/pair)")
     print(f"N=300   dense  fwd+bwd {de * 1e3:8.1f} ms ({de_med * 1e3:.1f})")
-    print(f"N=300   speed-up dense/sparse = {de / sp:.1f}x   (max |rgb diff| {err:.2e})")
+    print(f"N=300   speed-up dense/sparse = {de / sp:.1f}x   (max |rgb sparse - dense| {err:.1e})")
 
     g1000 = pile(1000, seed=1)
     out = fwd_bwd(render, g1000, vm, K, res, bg)
-    s1, s1_med = timeit(lambda: fwd_bwd(render, g1000, vm, K, res, bg), args.repeats)
-    print(f"N=1000  sparse fwd+bwd {s1 * 1e3:8.1f} ms ({s1_med * 1e3:.1f})   pairs {out.num_pairs}  "
+    s1, s1_med = timeit(lambda: fwd_bwd(render, g1000, vm, K, res, bg), repeats)
+    print(f"N=1000  sparse fwd+bwd {s1 * 1e3:8.1f} ms ({s1_med * 1e3:.1f})   {out.num_pairs} pairs "
           f"({s1 / max(out.num_pairs, 1) * 1e9:.0f} ns/pair)")
 
     x = torch.rand(V, res, res, 3)
@@ -108,8 +101,19 @@ def main():
         yy = y.clone().requires_grad_(True)
         (1 - ssim_hwc(x, yy)).backward()
 
-    ss, ss_med = timeit(ssim_fb, args.repeats)
-    print(f"SSIM fwd+bwd on {V}x3x{res}x{res}: {ss * 1e3:.1f} ms ({ss_med * 1e3:.1f})")
+    ss, ss_med = timeit(ssim_fb, repeats)
+    print(f"SSIM    fwd+bwd on {V}x3x{res}x{res}: {ss * 1e3:.1f} ms ({ss_med * 1e3:.1f})")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--dense-repeats", type=int, default=2)
+    ap.add_argument("--threads", default="1,2", help="comma-separated torch thread counts to measure")
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}")
+    for t in [int(x) for x in args.threads.split(",") if x.strip()]:
+        run(t, args.repeats, args.dense_repeats)
 
 
 if __name__ == "__main__":

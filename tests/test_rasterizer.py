@@ -16,6 +16,15 @@ from workbench.perception.ssim import ssim, ssim_hwc, ssim_map
 TARGET = np.array([0.5, 0.0, 0.0])
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small ops: one intra-op thread is as fast and does not stall when other jobs share the cores."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def make_cameras(n: int, res: int, dist: float = 0.5, elev_deg: float = 60.0, fov: float = 40.0, width=None):
     cams = []
     w = width or res
@@ -165,7 +174,7 @@ def _finite_grads(out, params):
     return all(gr is None or bool(torch.isfinite(gr).all()) for gr in grads)
 
 
-@pytest.mark.parametrize("case", ["empty", "behind", "at_camera", "tiny", "huge", "transparent", "offscreen"])
+@pytest.mark.parametrize("case", ["empty", "behind", "at_camera", "tiny", "huge", "transparent", "faint", "offscreen"])
 def test_degenerate_inputs_are_nan_free(case):
     cams = make_cameras(2, 16)
     vm, K = cameras_to_tensors(cams)
@@ -183,6 +192,8 @@ def test_degenerate_inputs_are_nan_free(case):
         g = g.replace(scales=torch.full((10, 3), 10.0))
     elif case == "transparent":
         g = g.replace(opacities=torch.zeros(10))
+    elif case == "faint":  # culled by no test but below 1/255 at every pixel centre
+        g = g.replace(opacities=torch.full((10,), 0.0045), scales=torch.full((10, 3), 1e-5))
     elif case == "offscreen":
         g = g.replace(means=g.means + torch.tensor([0.0, 0.0, 5.0]))
     params = {k: v.clone().requires_grad_(True) for k, v in g.tensors().items()}
@@ -193,11 +204,26 @@ def test_degenerate_inputs_are_nan_free(case):
         assert torch.isfinite(t).all()
     assert _finite_grads(out, params)
     if case in ("empty", "behind", "transparent", "offscreen"):
-        assert torch.allclose(out.rgb, bg) and torch.allclose(out.depth, bgd) and float(out.alpha.detach().abs().max()) == 0
+        assert torch.allclose(out.rgb, bg) and torch.allclose(out.depth, bgd)
+        assert float(out.alpha.detach().abs().max()) == 0
     dense = render_dense(Gaussians(**g.tensors()), vm, K, 16, 16, bg, bgd)
     assert torch.isfinite(dense.rgb).all()
     if case not in ("at_camera",):
         assert torch.allclose(out.rgb, dense.rgb, atol=1e-5)
+
+
+def test_every_candidate_pair_below_threshold():
+    """A faint point-like Gaussian on a pixel corner: candidates exist but none reaches 1/255."""
+    cam = make_cameras(1, 16)[0]  # principal point (8, 8) is a pixel corner
+    vm, K = cameras_to_tensors([cam])
+    p = cam.world_from_camera[:3, 3] + 0.5 * cam.world_from_camera[:3, 2]  # on the optical axis
+    params = dict(means=torch.tensor(p[None], dtype=torch.float32), quats=torch.tensor([[1.0, 0, 0, 0]]),
+                  scales=torch.full((1, 3), 1e-6), opacities=torch.tensor([0.008]), colors=torch.ones(1, 3))
+    params = {k: v.requires_grad_(True) for k, v in params.items()}
+    out = render(Gaussians(**params), vm, K, 16, 16, torch.full((1, 16, 16, 3), 0.5))
+    assert out.num_pairs == 0 and float(out.alpha.detach().abs().max()) == 0
+    assert torch.allclose(out.rgb, torch.full_like(out.rgb, 0.5))
+    assert _finite_grads(out, params)
 
 
 # ------------------------------------------------------------------------------------------ SSIM

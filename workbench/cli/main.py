@@ -203,6 +203,59 @@ def episode(
         "recording": rec_path, "summary": str(sum_path)})
 
 
+@app.command("eval")
+@stage
+def eval_cmd(
+    task: str = typer.Option(None, help="task.name: collect | split | redistribute"),
+    trials: int = typer.Option(None, help="eval.trials (trial i uses task seed eval.seed_offset + i)"),
+    checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
+    policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic"),
+    recipe: Path = RecipeOpt,
+    sets: list[str] = SetOpt,
+    workers: int = typer.Option(None, help="eval.workers (parallel trials)"),
+    resume: bool = typer.Option(None, "--resume/--no-resume", help="eval.resume (skip seeds already in trials.jsonl)"),
+    record_dir: Path = typer.Option(None, "--record-dir", help="eval.record_dir (one .rrd per trial)"),
+    out: Path = typer.Option(None, help="eval.out (result directory; {task} and {policy} are filled in)"),
+):
+    """Run N evaluation episodes; write trials.jsonl, config.toml and summary.json to OUT."""
+    from workbench.evaluation.eval import evaluate
+
+    r = resolve(recipe, sets, "eval", task=dict(name=task),
+                episode=dict(checkpoint=str(checkpoint) if checkpoint else None, policy=policy),
+                eval=dict(trials=trials, workers=workers, resume=resume,
+                          record_dir=str(record_dir) if record_dir else None, out=str(out) if out else None))
+    s = evaluate(r, r.episode.checkpoint or None, r.episode.policy, r.eval.out, r.eval.trials, r.eval.workers,
+                 r.eval.resume, r.eval.record_dir or None)
+
+    def ci(v):
+        return f"[{v[0]:.4g}, {v[1]:.4g}]" if v else "-"
+
+    title = f"eval {s['task']} ({s['policy']}{', ' + s['checkpoint'] if s['checkpoint'] else ''}): " \
+            f"{s['successes']}/{s['n']} solved"
+    echo_kv(title, {
+        "success_rate": s["success_rate"], "success_ci": ci(s["success_ci"]),
+        "state_error_m": s["state_error_mean"], "state_error_ci": ci(s["state_error_ci"]),
+        "fraction_in_target": s["fraction_in_target_mean"], "pushes_mean": s["steps_mean"],
+        "s_per_trial": s["time_per_trial_s"], "median_plan_s": s["plan_s_median"],
+        "errors": len(s["errors"]), "complete": s["complete"], "summary": f"{s['out']}/summary.json"})
+
+
+@app.command("report")
+@stage
+def report_cmd(
+    results: list[Path] = typer.Argument(..., help="result directories of `workbench eval` (or folders of them)"),
+    out: Path = typer.Option(..., "--out", help="report directory (report.md and one PNG per ablation sweep)"),
+):
+    """Tables I/II (success rate, state error) and ablation plots from evaluation results."""
+    from workbench.evaluation.report import report
+
+    path = report(list(results), out)
+    import re
+
+    pngs = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", path.read_text())
+    echo_kv(f"report {path}", {"results": len(results), "plots": ", ".join(pngs) or "-"})
+
+
 @app.command("recipe")
 @stage
 def show_recipe(

@@ -13,12 +13,14 @@ class SplatConfig:
     workers: int = spec(1, ge=1, le=64)
     resume: bool = False
     num_points: int = spec(300, ge=1, help="M: farthest-point-sampled initial Gaussians")
-    iters_cold: int = spec(150, ge=0)
-    iters_warm: int = spec(40, ge=0)
+    iters_cold: int = spec(100, ge=0, help="cold-fit Adam iterations (PSNR plateaus: +0.2 dB from 100 to 150)")
+    iters_warm: int = spec(40, ge=0, help="warm-start iterations (init = Z_{t-1})")
     ssim_weight: float = spec(0.2, ge=0.0, le=1.0, help="beta in L1 + beta (1 - SSIM)")
     depth_weight: float = spec(1.0, ge=0.0)
     min_opacity: float = spec(0.05, ge=0.0, le=1.0, help="drop Gaussians less opaque than this")
 
+    threads: int = spec(1, ge=0, le=64, help="torch intra-op threads during a fit (0 = leave as is); the fit's ops "
+                        "are small, and one thread avoids stalls when other processes share the cores")
     # ---- point cloud (lift, crop, table removal, outliers)
     table_height: float = spec(0.002, ge=0.0, help="points below this height (m) are the table and are removed")
     max_height: float = spec(0.1, gt=0.0, help="points above this height (m) are cropped away")
@@ -26,15 +28,15 @@ class SplatConfig:
     outlier_std: float = spec(2.0, gt=0.0, help="open3d statistical outlier removal: std ratio")
     # ---- initialisation
     init_opacity: float = spec(0.7, gt=0.0, lt=1.0)
-    init_scale_factor: float = spec(0.5, gt=0.0, help="isotropic std = this x mean distance to 3 nearest samples")
+    init_scale_factor: float = spec(0.3, gt=0.0, help="isotropic std = this x mean distance to 3 nearest samples")
     max_scale: float = spec(0.02, gt=0.0, help="upper bound on every std (m) during the fit")
     # ---- optimiser (Adam; per-step sizes for a ~0.3 m scene and a ~100-iteration schedule)
-    lr_means: float = spec(3e-4, ge=0.0, help="metres per step")
-    lr_scales: float = spec(0.02, ge=0.0, help="on log-std")
+    lr_means: float = spec(6e-4, ge=0.0, help="metres per step")
+    lr_scales: float = spec(0.05, ge=0.0, help="on log-std")
     lr_quats: float = spec(0.01, ge=0.0)
     lr_opacities: float = spec(0.05, ge=0.0, help="on opacity logits")
-    lr_colors: float = spec(0.01, ge=0.0)
-    lr_final_ratio: float = spec(0.1, gt=0.0, le=1.0, help="learning rates decay exponentially to this fraction")
+    lr_colors: float = spec(0.03, ge=0.0)
+    lr_final_ratio: float = spec(0.3, gt=0.0, le=1.0, help="learning rates decay exponentially to this fraction")
     crop_margin: int = spec(16, ge=-1, help="losses on a per-view box around the material, this many pixels "
                             "wider (covers footprints, motion and the SSIM window); -1 = whole images")
     depth_unit: float = spec(0.01, gt=0.0, help="depth residuals are divided by this (m) before the L1")

@@ -236,14 +236,26 @@ def crop_boxes(points: np.ndarray, cameras: list[PinholeCamera], margin: int) ->
     return h, w, corners
 
 
-def _crop(x: torch.Tensor, h: int, w: int, corners) -> torch.Tensor:
-    """(V, H, W, ...) -> (V, h, w, ...) with a per-view top-left corner."""
-    return torch.stack([x[v, i : i + h, j : j + w] for v, (i, j) in enumerate(corners)])
+def _crop_index(H: int, W: int, h: int, w: int, corners, device) -> torch.Tensor:
+    """Flat pixel indices (V*h*w,) into (V*H*W) of the per-view (h, w) boxes at ``corners``."""
+    i = torch.arange(h, device=device)[:, None]
+    j = torch.arange(w, device=device)[None, :]
+    return torch.cat([((v * H + i0 + i) * W + j0 + j).reshape(-1) for v, (i0, j0) in enumerate(corners)])
+
+
+def _crop(x: torch.Tensor, idx: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(V, H, W, ...) -> (V, h, w, ...) by one gather (a cheap backward pass)."""
+    V, H, W = x.shape[:3]
+    rest = x.shape[3:]
+    return x.reshape(V * H * W, *rest).index_select(0, idx).reshape(V, h, w, *rest)
+
+
+PSNR_MAX = 100.0  # reported for a perfect match (keeps the metrics JSON-safe)
 
 
 def _psnr(a: torch.Tensor, b: torch.Tensor) -> float:
     mse = float(((a - b) ** 2).mean())
-    return float("inf") if mse <= 0 else 10.0 * math.log10(1.0 / mse)
+    return PSNR_MAX if mse <= 10 ** (-PSNR_MAX / 10) else 10.0 * math.log10(1.0 / mse)
 
 
 def _check_inputs(rgb, depth, cameras, background):
@@ -268,9 +280,9 @@ def _check_inputs(rgb, depth, cameras, background):
         if brgb.shape != rgb.shape or bdepth.shape != depth.shape:
             raise DataError(f"background shapes {brgb.shape}, {bdepth.shape} do not match the frame {rgb.shape}")
     if rgb.dtype != np.uint8:
-        if not np.isfinite(rgb).all():
-            raise DataError("rgb contains non-finite values")
-        rgb = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+        if not np.issubdtype(rgb.dtype, np.integer) or rgb.min() < 0 or rgb.max() > 255:
+            raise DataError(f"rgb must be uint8 (0-255), got {rgb.dtype}")
+        rgb = rgb.astype(np.uint8)
     return rgb, depth.astype(np.float32)
 
 
@@ -283,7 +295,7 @@ def prune(g: Gaussians, cfg: SplatConfig, bounds) -> Gaussians:
         & (m[:, 0] >= x0) & (m[:, 0] <= x1) & (m[:, 1] >= y0) & (m[:, 1] <= y1)
     )
     for t in g.tensors().values():
-        keep &= torch.isfinite(t).reshape(t.shape[0], -1).all(1)
+        keep &= torch.isfinite(t).flatten(1).all(1) if t.dim() > 1 else torch.isfinite(t)
     return g.index(keep)
 
 
@@ -306,6 +318,17 @@ def fit_frame(
     ``seconds``.
     ``on_iter(i, {"loss", "l1", "ssim", "depth_l1"})`` is called after every iteration.
     """
+    threads = torch.get_num_threads()
+    if cfg.threads > 0 and cfg.threads != threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, device)
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
+def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, device):
     t_start = time.perf_counter()
     rgb, depth = _check_inputs(rgb, depth, cameras, background)
     V, H, W = depth.shape
@@ -380,9 +403,10 @@ def fit_frame(
     if cfg.crop_margin >= 0 and len(g0) > 0:
         anchor = np.concatenate([pts, g0.means.detach().cpu().numpy().astype(np.float64)])
         H_, W_, corners = crop_boxes(anchor, cameras, cfg.crop_margin)
-    tgt_c = _crop(target, H_, W_, corners)
-    od_c = _crop(obs_depth, H_, W_, corners)
-    dm_c = _crop(dmask, H_, W_, corners)
+    cidx = _crop_index(H, W, H_, W_, corners, dev)
+    tgt_c = _crop(target, cidx, H_, W_)
+    od_c = _crop(obs_depth, cidx, H_, W_)
+    dm_c = _crop(dmask, cidx, H_, W_)
     n_dm_c = max(float(dm_c.sum()), 1.0)
 
     # ---- optimise
@@ -395,12 +419,12 @@ def fit_frame(
         beta = cfg.ssim_weight
         for i in range(iters):
             out = render(params.gaussians(), viewmats, Ks, W, H, bg_rgb_t, bg_depth_t)
-            rgb_c = _crop(out.rgb, H_, W_, corners)
+            rgb_c = _crop(out.rgb, cidx, H_, W_)
             l1 = (rgb_c - tgt_c).abs().mean()
             loss = (1.0 - beta) * l1
             ss = ssim_hwc(rgb_c, tgt_c) if beta > 0 else torch.ones((), dtype=dt)
             loss = loss + beta * (1.0 - ss)
-            dl = ((_crop(out.depth, H_, W_, corners) - od_c).abs() * dm_c).sum() / n_dm_c
+            dl = ((_crop(out.depth, cidx, H_, W_) - od_c).abs() * dm_c).sum() / n_dm_c
             if cfg.depth_weight > 0:
                 loss = loss + cfg.depth_weight * dl / cfg.depth_unit
             opt.zero_grad(set_to_none=True)

@@ -50,9 +50,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from workbench.geometry import PinholeCamera
-from workbench.perception.gaussians import Gaussians, quat_to_matrix
+from workbench.perception.gaussians import Gaussians
 
 EPS2D = 0.3
 NEAR_PLANE = 0.01
@@ -265,6 +266,7 @@ class _Composite(torch.autograd.Function):
         return out, T
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g_out, g_T):
         table, czk, inst, pix, dx, dy, alpha, raw, log_t_excl, w, cnt, T = ctx.saved_tensors
         dt, dev = table.dtype, table.device

@@ -1,0 +1,239 @@
+"""Evaluation: interval statistics, `workbench eval` (trials.jsonl, summary.json, resume) and
+`workbench report` (Tables I/II, ablation plot, generalisation table) on tiny settings.
+
+Trials use the heuristic / random baselines (no checkpoint) on a 12-cube pile seen by two 32x32
+cameras, with one push per episode: a few seconds per trial.
+"""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.errors import DataError
+from workbench.evaluation.eval import read_trials, summarize
+from workbench.evaluation.report import report
+from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
+from workbench.recipe import load_recipe
+
+from .conftest import TINY, run_cli
+
+EVAL_TINY = [*TINY, "--set", "cameras.width=32", "--set", "cameras.height=32", "--set", "splat.num_points=30",
+             "--set", "splat.iters_cold=5", "--set", "splat.iters_warm=2", "--set", "episode.max_pushes=1"]
+OFFSET = 1_000_000
+SUMMARY_KEYS = ("n", "success_rate", "success_ci", "state_error_mean", "state_error_ci", "fraction_in_target_mean",
+                "steps_mean", "time_per_trial_s", "plan_s_median", "task", "policy", "checkpoint", "label", "sweep")
+
+
+# ---------------------------------------------------------------------------- statistics
+
+
+@pytest.mark.parametrize("k, n, lo, hi", [
+    (8, 10, 0.4902, 0.9433),
+    (0, 10, 0.0, 0.2775),
+    (10, 10, 0.7225, 1.0),
+    (50, 100, 0.4038, 0.5962),
+    (1, 20, 0.0089, 0.2361),
+])
+def test_wilson_known_values(k, n, lo, hi):
+    a, b = wilson_interval(k, n)
+    assert a == pytest.approx(lo, abs=6e-4) and b == pytest.approx(hi, abs=6e-4)
+    assert 0.0 <= a <= k / n <= b <= 1.0
+
+
+def test_wilson_edge_cases():
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    lo, hi = wilson_interval(3, 7)
+    lo2, hi2 = wilson_interval(4, 7)
+    assert lo == pytest.approx(1 - hi2) and hi == pytest.approx(1 - lo2)  # symmetric in k <-> n - k
+    assert wilson_interval(8, 10, 0.99)[0] < 0.4902  # wider at 99 %
+    with pytest.raises(ValueError):
+        wilson_interval(11, 10)
+
+
+def test_bootstrap_interval():
+    x = np.random.default_rng(3).exponential(0.01, size=40)
+    a = bootstrap_mean_interval(x, seed=0)
+    assert a == bootstrap_mean_interval(x, seed=0)  # seeded: the same trials give the same interval
+    assert a != bootstrap_mean_interval(x, seed=1)
+    assert a[0] < x.mean() < a[1]
+    assert bootstrap_mean_interval([0.02], seed=0) == (0.02, 0.02)
+    assert bootstrap_mean_interval([0.5, 0.5, 0.5]) == (0.5, 0.5)
+    y = np.random.default_rng(0).normal(0.0, 1.0, size=400)  # close to the normal interval for large n
+    lo, hi = bootstrap_mean_interval(y, samples=4000)
+    assert (hi - lo) == pytest.approx(2 * 1.96 * y.std(ddof=1) / 20, rel=0.15)
+    with pytest.raises(ValueError):
+        bootstrap_mean_interval([])
+
+
+def _record(seed, success, err, plan=(0.1,)):
+    return {"trial": seed - OFFSET, "seed": seed, "task": "collect", "policy": "mpc", "success": success,
+            "fraction_in_target": 1.0 if success else 0.5, "state_error": err, "steps": len(plan), "wall_s": 2.0,
+            "plan_s": list(plan), "checkpoint": "ck"}
+
+
+def test_summarize_and_sweep_fields():
+    r = load_recipe(overrides=["task.name=collect", "eval.sweep_name=views", "eval.sweep_value=3",
+                               "eval.label=ours"])
+    recs = [_record(OFFSET + i, i < 8, 0.001 * (i + 1), plan=(0.1, 0.3)) for i in range(10)]
+    recs.append({"trial": 10, "seed": OFFSET + 10, "task": "collect", "policy": "mpc", "error": "PhysicsError: x"})
+    s = summarize(recs, r, "ck", 11)
+    assert s["n"] == 10 and s["successes"] == 8 and s["errors"] == [OFFSET + 10] and s["complete"]
+    assert s["success_ci"] == pytest.approx([0.4902, 0.9433], abs=6e-4)
+    assert s["state_error_mean"] == pytest.approx(0.0055)
+    assert s["state_error_ci"][0] < 0.0055 < s["state_error_ci"][1]
+    assert s["plan_s_median"] == pytest.approx(0.2) and s["time_per_trial_s"] == 2.0 and s["steps_mean"] == 2.0
+    assert s["sweep"] == {"name": "views", "value": 3.0} and s["label"] == "ours" and s["checkpoint"] == "ck"
+    json.dumps(s)
+
+
+def test_read_trials_repairs_and_rejects(tmp_path):
+    p = tmp_path / "trials.jsonl"
+    a, b = json.dumps({"seed": 1, "x": 1}), json.dumps({"seed": 2})
+    p.write_text(f"{a}\n\n{a}\n{b}\n" + b[:5])  # blank line, repeated seed, truncated tail
+    recs, dirty = read_trials(p)
+    assert [r["seed"] for r in recs] == [1, 2] and dirty
+    p.write_text(f"{a}\n{b}\n")
+    assert read_trials(p) == ([{"seed": 1, "x": 1}, {"seed": 2}], False)
+    p.write_text(f"{a}\n{b[:5]}\n")  # a cut line that still got its newline is the last one: dropped
+    assert [r["seed"] for r in read_trials(p)[0]] == [1]
+    p.write_text(f"{b[:5]}\n{a}\n")  # corruption in the middle is not an interrupted write
+    with pytest.raises(DataError, match="line 1"):
+        read_trials(p)
+
+
+# ---------------------------------------------------------------------------- workbench eval
+
+
+@pytest.fixture(scope="module")
+def evals(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    p = run_cli("eval", "--task", "collect", "--trials", 2, "--policy", "heuristic", *EVAL_TINY, "--out", root / "heur")
+    return {"root": root, "heur": root / "heur", "stdout": p.stdout}
+
+
+def _lines(d: Path) -> list[dict]:
+    return [json.loads(x) for x in (d / "trials.jsonl").read_text().splitlines()]
+
+
+def test_eval_outputs(evals):
+    d = evals["heur"]
+    lines = _lines(d)
+    assert [x["seed"] for x in lines] == [OFFSET, OFFSET + 1] and [x["trial"] for x in lines] == [0, 1]
+    assert all(x["policy"] == "heuristic" and x["task"] == "collect" and x["steps"] == 1 for x in lines)
+    s = json.loads((d / "summary.json").read_text())
+    for k in SUMMARY_KEYS:
+        assert k in s, k
+    assert s["n"] == 2 and s["task"] == "collect" and s["policy"] == "heuristic" and s["checkpoint"] is None
+    assert s["complete"] and s["sweep"] is None and s["steps_mean"] == 1.0 and s["time_per_trial_s"] > 0
+    lo, hi = s["success_ci"]
+    assert 0.0 <= lo <= s["success_rate"] <= hi <= 1.0
+    assert s["state_error_ci"][0] <= s["state_error_mean"] <= s["state_error_ci"][1]
+    cfg = load_recipe(d / "config.toml")
+    assert cfg.episode.policy == "heuristic" and cfg.eval.trials == 2 and cfg.sim.num_particles == 12
+    assert "eval collect (heuristic): " in evals["stdout"] and "success_ci" in evals["stdout"]
+
+
+def test_eval_resume_after_truncated_line(evals, tmp_path):
+    d = tmp_path / "resumed"
+    shutil.copytree(evals["heur"], d)
+    first, second = (d / "trials.jsonl").read_text().splitlines(True)
+    (d / "trials.jsonl").write_text(first + second[: len(second) // 2])  # killed while writing trial 1
+    run_cli("eval", "--task", "collect", "--trials", 3, "--policy", "heuristic", *EVAL_TINY, "--out", d,
+            "--resume", "--workers", 2)
+    lines = _lines(d)
+    assert sorted(x["seed"] for x in lines) == [OFFSET, OFFSET + 1, OFFSET + 2]  # each once, none lost
+    redone = next(x for x in lines if x["seed"] == OFFSET + 1)
+    orig = json.loads(second)
+    assert redone["state_error"] == orig["state_error"] and redone["log"][0]["push"] == orig["log"][0]["push"]
+    s = json.loads((d / "summary.json").read_text())
+    assert s["n"] == 3 and s["seeds"] == [OFFSET, OFFSET + 1, OFFSET + 2] and s["workers"] == 2
+    # a complete evaluation resumed again runs nothing and stays as it is
+    before = (d / "trials.jsonl").read_text()
+    run_cli("eval", "--task", "collect", "--trials", 3, "--policy", "heuristic", *EVAL_TINY, "--out", d, "--resume")
+    assert (d / "trials.jsonl").read_text() == before
+
+
+def test_eval_refuses_to_mix(evals):
+    d = evals["heur"]
+    p = run_cli("eval", "--task", "collect", "--trials", 2, "--policy", "heuristic", *EVAL_TINY, "--out", d,
+                check=False)
+    assert p.returncode == 2 and "--resume" in p.stderr and "Traceback" not in p.stderr
+    p = run_cli("eval", "--task", "collect", "--trials", 2, "--policy", "random", *EVAL_TINY, "--out", d,
+                "--resume", check=False)
+    assert p.returncode == 2 and "different recipe" in p.stderr and "Traceback" not in p.stderr
+
+
+@pytest.fixture(scope="module")
+def random_eval(evals):
+    d = evals["root"] / "rand"
+    run_cli("eval", "--task", "split", "--trials", 1, "--policy", "random", *EVAL_TINY, "--out", d,
+            "--set", "eval.label=random pushes", "--record-dir", evals["root"] / "rrd")
+    return d
+
+
+def test_eval_label_and_recordings(evals, random_eval):
+    s = json.loads((random_eval / "summary.json").read_text())
+    assert s["label"] == "random pushes" and s["task"] == "split" and s["n"] == 1
+    rrds = sorted((evals["root"] / "rrd").glob("*.rrd"))
+    assert [p.name for p in rrds] == [f"split-trial0000-seed{OFFSET}.rrd"]
+    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrds[0])],
+                       capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr
+
+
+# ---------------------------------------------------------------------------- workbench report
+
+
+def _fake_result(root: Path, name: str, task: str, overrides: list[str], k: int, n: int) -> Path:
+    """A result directory as `workbench eval` writes it, from made-up trial records."""
+    r = load_recipe(overrides=[f"task.name={task}", *overrides])
+    recs = [_record(OFFSET + i, i < k, 0.002 + 0.001 * i) for i in range(n)]
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "summary.json").write_text(json.dumps(summarize(recs, r, "ck", n)))
+    return d
+
+
+def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
+    sweep = [_fake_result(tmp_path, f"views-{v}-{t}", t, ["eval.sweep_name=views", f"eval.sweep_value={v}"], k, 4)
+             for v, k in ((1, 1), (2, 3)) for t in ("collect", "split")]
+    shapes = [_fake_result(tmp_path, f"shape-{s}", "collect", ["eval.sweep_name=shape", f"eval.sweep_value={i}",
+                                                                f"eval.label={s}"], 2, 3)
+              for i, s in enumerate(("sphere", "capsule"))]
+    out = tmp_path / "report"
+    p = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, "--out", out)
+    md = (out / "report.md").read_text()
+    assert "views.png" in p.stdout
+    assert "## Table I" in md and "## Table II" in md
+    t1 = md.split("## Table I")[1].split("## Table II")[0]
+    t2 = md.split("## Table II")[1].split("##")[0]
+    assert "| Method | Collection | Splitting | Redistributing |" in t1
+    heur = next(line for line in t1.splitlines() if line.startswith("| heuristic |"))
+    s = json.loads((evals["heur"] / "summary.json").read_text())
+    lo, hi = s["success_ci"]
+    assert f"{s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] (2)" in heur and heur.endswith("| – | – |")
+    assert "| random pushes | – |" in t1 and "(1) | – |" in t1
+    assert f"{s['state_error_mean']:.4f} [" in t2 and "views" not in t1 + t2  # sweeps stay out of Tables I/II
+    png = out / "views.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    assert "![views](views.png)" in md and "| 1 | 0.25 [" in md and "| 2 | 0.75 [" in md
+    gen = md.split("## Generalisation")[1]
+    assert "| sphere | 0.67 [" in gen and "| capsule | 0.67 [" in gen
+    assert not (out / "shape.png").exists()
+
+
+def test_report_bad_input(tmp_path):
+    with pytest.raises(DataError, match="not found"):
+        report([tmp_path / "missing"], tmp_path / "r")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "summary.json").write_text("{not json")
+    with pytest.raises(DataError, match="malformed"):
+        report([tmp_path / "bad"], tmp_path / "r")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match="no summary.json"):
+        report([tmp_path / "empty"], tmp_path / "r2")

@@ -1,0 +1,389 @@
+"""Evaluation trials: ``workbench eval`` runs N closed-loop episodes and summarises them.
+
+Trial ``i`` runs :func:`~workbench.planning.episode.run_episode` on the task with seed
+``eval.seed_offset + i`` (``task.seed`` of the recipe is ignored). Outputs in ``out_dir``:
+
+``config.toml``
+    the resolved recipe (with ``episode.checkpoint`` / ``episode.policy`` as run).
+``trials.jsonl``
+    one JSON object per finished trial (the episode summary plus ``trial``), appended, flushed
+    and fsynced as each trial finishes. ``--resume`` reads it back, drops a truncated last line
+    (an interrupted write) and runs only the seeds not yet present, so an interrupted evaluation
+    continued with ``--resume`` neither loses nor duplicates a trial. A directory evaluated with a
+    different recipe (sim, cameras, task, splat, plan, episode, seed offset) or checkpoint is
+    refused.
+``summary.json``
+    ``n``, success rate with its Wilson interval, mean state error with a seeded percentile
+    bootstrap interval, mean fraction in target, mean pushes, mean wall time per trial, median
+    planning time per push, task, policy, checkpoint id, and the ``label`` / ``sweep`` of the
+    recipe's ``[eval]`` section (read by ``workbench report``).
+
+Seeds: the evaluation seed set ``{seed_offset + i}`` (default offset 1,000,000) is disjoint from
+the training data. Training data come only from ``workbench collect``, whose episode ``e`` draws
+its pile and pushes from ``np.random.default_rng([collect.seed, e])``; an evaluation task draws its
+pile and target from ``np.random.default_rng([seed, 7919])`` (:func:`workbench.sim.tasks.make_task`)
+and the baselines' randomness from ``default_rng([seed, 104729])``. These are different seeding
+streams: an evaluation pile could only repeat a training pile if a collection had
+``collect.seed = seed_offset + i`` *and* an episode index of 7919 — with the default offset no
+recipe in ``recipes/`` comes anywhere near (collection seeds 0 and 1, at most a few hundred episodes).
+
+Trials run in this process (``workers = 1``) or in a spawn :class:`ProcessPoolExecutor` with one
+torch thread per worker. Results are identical either way: each trial builds a fresh simulator
+and depends only on the recipe, the checkpoint and its seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from workbench.errors import ConfigError, DataError, WorkbenchError
+from workbench.evaluation.config import OUT_FIELDS
+from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
+from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
+
+TRIALS_FILE = "trials.jsonl"
+SUMMARY_FILE = "summary.json"
+POLICIES = ("mpc", "random", "heuristic")
+
+
+# ---------------------------------------------------------------------------- paths and seeds
+
+
+def trial_seeds(seed_offset: int, trials: int) -> list[int]:
+    """The task seeds of an evaluation: trial i uses ``seed_offset + i``."""
+    return [seed_offset + i for i in range(trials)]
+
+
+def format_out(out: str | Path, recipe, policy: str | None = None) -> Path:
+    """Fill ``{task}``, ``{policy}``, ``{label}``, ``{sweep_name}`` in an ``eval.out`` path."""
+    values = {"task": recipe.task.name, "policy": policy or recipe.episode.policy, "label": recipe.eval.label,
+              "sweep_name": recipe.eval.sweep_name}
+    try:
+        return Path(str(out).format(**values))
+    except (KeyError, IndexError, ValueError) as e:
+        raise ConfigError(f"eval.out {str(out)!r}: bad placeholder ({e}); known: {', '.join(OUT_FIELDS)}") from None
+
+
+def trial_record_path(record_dir: str | Path, task: str, trial: int, seed: int) -> Path:
+    return Path(record_dir) / f"{task}-trial{trial:04d}-seed{seed}.rrd"
+
+
+# ---------------------------------------------------------------------------- trials.jsonl
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def read_trials(path: Path) -> tuple[list[dict], bool]:
+    """Read ``trials.jsonl``: ``(records, needs_rewrite)``.
+
+    A last line that is not valid JSON (a write cut short) is dropped, as are blank lines and
+    repeated seeds (the first record of a seed wins); ``needs_rewrite`` says whether anything
+    was dropped. A malformed line before the last raises :class:`DataError`.
+    """
+    if not path.exists():
+        return [], False
+    lines = path.read_bytes().split(b"\n")
+    dropped = bool(lines[-1].strip())  # bytes after the last newline: an unfinished line
+    lines = lines[:-1]
+    records, seeds = [], set()
+    for j, raw in enumerate(lines):
+        if not raw.strip():
+            dropped = True
+            continue
+        try:
+            rec = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            if j == len(lines) - 1 and not dropped:
+                dropped = True
+                continue
+            raise DataError(f"{path}: line {j + 1} is not JSON; remove it to resume") from None
+        if not isinstance(rec, dict) or not isinstance(rec.get("seed"), int):
+            raise DataError(f"{path}: line {j + 1} is not a trial record (no integer 'seed')")
+        if rec["seed"] in seeds:
+            dropped = True
+            continue
+        seeds.add(rec["seed"])
+        records.append(rec)
+    return records, dropped
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _rewrite_trials(path: Path, records: list[dict]) -> None:
+    _write_atomic(path, "".join(json.dumps(r, default=_json_default) + "\n" for r in records))
+
+
+# ---------------------------------------------------------------------------- resume check
+
+
+def _signature(recipe) -> dict:
+    """The parts of a recipe that change what a trial does (not where it is written or how fast)."""
+    d = recipe_to_dict(recipe)
+    return {
+        "sim": d["sim"],
+        "cameras": d["cameras"],
+        "task": {k: v for k, v in d["task"].items() if k != "seed"},
+        "splat": {k: v for k, v in d["splat"].items() if k not in ("out", "workers", "resume")},
+        "plan": d["plan"],
+        "episode": {k: v for k, v in d["episode"].items() if k != "summary"},
+        "eval": {"seed_offset": d["eval"]["seed_offset"]},
+    }
+
+
+def _first_difference(a, b, where: str = "") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                return _first_difference(a.get(k), b.get(k), f"{where}.{k}" if where else k)
+    return f"{where}: {a!r} then, {b!r} now"
+
+
+def _check_resumable(out: Path, recipe, records: list[dict], ckpt_id) -> None:
+    cfg_path = out / "config.toml"
+    if cfg_path.is_file():
+        try:
+            old = recipe_from_toml_text(cfg_path.read_text())
+        except WorkbenchError as e:
+            raise DataError(f"{cfg_path}: unreadable ({e}); cannot --resume") from None
+        except Exception as e:  # noqa: BLE001  (malformed TOML)
+            raise DataError(f"{cfg_path}: unreadable ({type(e).__name__}); cannot --resume") from None
+        a, b = _signature(old), _signature(recipe)
+        if a != b:
+            raise DataError(f"{out} was evaluated with a different recipe ({_first_difference(a, b)}); "
+                            f"cannot --resume it with this one")
+    for r in records:
+        if "error" in r:
+            continue
+        if r.get("checkpoint") != ckpt_id or r.get("policy", recipe.episode.policy) != recipe.episode.policy:
+            raise DataError(f"{out}: trial seed {r['seed']} ran policy {r.get('policy')!r} with checkpoint "
+                            f"{r.get('checkpoint')!r}, not {recipe.episode.policy!r} with {ckpt_id!r}; "
+                            f"cannot --resume")
+
+
+# ---------------------------------------------------------------------------- one trial
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops the pool
+
+
+def run_trial(recipe_toml: str, trial: int, seed: int, record_path: str | None = None) -> dict:
+    """Run trial ``trial`` (task seed ``seed``) of a recipe given as TOML text; returns its record.
+
+    A :class:`WorkbenchError` inside the episode becomes a record with ``error`` (counted in the
+    summary's ``errors``, not in the statistics) so that one bad seed cannot stall a sweep."""
+    from workbench.planning.episode import run_episode
+    from workbench.recording.layout import Recorder
+    from workbench.sim.cameras import make_rig
+
+    recipe = recipe_from_toml_text(recipe_toml)
+    recipe = dataclasses.replace(recipe, task=dataclasses.replace(recipe.task, seed=seed))
+    ckpt = recipe.episode.checkpoint or None
+    t0 = time.perf_counter()
+    try:
+        if record_path:
+            with Recorder(record_path, "episode", recipe.record,
+                          name=f"eval {recipe.task.name} trial {trial} seed {seed}",
+                          cameras=make_rig(recipe.cameras, recipe.sim)) as rec:
+                s = run_episode(recipe, ckpt, recorder=rec, progress=False, policy=recipe.episode.policy)
+        else:
+            s = run_episode(recipe, ckpt, recorder=None, progress=False, policy=recipe.episode.policy)
+    except WorkbenchError as e:
+        s = {"task": recipe.task.name, "seed": seed, "policy": recipe.episode.policy,
+             "error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}",
+             "wall_s": time.perf_counter() - t0}
+    out = {"trial": trial, **s}
+    if record_path:
+        out["recording"] = str(record_path)
+    return json.loads(json.dumps(out, default=_json_default))  # plain JSON types, whatever the process
+
+
+# ---------------------------------------------------------------------------- summary
+
+
+def _mean(xs) -> float | None:
+    return float(np.mean(xs)) if len(xs) else None
+
+
+def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | None = None) -> dict:
+    """Summary statistics of the trial records of one evaluation (``records`` sorted by seed)."""
+    cfg = recipe.eval
+    ok = [r for r in records if "error" not in r]
+    n = len(ok)
+    k = sum(bool(r["success"]) for r in ok)
+    errs = [float(r["state_error"]) for r in ok]
+    plan = [float(p) for r in ok for p in r.get("plan_s", [])]
+    s = {
+        "task": recipe.task.name,
+        "policy": recipe.episode.policy,
+        "checkpoint": ckpt_id,
+        "label": cfg.label,
+        "sweep": {"name": cfg.sweep_name, "value": cfg.sweep_value} if cfg.sweep_name else None,
+        "n": n,
+        "trials": trials,
+        "complete": len(records) == trials,
+        "errors": [r["seed"] for r in records if "error" in r],
+        "successes": k,
+        "success_rate": k / n if n else None,
+        "success_ci": list(wilson_interval(k, n, cfg.confidence)) if n else None,
+        "state_error_mean": _mean(errs),
+        "state_error_ci": list(bootstrap_mean_interval(errs, cfg.confidence, cfg.bootstrap_samples,
+                                                       cfg.bootstrap_seed)) if n else None,
+        "state_error_median": float(np.median(errs)) if n else None,
+        "fraction_in_target_mean": _mean([float(r["fraction_in_target"]) for r in ok]),
+        "steps_mean": _mean([float(r["steps"]) for r in ok]),
+        "time_per_trial_s": _mean([float(r["wall_s"]) for r in ok]),
+        "plan_s_median": float(statistics.median(plan)) if plan else None,
+        "confidence": cfg.confidence,
+        "intervals": {"success": "wilson", "state_error": "percentile bootstrap of the mean",
+                      "bootstrap_samples": cfg.bootstrap_samples, "bootstrap_seed": cfg.bootstrap_seed},
+        "seed_offset": cfg.seed_offset,
+        "seeds": [r["seed"] for r in records],
+        "setting": {"num_views": recipe.cameras.num_views, "num_particles": recipe.sim.num_particles,
+                    "particle_shape": recipe.sim.particle_shape, "max_pushes": recipe.episode.max_pushes,
+                    "plan_K": recipe.plan.num_samples, "plan_N": recipe.plan.num_iters},
+    }
+    if extra:
+        s.update(extra)
+    return s
+
+
+# ---------------------------------------------------------------------------- evaluate
+
+
+def _resolve_checkpoint(checkpoint, policy: str) -> tuple[str, str | None, dict]:
+    """(path recorded in config.toml, checkpoint id, model config) — loaded once to fail early."""
+    if policy != "mpc":
+        return "", None, {}
+    from workbench.dynamics.train import load_checkpoint
+    from workbench.planning.episode import DEFAULT_CHECKPOINT
+
+    ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+    if not ckpt.exists():
+        what = "the checkpoint shipped with the package" if not checkpoint else "checkpoint"
+        raise DataError(f"{what} not found: {ckpt}")
+    _, meta = load_checkpoint(ckpt)
+    return str(ckpt), meta.get("id", ckpt.stem), dict(meta.get("model_config") or {})
+
+
+def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials: int | None = None,
+             workers: int | None = None, resume: bool | None = None, record_dir=None,
+             progress: bool = True) -> dict:
+    """Run (or resume) ``trials`` episodes of ``recipe.task.name``; write and return the summary.
+
+    Arguments left ``None`` come from ``recipe.eval`` (``out``, ``trials``, ``workers``, ``resume``,
+    ``record_dir``). ``checkpoint`` (``None`` = the packaged checkpoint) is used only by ``mpc``.
+    """
+    from tqdm import tqdm
+
+    if policy not in POLICIES:
+        raise ConfigError(f"policy {policy!r} is not one of {', '.join(POLICIES)}")
+    ev = recipe.eval
+    trials = ev.trials if trials is None else int(trials)
+    workers = ev.workers if workers is None else int(workers)
+    resume = ev.resume if resume is None else bool(resume)
+    record_dir = (ev.record_dir or None) if record_dir is None else (str(record_dir) or None)
+    if trials < 1 or workers < 1:
+        raise ConfigError(f"need trials >= 1 and workers >= 1, got {trials} and {workers}")
+    ckpt_path, ckpt_id, model_cfg = _resolve_checkpoint(checkpoint, policy)
+    out = format_out(out_dir if out_dir is not None else ev.out, recipe, policy)
+    recipe = dataclasses.replace(
+        recipe,
+        episode=dataclasses.replace(recipe.episode, checkpoint=ckpt_path, policy=policy),
+        eval=dataclasses.replace(ev, out=str(out), trials=trials, workers=workers, resume=resume,
+                                 record_dir=str(record_dir or "")))
+
+    trials_path = out / TRIALS_FILE
+    if out.exists() and not out.is_dir():
+        raise DataError(f"eval output {out} is a file, not a directory")
+    if not resume and (trials_path.exists() or (out / SUMMARY_FILE).exists()):
+        raise DataError(f"{out} already holds an evaluation; pass --resume to continue it or pick another --out")
+    records, dirty = read_trials(trials_path)
+    if resume:
+        _check_resumable(out, recipe, records, ckpt_id)
+    out.mkdir(parents=True, exist_ok=True)
+    if dirty:
+        _rewrite_trials(trials_path, records)
+    save_resolved(recipe, out)
+
+    seeds = trial_seeds(recipe.eval.seed_offset, trials)
+    wanted = set(seeds)
+    done = {r["seed"]: r for r in records if r["seed"] in wanted}
+    todo = [(i, s) for i, s in enumerate(seeds) if s not in done]
+    text = recipe_to_toml(recipe)
+
+    def rec_path(i, s):
+        return str(trial_record_path(record_dir, recipe.task.name, i, s)) if record_dir else None
+
+    extra = {"model_config": model_cfg} if model_cfg else {}
+    bar = tqdm(total=trials, initial=len(done), desc=f"eval {recipe.task.name} ({policy})", unit="trial",
+               disable=not progress)
+    wall0 = time.perf_counter()
+    fh = open(trials_path, "a")
+
+    def finished(r: dict) -> None:
+        fh.write(json.dumps(r, default=_json_default) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+        done[r["seed"]] = r
+        ok = [x for x in done.values() if "error" not in x]
+        bar.set_postfix(success=f"{sum(bool(x['success']) for x in ok)}/{len(ok)}", refresh=False)
+        bar.update(1)
+
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for i, s in todo:
+                finished(run_trial(text, i, s, rec_path(i, s)))
+        else:
+            ex = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=get_context("spawn"),
+                                     initializer=_init_worker)
+            futs = [ex.submit(run_trial, text, i, s, rec_path(i, s)) for i, s in todo]
+            try:
+                for f in as_completed(futs):
+                    finished(f.result())
+            except BaseException:
+                # stop now: pending trials are cancelled, running ones killed (redone by --resume)
+                for f in futs:
+                    f.cancel()
+                for p in list((getattr(ex, "_processes", None) or {}).values()):
+                    p.terminate()
+                ex.shutdown(wait=False, cancel_futures=True)
+                raise
+            ex.shutdown(wait=True)
+    finally:
+        fh.close()
+        bar.close()
+        ordered = [done[s] for s in seeds if s in done]
+        summary = summarize(ordered, recipe, ckpt_id, trials,
+                            extra={"out": str(out), "wall_s_this_run": time.perf_counter() - wall0,
+                                   "workers": workers, **extra})
+        _write_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2, default=_json_default) + "\n")
+    return summary

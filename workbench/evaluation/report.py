@@ -1,0 +1,267 @@
+"""``workbench report``: the paper's tables and ablation figures from ``workbench eval`` results.
+
+:func:`report` reads the ``summary.json`` of each result directory and writes ``report.md``:
+
+* **Table I** (success rate) and **Table II** (state error, m) in the paper's layout: one row per
+  method (the result's ``label``, else its policy and checkpoint id), one column per task
+  (collect / split / redistribute). Each cell is ``value [lo, hi] (n)``: the success rate with
+  its Wilson interval, or the mean state error with its bootstrap interval, over ``n`` trials.
+  Results that belong to a sweep are left out of these two tables.
+* per **numeric sweep** (``sweep.name`` = ``views``, ``particles``, ``mp_steps``, ...): two tables
+  over the swept values and ``<sweep>.png`` — success rate and state error against the value, one
+  line per task (per task and method when a sweep holds several methods), with interval bars.
+* for the **shape** sweep: the generalisation table (one row per shape ``label``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+from workbench.errors import DataError
+
+TASKS = ("collect", "split", "redistribute")
+TASK_TITLES = {"collect": "Collection", "split": "Splitting", "redistribute": "Redistributing"}
+SWEEP_TITLES = {
+    "views": ("Number of views", "number of views"),
+    "particles": ("Generalisation to different numbers of particles", "number of particles"),
+    "mp_steps": ("Message passing in dynamics", "message-passing steps"),
+}
+GENERALISATION = "shape"
+REQUIRED = ("task", "policy", "n")
+
+
+# ---------------------------------------------------------------------------- loading
+
+
+def _read_summary(d: Path) -> dict:
+    p = d / "summary.json"
+    try:
+        s = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{p}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(s, dict) or any(k not in s for k in REQUIRED):
+        raise DataError(f"{p}: not a `workbench eval` summary (needs {', '.join(REQUIRED)})")
+    sweep = s.get("sweep")
+    if sweep is not None and (not isinstance(sweep, dict) or not sweep.get("name")
+                              or not isinstance(sweep.get("value"), (int, float))):
+        raise DataError(f"{p}: 'sweep' must be {{\"name\": str, \"value\": number}}, got {sweep!r}")
+    s["_dir"] = str(d)
+    return s
+
+
+def load_results(paths) -> list[dict]:
+    """Summaries of the given result directories. A path may also be a ``summary.json`` file or a
+    folder whose sub-directories are result directories (e.g. ``results/``)."""
+    dirs: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_file() and p.name == "summary.json":
+            dirs.append(p.parent)
+        elif (p / "summary.json").is_file():
+            dirs.append(p)
+        elif p.is_dir():
+            sub = sorted(c for c in p.iterdir() if (c / "summary.json").is_file())
+            if not sub:
+                raise DataError(f"{p}: no summary.json here or one level down (not a `workbench eval` result)")
+            dirs.extend(sub)
+        else:
+            raise DataError(f"not found: {p}")
+    if not dirs:
+        raise DataError("no result directories given")
+    seen, out = set(), []
+    for d in dirs:
+        key = d.resolve()
+        if key not in seen:
+            seen.add(key)
+            out.append(_read_summary(d))
+    return out
+
+
+# ---------------------------------------------------------------------------- formatting
+
+
+def method_label(s: dict) -> str:
+    if s.get("label"):
+        return str(s["label"])
+    ck = s.get("checkpoint")
+    return f"{s['policy']} ({ck})" if ck else str(s["policy"])
+
+
+def _num(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() else f"{v:g}"
+
+
+def success_cell(s: dict | None) -> str:
+    if not s or not s.get("n") or s.get("success_rate") is None:
+        return "–" if not s else f"– ({s.get('n', 0)})"
+    lo, hi = s.get("success_ci") or (math.nan, math.nan)
+    return f"{s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] ({s['n']})"
+
+
+def error_cell(s: dict | None) -> str:
+    if not s or not s.get("n") or s.get("state_error_mean") is None:
+        return "–" if not s else f"– ({s.get('n', 0)})"
+    lo, hi = s.get("state_error_ci") or (math.nan, math.nan)
+    return f"{s['state_error_mean']:.4f} [{lo:.4f}, {hi:.4f}] ({s['n']})"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(["---"] * len(header)) + " |"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _grid(results: list[dict], row_key) -> tuple[list[str], dict]:
+    """Rows (in order of first appearance) x tasks -> summary; a repeated (row, task) gets its own
+    row named after the result directory instead of overwriting."""
+    rows: list[str] = []
+    cells: dict[tuple[str, str], dict] = {}
+    for s in results:
+        r = row_key(s)
+        if (r, s["task"]) in cells:
+            r = f"{r} [{Path(s['_dir']).name}]"
+        if r not in rows:
+            rows.append(r)
+        cells[(r, s["task"])] = s
+    return rows, cells
+
+
+def _task_tables(rows, cells, first_col: str) -> tuple[str, str]:
+    header = [first_col] + [TASK_TITLES[t] for t in TASKS]
+    succ = _table(header, [[r] + [success_cell(cells.get((r, t))) for t in TASKS] for r in rows])
+    err = _table(header, [[r] + [error_cell(cells.get((r, t))) for t in TASKS] for r in rows])
+    return succ, err
+
+
+# ---------------------------------------------------------------------------- plots
+
+
+def _safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]", "_", name) or "sweep"
+
+
+def plot_sweep(name: str, results: list[dict], path: Path) -> Path:
+    """Success rate and state error against the swept value: one line per task (and method)."""
+    from matplotlib.figure import Figure  # Agg canvas; no pyplot state, no display needed
+
+    methods = sorted({method_label(s) for s in results})
+    lines: dict[str, list[dict]] = {}
+    for s in results:
+        if not s.get("n"):
+            continue
+        key = TASK_TITLES.get(s["task"], s["task"]) + (f" – {method_label(s)}" if len(methods) > 1 else "")
+        lines.setdefault(key, []).append(s)
+    xlabel = SWEEP_TITLES.get(name, (name, name))[1]
+    fig = Figure(figsize=(9.0, 3.6))
+    ax_s, ax_e = fig.subplots(1, 2)
+    xs_all = sorted({float(s["sweep"]["value"]) for s in results})
+    span = (xs_all[-1] - xs_all[0]) if len(xs_all) > 1 else 1.0
+    for j, (key, pts) in enumerate(lines.items()):
+        pts = sorted(pts, key=lambda s: float(s["sweep"]["value"]))
+        dodge = (j - (len(lines) - 1) / 2) * 0.015 * span  # keep coinciding lines and bars apart
+        x = [float(s["sweep"]["value"]) + dodge for s in pts]
+        y = [s["success_rate"] for s in pts]
+        lo = [max(0.0, v - s["success_ci"][0]) for v, s in zip(y, pts)]
+        hi = [max(0.0, s["success_ci"][1] - v) for v, s in zip(y, pts)]
+        ax_s.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=key)
+        e = [s["state_error_mean"] for s in pts]
+        elo = [max(0.0, v - s["state_error_ci"][0]) for v, s in zip(e, pts)]
+        ehi = [max(0.0, s["state_error_ci"][1] - v) for v, s in zip(e, pts)]
+        ax_e.errorbar(x, e, yerr=[elo, ehi], marker="o", capsize=3, label=key)
+    ax_s.set_ylim(-0.03, 1.03)
+    ax_s.set_ylabel("success rate")
+    ax_e.set_ylabel("state error (m)")
+    ax_e.set_ylim(bottom=0.0)
+    for ax in (ax_s, ax_e):
+        ax.set_xlabel(xlabel)
+        ax.set_xticks(xs_all)
+        ax.set_xticklabels([_num(v) for v in xs_all])
+        ax.grid(alpha=0.3)
+    if lines:
+        ax_s.legend(fontsize=8)
+    conf = results[0].get("confidence", 0.95)
+    fig.suptitle(f"{SWEEP_TITLES.get(name, (name,))[0]} (bars: {conf:.0%} intervals)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(path)
+    return path
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def report(result_dirs: list[Path], out_dir: Path) -> Path:
+    """Write ``out_dir/report.md`` (and one ``<sweep>.png`` per numeric sweep); return its path."""
+    results = load_results(result_dirs)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DataError(f"report output {out_dir} is a file, not a directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    main = [s for s in results if not s.get("sweep")]
+    sweeps: dict[str, list[dict]] = {}
+    for s in results:
+        if s.get("sweep"):
+            sweeps.setdefault(str(s["sweep"]["name"]), []).append(s)
+    conf = results[0].get("confidence", 0.95)
+    md = [
+        "# Evaluation report",
+        "",
+        f"{len(results)} result directories. Each cell is `value [lo, hi] (n)`: the success rate with its "
+        f"{conf:.0%} Wilson interval, or the mean state error (symmetric Chamfer distance between final and "
+        f"target particle centres, in metres) with a seeded {conf:.0%} percentile-bootstrap interval, over n trials.",
+        "",
+    ]
+    md += ["## Table I: manipulation success rate in simulation (max = 1.0)", ""]
+    if main:
+        rows, cells = _grid(main, method_label)
+        succ, err = _task_tables(rows, cells, "Method")
+        md += [succ, "", "## Table II: state error in simulation (m)", "", err, ""]
+    else:
+        md += ["(no results outside ablation sweeps)", "", "## Table II: state error in simulation (m)", "",
+               "(no results outside ablation sweeps)", ""]
+
+    images = []
+    for name, rs in sweeps.items():
+        if name == GENERALISATION:
+            continue
+        title, xlabel = SWEEP_TITLES.get(name, (f"Ablation: {name}", name))
+        rs = sorted(rs, key=lambda s: (method_label(s), float(s["sweep"]["value"])))
+        multi = len({method_label(s) for s in rs}) > 1
+
+        def key(s, multi=multi):
+            v = _num(float(s["sweep"]["value"]))
+            return f"{v} · {method_label(s)}" if multi else v
+
+        rows, cells = _grid(rs, key)
+        succ, err = _task_tables(rows, cells, xlabel)
+        png = plot_sweep(name, rs, out_dir / f"{_safe_name(name)}.png")
+        images.append(png)
+        md += [f"## {title} (sweep `{name}`)", "", f"![{name}]({png.name})", "", "Success rate:", "", succ, "",
+               "State error (m):", "", err, ""]
+    if GENERALISATION in sweeps:
+        rs = sorted(sweeps[GENERALISATION], key=lambda s: float(s["sweep"]["value"]))
+
+        def shape_key(s):
+            return str(s.get("label") or f"shape {_num(float(s['sweep']['value']))}")
+
+        rows, cells = _grid(rs, shape_key)
+        succ, err = _task_tables(rows, cells, "Particle shape")
+        md += ["## Generalisation to other particle shapes (sweep `shape`)", "", "Success rate:", "", succ, "",
+               "State error (m):", "", err, ""]
+
+    md += ["## Sources", "", _table(
+        ["result", "task", "method", "checkpoint", "n", "sweep", "s / trial", "median plan s"],
+        [[f"`{s['_dir']}`", s["task"], method_label(s), str(s.get("checkpoint") or "–"), str(s["n"]),
+          f"{s['sweep']['name']}={_num(float(s['sweep']['value']))}" if s.get("sweep") else "–",
+          f"{s['time_per_trial_s']:.1f}" if s.get("time_per_trial_s") is not None else "–",
+          f"{s['plan_s_median']:.3f}" if s.get("plan_s_median") is not None else "–"]
+         for s in results]), ""]
+    path = out_dir / "report.md"
+    tmp = path.with_name("report.md.tmp")
+    tmp.write_text("\n".join(md))
+    tmp.replace(path)
+    return path
