@@ -18,7 +18,6 @@ class SplatConfig:
     ssim_weight: float = spec(0.2, ge=0.0, le=1.0, help="beta in L1 + beta (1 - SSIM)")
     depth_weight: float = spec(1.0, ge=0.0)
     min_opacity: float = spec(0.05, ge=0.0, le=1.0, help="drop Gaussians less opaque than this")
-
     threads: int = spec(1, ge=0, le=64, help="torch intra-op threads during a fit (0 = leave as is); the fit's ops "
                         "are small, and one thread avoids stalls when other processes share the cores")
     # ---- point cloud (lift, crop, table removal, outliers)

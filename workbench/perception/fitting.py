@@ -14,8 +14,12 @@ World frame: the table top is z = 0, z up, metres. :func:`fit_frame` runs
    opacity ``cfg.init_opacity``;
 7. **optimise** with Adam ``(1 - beta) L1 + beta (1 - SSIM) + depth_weight L1(depth) / depth_unit``
    over all views (beta = ``cfg.ssim_weight``; depth on pixels with valid observed depth), the render
-   composited over the background (below); learning rates decay exponentially to
-   ``cfg.lr_final_ratio`` of their start values;
+   composited over the background (below), on a per-view box around the material
+   (``cfg.crop_margin``); learning rates decay exponentially to ``cfg.lr_final_ratio`` of their start;
+   Adam eps 1e-15 as in Inria/gsplat. Their rates (means 1.6e-4 x scene scale, log-scales 5e-3, quats
+   1e-3, opacity logits 0.025-0.05, colours 2.5e-3) are for ~30k iterations; a ~100-iteration fit
+   of a ~0.3 m scene needs larger steps (defaults: means 6e-4 m, log-scales 0.05, quats 0.01, opacity
+   logits 0.05, colours 0.03), chosen by PSNR on simulated frames;
 8. **prune** to Z_t: drop opacity < ``cfg.min_opacity``, centres below ``cfg.min_height`` (1 mm) or
    outside the workspace bounds.
 
@@ -175,6 +179,41 @@ def plane_background(cameras: list[PinholeCamera], rgb: np.ndarray, depth: np.nd
 
 
 # ------------------------------------------------------------------------------------- fitting
+
+
+class _Adam:
+    """Plain Adam (Kingma & Ba) with per-group learning rates and an exponential decay.
+
+    Written out here because ``torch.optim``'s first step imports ``torch._dynamo`` (~1 s once per
+    process), which would dominate a warm-started fit."""
+
+    def __init__(self, groups, betas=(0.9, 0.999), eps=1e-15, gamma: float = 1.0):
+        self.groups = [(g["params"][0], float(g["lr"])) for g in groups]
+        self.b1, self.b2 = betas
+        self.eps = eps
+        self.gamma = gamma
+        self.t = 0
+        self.m = [torch.zeros_like(p) for p, _ in self.groups]
+        self.v = [torch.zeros_like(p) for p, _ in self.groups]
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        c1 = 1.0 - self.b1**self.t
+        c2 = 1.0 - self.b2**self.t
+        decay = self.gamma ** (self.t - 1)
+        for (p, lr), m, v in zip(self.groups, self.m, self.v):
+            if p.grad is None:
+                continue
+            g = p.grad
+            m.mul_(self.b1).add_(g, alpha=1.0 - self.b1)
+            v.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
+            denom = (v / c2).sqrt_().add_(self.eps)
+            p.addcdiv_(m, denom, value=-lr * decay / c1)
+
+    def zero_grad(self) -> None:
+        for p, _ in self.groups:
+            p.grad = None
 
 
 class _Params:
@@ -413,9 +452,8 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
     done = 0
     if len(g0) > 0 and iters > 0:
         params = _Params(g0, cfg)
-        opt = torch.optim.Adam(params.groups(), eps=1e-15)
         gamma = cfg.lr_final_ratio ** (1.0 / max(iters - 1, 1))
-        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
+        opt = _Adam(params.groups(), eps=1e-15, gamma=gamma)
         beta = cfg.ssim_weight
         for i in range(iters):
             out = render(params.gaussians(), viewmats, Ks, W, H, bg_rgb_t, bg_depth_t)
@@ -427,7 +465,7 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
             dl = ((_crop(out.depth, cidx, H_, W_) - od_c).abs() * dm_c).sum() / n_dm_c
             if cfg.depth_weight > 0:
                 loss = loss + cfg.depth_weight * dl / cfg.depth_unit
-            opt.zero_grad(set_to_none=True)
+            opt.zero_grad()
             if torch.isfinite(loss):
                 loss.backward()
                 for p in params.all():
@@ -435,7 +473,6 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
                         torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
                 opt.step()
                 params.project_()
-            sched.step()
             done = i + 1
             if on_iter is not None:
                 on_iter(i, {"loss": float(loss.detach()), "l1": float(l1.detach()), "ssim": float(ss.detach()),

@@ -10,6 +10,7 @@ fraction_in_target, state_error, steps, wall_s, plan_s`` (per step) and the chec
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -17,10 +18,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from workbench.errors import PushError
+from workbench.errors import DataError, PushError
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 DEFAULT_CHECKPOINT = ASSETS / "default-model.safetensors"
+
+
+def checkpoint_id(path: Path) -> str:
+    """``<name>-<sha256 of the weights file, 12 hex>``: names a checkpoint unambiguously."""
+    from workbench.dynamics.train import _resolve_checkpoint_path
+
+    f = _resolve_checkpoint_path(path)
+    name = f.parent.parent.name if f.parent.name == "checkpoints" else f.stem
+    return f"{name}-{hashlib.sha256(f.read_bytes()).hexdigest()[:12]}"
 
 
 def clip_push(u: np.ndarray, sim) -> np.ndarray:
@@ -62,9 +72,11 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     model = None
     if policy == "mpc":
         ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+        if not checkpoint and not ckpt.is_file():
+            raise DataError(f"the checkpoint shipped with the package is missing: {ckpt}")
         model, ckpt_meta = load_checkpoint(ckpt)
         model.eval()
-        ckpt_id = ckpt_meta.get("id", ckpt.stem)
+        ckpt_id = checkpoint_id(ckpt)
     rng = np.random.default_rng([tcfg.seed, 104729])
     gen = torch.Generator().manual_seed(int(tcfg.seed))
     timings = {"splat_s": [], "plan_s": [], "sim_s": []}
