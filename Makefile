@@ -9,7 +9,7 @@ STAMP := $(VENV)/.setup-stamp
 export RERUN_ANALYTICS ?= 0
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench default-model clean
 
 setup: $(STAMP)
 
@@ -27,13 +27,20 @@ $(STAMP): pyproject.toml Makefile
 	@touch $(STAMP)
 
 demo: setup
-	$(BIN)/workbench collect --episodes 2 --steps 3 --out data/demo --resume --record data/demo.rrd
+	$(BIN)/workbench episode --task split
 
 test: setup
 	$(BIN)/python -m pytest
 
 bench: setup
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+
+# Re-create the shipped checkpoint from scratch (about 25 min on 2 cores).
+default-model: setup
+	$(BIN)/workbench collect --recipe recipes/default-model.toml --resume
+	$(BIN)/workbench splat data/default-model/rgbd --recipe recipes/default-model.toml --set splat.workers=2 --resume
+	$(BIN)/workbench train data/default-model/gs --recipe recipes/default-model.toml --resume
+	cp runs/default-model/checkpoints/best.safetensors workbench/assets/default-model.safetensors
 
 clean:
 	rm -rf $(VENV) .pytest_cache

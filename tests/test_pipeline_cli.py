@@ -106,7 +106,7 @@ def test_episode_smoke(pipeline):
 @pytest.mark.parametrize("policy", ["random", "heuristic"])
 def test_baseline_episode(pipeline, policy):
     root = pipeline["root"]
-    p = run_cli("episode", "--task", "collect", "--seed", 1, "--policy", policy, *TINY, *SPLAT_TINY, *PLAN_TINY,
+    run_cli("episode", "--task", "collect", "--seed", 1, "--policy", policy, *TINY, *SPLAT_TINY, *PLAN_TINY,
                 "--record", root / f"{policy}.rrd")
     s = json.loads((root / f"{policy}.json").read_text())
     assert s["policy"] == policy and s["checkpoint"] is None

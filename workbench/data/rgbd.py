@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.data.atomic import write_json_atomic  # noqa: F401 - re-exported for the stages
 from workbench.errors import DataError
 from workbench.geometry import PinholeCamera
 
@@ -40,12 +41,6 @@ VERSION = 1
 
 def episode_name(i: int) -> str:
     return f"episode_{i:05d}"
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def read_json(path: Path) -> dict:

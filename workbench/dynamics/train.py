@@ -39,6 +39,7 @@ import torch
 from tqdm import tqdm
 
 from workbench.config import from_dict, validate
+from workbench.data.atomic import write_json_atomic
 from workbench.dynamics.config import ModelConfig, TrainConfig
 from workbench.dynamics.dataset import GSDataset, collate, samples
 from workbench.dynamics.loss import gaussian_chamfer, gaussian_chamfer_per_scene, position_chamfer_batched
@@ -105,18 +106,8 @@ def code_version() -> dict:
 # ---------------------------------------------------------------------------- atomic io
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _atomic_write_json(path: Path, obj) -> None:
-    _atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    write_json_atomic(path, obj, sort_keys=True)
 
 
 def _atomic_torch_save(path: Path, obj) -> None:

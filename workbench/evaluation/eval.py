@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.data.atomic import write_text_atomic
 from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
@@ -125,17 +126,8 @@ def read_trials(path: Path) -> tuple[list[dict], bool]:
     return records, dropped
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _rewrite_trials(path: Path, records: list[dict]) -> None:
-    _write_atomic(path, "".join(json.dumps(r, default=_json_default) + "\n" for r in records))
+    write_text_atomic(path, "".join(json.dumps(r, default=_json_default) + "\n" for r in records))
 
 
 # ---------------------------------------------------------------------------- resume check
@@ -385,5 +377,5 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
         summary = summarize(ordered, recipe, ckpt_id, trials,
                             extra={"out": str(out), "wall_s_this_run": time.perf_counter() - wall0,
                                    "workers": workers, **extra})
-        _write_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2, default=_json_default) + "\n")
+        write_text_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2, default=_json_default) + "\n")
     return summary

@@ -21,6 +21,8 @@ class SplatConfig:
     threads: int = spec(1, ge=0, le=64, help="torch intra-op threads during a fit (0 = leave as is); the fit's ops "
                         "are small, and one thread avoids stalls when other processes share the cores")
     # ---- point cloud (lift, crop, table removal, outliers)
+    region_margin: float = spec(0.04, ge=0.0, help="reconstruct material this far (m) beyond the push workspace: "
+                                "the cameras see it, and material pushed out of the workspace must stay in Z_t")
     table_height: float = spec(0.002, ge=0.0, help="points below this height (m) are the table and are removed")
     max_height: float = spec(0.1, gt=0.0, help="points above this height (m) are cropped away")
     outlier_neighbors: int = spec(16, ge=2, help="open3d statistical outlier removal: neighbours")

@@ -3,7 +3,8 @@
 World frame: the table top is z = 0, z up, metres. :func:`fit_frame` runs
 
 1. **lift** every view's valid depth pixels (finite, > 0) to world points with their pixel colours;
-2. **crop** to the workspace ``bounds`` (x0, x1, y0, y1) and ``z in [-0.005, cfg.max_height]``;
+2. **crop** to the workspace ``bounds`` (x0, x1, y0, y1) grown by ``cfg.region_margin`` (material pushed
+   out of the push workspace stays in the state) and ``z in [-0.005, cfg.max_height]``;
 3. **table removal** by height: points with ``z < cfg.table_height`` (2 mm) are the table. The cameras
    are calibrated in the table frame, so the plane is known exactly; a RANSAC plane fit
    (``segment_plane``) was not used because on a wide flat pile it can lock onto the pile's top;
@@ -21,7 +22,7 @@ World frame: the table top is z = 0, z up, metres. :func:`fit_frame` runs
    of a ~0.3 m scene needs larger steps (defaults: means 6e-4 m, log-scales 0.05, quats 0.01, opacity
    logits 0.05, colours 0.03), chosen by PSNR on simulated frames;
 8. **prune** to Z_t: drop opacity < ``cfg.min_opacity``, centres below ``cfg.min_height`` (1 mm) or
-   outside the workspace bounds.
+   outside the grown workspace bounds.
 
 Background: ``background = (rgb (V,H,W,3) uint8, depth (V,H,W))`` is the empty-workspace capture of
 each camera (the simulator's ``render_background``; 0 / NaN depth = nothing hit). The Gaussians model
@@ -361,7 +362,10 @@ def fit_frame(
     if cfg.threads > 0 and cfg.threads != threads:
         torch.set_num_threads(cfg.threads)
     try:
-        return _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, device)
+        x0, x1, y0, y1 = bounds
+        m = cfg.region_margin
+        region = (x0 - m, x1 + m, y0 - m, y1 + m)
+        return _fit_frame(rgb, depth, cameras, cfg, region, background, init, on_iter, device)
     finally:
         if torch.get_num_threads() != threads:
             torch.set_num_threads(threads)

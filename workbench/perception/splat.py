@@ -23,13 +23,12 @@ from __future__ import annotations
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from workbench.data import rgbd
+from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
 from workbench.recipe import recipe_from_toml_text, recipe_to_toml, save_resolved
 
@@ -116,28 +115,15 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
     metas = []
     bar = tqdm(total=frames_total, initial=frames_done, desc="splat", unit="frame", disable=not progress)
     wall0 = time.perf_counter()
+    def done(meta: dict) -> None:
+        metas.append(meta)
+        bar.update(meta["num_frames"])
+        _postfix(bar, metas)
+        write_manifest(out, src, ds.episodes)
+
+    threads = 0 if cfg.workers <= 1 else max(1, (os.cpu_count() or 1) // cfg.workers)
     try:
-        if cfg.workers == 1 or len(todo) <= 1:
-            for n in todo:
-                metas.append(splat_episode(text, str(src), n))
-                bar.update(metas[-1]["num_frames"])
-                _postfix(bar, metas)
-                write_manifest(out, src, ds.episodes)
-        else:
-            ctx = get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(cfg.workers, len(todo)), mp_context=ctx) as ex:
-                threads = max(1, (os.cpu_count() or 1) // cfg.workers)
-                futs = [ex.submit(splat_episode, text, str(src), n, threads) for n in todo]
-                try:
-                    for f in as_completed(futs):
-                        metas.append(f.result())
-                        bar.update(metas[-1]["num_frames"])
-                        _postfix(bar, metas)
-                        write_manifest(out, src, ds.episodes)
-                except BaseException:
-                    for f in futs:
-                        f.cancel()
-                    raise
+        run_jobs(splat_episode, [(text, str(src), n, threads) for n in todo], cfg.workers, done)
     finally:
         bar.close()
         write_manifest(out, src, ds.episodes)

@@ -31,7 +31,7 @@ class PlanConfig:
                            "or the sampled field aliases")
     query_heights: tuple[float, ...] = spec(
         (0.005,), help="heights (z) of the query grid layers; e.g. (0.005, 0.015) also sees a second layer")
-    query_margin: float = spec(0.015, ge=0.0, help="the query grid extends this far beyond the workspace")
+    query_margin: float = spec(0.03, ge=0.0, help="the query grid extends this far beyond the workspace (material pushed out counts)")
     density_min_scale: float = spec(0.012, ge=0.0, help="s_min: covariance floor Sigma + s_min^2 I")
     density_cutoff_sigmas: float = spec(5.0, gt=0.0, help="k: a Gaussian's support is its m <= k ellipsoid")
     density_cutoff_radius: float = spec(0.0, ge=0.0, help="> 0: fixed support radius (m) instead of k sigma")

@@ -172,7 +172,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background, init=z)
             timings["splat_s"].append(time.perf_counter() - t0)
             pos, quat = scene.particle_states()
-            prev_metrics, metrics = metrics, task_metrics(pos, task, tcfg)
+            metrics = task_metrics(pos, task, tcfg)
             cost_after = cost_of(z)
             entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
                      "cost_after": cost_after, "predicted_cost": float(plan.cost) if plan is not None else None,

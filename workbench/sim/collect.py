@@ -12,13 +12,12 @@ from __future__ import annotations
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from workbench.data import rgbd
+from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
 from workbench.sim.config import SimConfig
@@ -195,26 +194,14 @@ def collect(recipe, recorder=None, progress: bool = True) -> dict:
     metas: list[dict] = []
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), desc="collect", unit="ep", disable=not progress)
     wall0 = time.perf_counter()
+    def done(meta: dict) -> None:
+        metas.append(meta)
+        write_manifest(root, recipe)
+        bar.update(1)
+        _postfix(bar, metas)
+
     try:
-        if cfg.workers == 1 or len(todo) <= 1:
-            for i in todo:
-                metas.append(collect_episode(text, i))
-                write_manifest(root, recipe)
-                bar.update(1)
-                _postfix(bar, metas)
-        else:
-            with ProcessPoolExecutor(max_workers=min(cfg.workers, len(todo)), mp_context=get_context("spawn")) as ex:
-                futs = [ex.submit(collect_episode, text, i) for i in todo]
-                try:
-                    for f in as_completed(futs):
-                        metas.append(f.result())
-                        write_manifest(root, recipe)
-                        bar.update(1)
-                        _postfix(bar, metas)
-                except BaseException:
-                    for f in futs:
-                        f.cancel()
-                    raise
+        run_jobs(collect_episode, [(text, i) for i in todo], cfg.workers, done)
     finally:
         bar.close()
         write_manifest(root, recipe)
