@@ -40,7 +40,7 @@ default-model: setup
 	$(BIN)/workbench collect --recipe recipes/default-model.toml --resume
 	$(BIN)/workbench splat data/default-model/rgbd --recipe recipes/default-model.toml --set splat.workers=2 --resume
 	$(BIN)/workbench train data/default-model/gs --recipe recipes/default-model.toml --resume
-	cp runs/default-model/checkpoints/best.safetensors workbench/assets/default-model.safetensors
+	$(BIN)/python scripts/install_default_model.py runs/default-model/checkpoints/best.safetensors
 
 clean:
 	rm -rf $(VENV) .pytest_cache
