@@ -22,8 +22,7 @@ $(STAMP): pyproject.toml Makefile
 	  echo "open3d needs libusb-1.0-0: installing it with apt-get"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 	  $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $$SUDO apt-get update -q >/dev/null && $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }; }
-	$(BIN)/python -c "import open3d, torch, pybullet, rerun; assert torch.__version__.startswith('2.13.0')" 2>&1 | grep -v 'build time' || true
-	$(BIN)/python -c "import open3d"
+	$(BIN)/python -c "import open3d, rerun, torch; assert torch.__version__ == '2.13.0+cpu', torch.__version__"
 	@touch $(STAMP)
 
 demo: setup

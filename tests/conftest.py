@@ -19,6 +19,18 @@ def run_cli(*args, check=True, timeout=600, env=None):
     return p
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """Small tensor ops: one intra-op thread is as fast and does not stall when other jobs share
+    the two cores. Modules opt in with ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture
 def cli():
     return run_cli

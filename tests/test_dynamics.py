@@ -246,13 +246,6 @@ def synthetic(tmp_path_factory) -> Path:
     return make_synthetic_dgs(tmp_path_factory.mktemp("dgs") / "gs", carry=True)
 
 
-@pytest.fixture
-def one_thread():
-    # Small ops: one thread is as fast, and far faster when other processes load the cores.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_training_beats_no_motion_baseline(synthetic, tmp_path, one_thread):

@@ -21,13 +21,7 @@ BOUNDS = (0.35, 0.65, -0.15, 0.15)
 RES = 128
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small ops: one intra-op thread is as fast and does not stall when other jobs share the cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def ring(n=4, res=RES, dist=0.5, elev=60.0, fov=40.0, az0=0.0):

@@ -28,14 +28,7 @@ BOUNDS = (0.35, 0.65, -0.15, 0.15)
 MAX_LEN, MIN_LEN = 0.15, 0.005
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Many small tensor ops: on a busy 2-core machine torch's thread pool makes them far slower
-    (oversubscribed OpenMP barriers), so these tests run single-threaded."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def pile(n: int, centre=(0.5, 0.0), radius=0.03, seed=0, dtype=torch.float32) -> Gaussians:

@@ -16,13 +16,7 @@ from workbench.perception.ssim import ssim, ssim_hwc, ssim_map
 TARGET = np.array([0.5, 0.0, 0.0])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small ops: one intra-op thread is as fast and does not stall when other jobs share the cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_cameras(n: int, res: int, dist: float = 0.5, elev_deg: float = 60.0, fov: float = 40.0, width=None):

@@ -177,9 +177,9 @@ def episode(
     summary: Path = typer.Option(None, help="episode.summary (JSON path)"),
 ):
     """Run one closed-loop MPC episode: observe, fit, plan, push, repeat."""
-    import json
-
+    from workbench.data.atomic import write_json_atomic
     from workbench.planning.episode import run_episode
+    from workbench.recipe import save_resolved
     from workbench.recording.layout import Recorder
     from workbench.sim.cameras import make_rig
 
@@ -192,10 +192,8 @@ def episode(
     with Recorder(rec_path, "episode", r.record, name=f"episode {r.task.name} seed {r.task.seed}",
                   cameras=make_rig(r.cameras, r.sim)) as rec:
         s = run_episode(r, r.episode.checkpoint or None, recorder=rec, policy=r.episode.policy)
-    sum_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = sum_path.with_name(sum_path.name + ".tmp")
-    tmp.write_text(json.dumps(s, indent=2))
-    tmp.replace(sum_path)
+    write_json_atomic(sum_path, s)
+    save_resolved(r, sum_path.parent, name=sum_path.stem + ".config.toml")
     plan_s = s["plan_s"]
     echo_kv(f"episode {s['task']} seed {s['seed']}: {'SUCCESS' if s['success'] else 'not solved'}", {
         "fraction_in_target": s["fraction_in_target"], "state_error_m": s["state_error"], "pushes": s["steps"],
