@@ -98,7 +98,7 @@ def test_resume_after_kill(tmp_path):
 def test_bad_input_one_line_exit_2(cli, args, needle):
     p = cli(*args, check=False)
     assert p.returncode == 2
-    err = [ln for ln in p.stderr.splitlines() if ln.strip() and "build time" not in ln and "argv[0]" not in ln]
+    err = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and needle in err[0], p.stderr
     assert "Traceback" not in p.stderr
 

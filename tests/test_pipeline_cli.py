@@ -122,3 +122,7 @@ def test_bad_inputs(pipeline, tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr
     p = run_cli("rollout", pipeline["root"] / "runA", "--data", pipeline["gs"], "--episode", 99, check=False)
     assert p.returncode == 2 and "episode 99" in p.stderr
+    # a stage that loads the simulator still prints exactly one line (pybullet's banners are silenced)
+    p = run_cli("episode", "--task", "split", "--checkpoint", tmp_path / "nope.safetensors", *TINY, check=False)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:"), p.stderr

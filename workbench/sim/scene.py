@@ -14,6 +14,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from workbench.sim.quiet import quiet_c_output  # noqa: I001 - imports pybullet silently first
 import pybullet as pb
 from pybullet_utils.bullet_client import BulletClient
 
@@ -56,7 +58,8 @@ class Scene:
         self.cfg = sim
         self.cam_cfg = cameras
         self.cameras: list[PinholeCamera] = make_rig(cameras, sim)
-        self.client = BulletClient(connection_mode=pb.DIRECT)
+        with quiet_c_output():
+            self.client = BulletClient(connection_mode=pb.DIRECT)
         c = self.client
         c.setGravity(0, 0, -9.81)
         c.setTimeStep(1.0 / sim.physics_hz)
