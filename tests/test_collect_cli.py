@@ -110,3 +110,13 @@ def test_existing_output_needs_resume(cli, tmp_path):
     assert p.returncode == 2 and "--resume" in p.stderr
     p = cli(*_collect_args(out, episodes=1, steps=1, extra=["--set", "sim.particle_size=0.012", "--resume"]), check=False)
     assert p.returncode == 2 and "different recipe" in p.stderr
+
+
+def test_ten_push_recording_is_small(cli, tmp_path):
+    """A 10-push episode with 4 views at 128x128 records into well under 5 MB (JPEG RGB, mm depth)."""
+    rrd = tmp_path / "ten.rrd"
+    cli("collect", "--episodes", 1, "--steps", 10, "--seed", 3, "--out", tmp_path / "ten", "--record", rrd)
+    size = rrd.stat().st_size
+    assert size < 5e6, size
+    s = read_rrd(rrd)
+    assert s.rows["/world/cameras/cam3/rgb"] == 11 and s.rows["/world/push"] == 10
