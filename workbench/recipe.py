@@ -20,7 +20,7 @@ from typing import Any
 import tomli_w
 
 from workbench.config import from_dict
-from workbench.dynamics.config import ModelConfig, TrainConfig
+from workbench.dynamics.config import ModelConfig, RolloutConfig, TrainConfig
 from workbench.errors import ConfigError
 from workbench.evaluation.config import EvalConfig
 from workbench.perception.config import SplatConfig
@@ -41,6 +41,7 @@ class Recipe:
     splat: SplatConfig = field(default_factory=SplatConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
     plan: PlanConfig = field(default_factory=PlanConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)

@@ -110,9 +110,9 @@ def train(
 @stage
 def rollout(
     checkpoint: Path = typer.Argument(..., help="a checkpoint file or run directory"),
-    data: Path = typer.Option(..., "--data", help="a D_GS directory"),
-    episode: int = typer.Option(0, help="episode index"),
-    steps: int = typer.Option(None, help="number of pushes to roll out (default: the whole episode)"),
+    data: Path = typer.Option(None, "--data", help="rollout.data (a D_GS directory)"),
+    episode: int = typer.Option(None, help="rollout.episode (episode index)"),
+    steps: int = typer.Option(None, help="rollout.steps (pushes to roll out; 0 = the whole episode)"),
     record: Path = RecordOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
@@ -125,9 +125,9 @@ def rollout(
 @stage
 def compare(
     checkpoints: list[Path] = typer.Argument(..., help="two or more checkpoints (files or run directories)"),
-    data: Path = typer.Option(..., "--data", help="a D_GS directory"),
-    episode: int = typer.Option(0, help="episode index"),
-    steps: int = typer.Option(None, help="number of pushes to roll out"),
+    data: Path = typer.Option(None, "--data", help="rollout.data (a D_GS directory)"),
+    episode: int = typer.Option(None, help="rollout.episode (episode index)"),
+    steps: int = typer.Option(None, help="rollout.steps (pushes to roll out; 0 = the whole episode)"),
     record: Path = RecordOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
@@ -141,13 +141,18 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets, kind):
     from workbench.dynamics.train import load_checkpoint
     from workbench.recording.layout import Recorder
 
-    r = resolve(recipe, sets, None, record=dict(path=str(record) if record else None))
-    name, zs, pushes, particles = load_gs_episode(data, episode)
+    from workbench.errors import ConfigError
+
+    r = resolve(recipe, sets, None, record=dict(path=str(record) if record else None),
+                rollout=dict(data=str(data) if data else None, episode=episode, steps=steps))
+    if not r.rollout.data:
+        raise ConfigError("rollout.data is not set: pass --data GS_DIR")
+    name, zs, pushes, particles = load_gs_episode(r.rollout.data, r.rollout.episode)
     rollouts = {}
     for i, ck in enumerate(checkpoints):
         model, meta = load_checkpoint(ck)
         label = _label(ck, i, rollouts)
-        rollouts[label] = rollout_episode(model, name, zs, pushes, particles, steps)
+        rollouts[label] = rollout_episode(model, name, zs, pushes, particles, r.rollout.steps or None)
     table = error_table(rollouts)
     typer.echo(table)
     if r.record.path:

@@ -53,3 +53,12 @@ class TrainConfig:
             return "eval_horizons must not be empty"
         return None
 
+
+
+@dataclass
+class RolloutConfig:
+    """``workbench rollout`` / ``compare``: which D_GS episode to roll out open-loop."""
+
+    data: str = spec("", help="a D_GS directory")
+    episode: int = spec(0, ge=0, help="episode index in the D_GS manifest")
+    steps: int = spec(0, ge=0, help="pushes to roll out (0 = the whole episode)")
