@@ -106,37 +106,42 @@ def train(
     echo_kv(f"trained {r.train.out}", {k: v for k, v in final.items() if isinstance(v, (int, float))})
 
 
+DataOpt = typer.Option(None, "--data", help="rollout.data (a D_GS directory)")
+EpisodeOpt = typer.Option(None, help="rollout.episode (episode index)")
+StepsOpt = typer.Option(None, help="rollout.steps (pushes to roll out; 0 = the whole episode)")
+
+
 @app.command()
 @stage
 def rollout(
     checkpoint: Path = typer.Argument(..., help="a checkpoint file or run directory"),
-    data: Path = typer.Option(None, "--data", help="rollout.data (a D_GS directory)"),
-    episode: int = typer.Option(None, help="rollout.episode (episode index)"),
-    steps: int = typer.Option(None, help="rollout.steps (pushes to roll out; 0 = the whole episode)"),
+    data: Path = DataOpt,
+    episode: int = EpisodeOpt,
+    steps: int = StepsOpt,
     record: Path = RecordOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
 ):
     """Open-loop rollout of one checkpoint from an episode's Z_0 under its recorded pushes."""
-    _compare([checkpoint], data, episode, steps, record, recipe, sets, kind="compare")
+    _compare([checkpoint], data, episode, steps, record, recipe, sets)
 
 
 @app.command()
 @stage
 def compare(
     checkpoints: list[Path] = typer.Argument(..., help="two or more checkpoints (files or run directories)"),
-    data: Path = typer.Option(None, "--data", help="rollout.data (a D_GS directory)"),
-    episode: int = typer.Option(None, help="rollout.episode (episode index)"),
-    steps: int = typer.Option(None, help="rollout.steps (pushes to roll out; 0 = the whole episode)"),
+    data: Path = DataOpt,
+    episode: int = EpisodeOpt,
+    steps: int = StepsOpt,
     record: Path = RecordOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
 ):
     """Roll out several checkpoints side by side in ONE recording, with a per-step error table."""
-    _compare(checkpoints, data, episode, steps, record, recipe, sets, kind="compare")
+    _compare(checkpoints, data, episode, steps, record, recipe, sets)
 
 
-def _compare(checkpoints, data, episode, steps, record, recipe, sets, kind):
+def _compare(checkpoints, data, episode, steps, record, recipe, sets):
     from workbench.dynamics.rollout import error_table, load_gs_episode, record_rollouts, rollout_episode
     from workbench.dynamics.train import load_checkpoint
     from workbench.recording.layout import Recorder
@@ -156,7 +161,8 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets, kind):
     table = error_table(rollouts)
     typer.echo(table)
     if r.record.path:
-        with Recorder(r.record.path, kind, r.record, name=f"{kind} {name}", extra_views={"rollout_names": list(rollouts)}) as rec:
+        with Recorder(r.record.path, "compare", r.record, name=f"compare {name}",
+                      extra_views={"rollout_names": list(rollouts)}) as rec:
             record_rollouts(rec, rollouts, zs, particles, pushes, r.sim.particle_size, table)
         Path(r.record.path).with_suffix(".md").write_text(table + "\n")
         typer.echo(f"recorded {r.record.path} (table: {Path(r.record.path).with_suffix('.md')})")

@@ -114,8 +114,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                               static=True)
             rec.log_image("density/target", density_slice_image(z_target, bounds), colormap=True)
             for v, cam in enumerate(cams):
-                rec.log(f"{TARGET}/observation/{cam.name}", __import__("rerun").Image(task.target_obs.rgb[v]).compress(
-                    jpeg_quality=recipe.record.jpeg_quality), static=True)
+                rec.log_image(f"{TARGET}/observation/{cam.name}", task.target_obs.rgb[v], jpeg=True, static=True)
 
         heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
         centers = np.array([r.center() for r in task.regions])

@@ -243,11 +243,13 @@ class Recorder:
             if v is not None and np.isfinite(v):
                 self.log_scalar(f"{prefix}/{k}", v)
 
-    def log_image(self, path: str, image: np.ndarray, colormap: bool = False) -> None:
+    def log_image(self, path: str, image: np.ndarray, colormap: bool = False, jpeg: bool = False,
+                  static: bool = False) -> None:
+        """An RGB (or, with ``colormap``, scalar) image; ``jpeg`` compresses it like camera frames."""
         if self.rec is None:
             return
-        img = _colorize(image) if colormap else _to_u8(image)
-        self.log(path, rr.Image(img))
+        img = rr.Image(_colorize(image) if colormap else _to_u8(image))
+        self.log(path, img.compress(jpeg_quality=self.cfg.jpeg_quality) if jpeg else img, static=static)
 
     def log_text(self, path: str, text: str, static: bool = False) -> None:
         if self.rec is not None:
