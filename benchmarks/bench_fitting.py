@@ -5,7 +5,8 @@ The scene is rendered by an 8-camera ring; cameras 0, 2, 4, 6 are exactly the de
 ``episodes`` x ``steps + 1`` frames (cold fit on each episode's first frame, warm starts after a
 random push) it prints PSNR on fitted and held-out views, kept Gaussians, fit seconds, and the
 geometric checks: every kept Gaussian centre within 1 cm of a particle centre, and every particle
-seen by a fitted camera within 1 cm of a kept Gaussian.
+seen by a fitted camera (some pixel of it above the table-removal height) within 1 cm of a kept
+Gaussian. It also prints how many Gaussians gap filling added and carving removed per frame.
 
 Run: python benchmarks/bench_fitting.py [episodes] [steps]
 """
@@ -29,6 +30,18 @@ HELD = 1
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     mse = float(np.mean((a.astype(np.float64) / 255 - b.astype(np.float64) / 255) ** 2))
     return 10 * np.log10(1.0 / max(mse, 1e-10))
+
+
+def seen_particles(obs, cams, table_height: float) -> np.ndarray:
+    """Particles that a fitted camera sees *as material*: at least one pixel of theirs lifts to a point
+    above the table-removal height. A cube buried under others whose only visible pixels are its
+    bottom 2 mm sliver is indistinguishable from the table by depth, so it does not count."""
+    ids = []
+    for k, v in enumerate(FIT):
+        p = cams[k].backproject(obs.depth[v])
+        ok = (obs.mask[v] >= 0) & np.isfinite(p[..., 2]) & (p[..., 2] >= table_height)
+        ids.append(np.unique(obs.mask[v][ok]))
+    return np.unique(np.concatenate(ids)).astype(int)
 
 
 def main(episodes: int = 4, steps: int = 4) -> None:
@@ -60,11 +73,12 @@ def main(episodes: int = 4, steps: int = 4) -> None:
                 pos, _ = scene.particle_states()
                 P = torch.tensor(pos, dtype=torch.float32)
                 d = torch.cdist(z.means, P)
-                seen = np.unique(obs.mask[FIT][obs.mask[FIT] >= 0])
+                seen = seen_particles(obs, fit_cams, r.splat.table_height)
                 rows.append({
                     "warm": t > 0, "s": sec, "psnr_fit": m["psnr_mean"], "psnr_fit_min": min(m["psnr"]),
                     "psnr_held": held_psnr, "kept": len(z),
                     "g2p_max_mm": 1000 * float(d.min(1).values.max()) if len(z) else float("nan"),
+                    "filled": m["num_filled"], "carved": m["num_carved"],
                     "p2g_max_mm": 1000 * float(d.min(0).values[seen].max()) if len(seen) else 0.0,
                 })
     n = len(rows)
@@ -76,7 +90,8 @@ def main(episodes: int = 4, steps: int = 4) -> None:
           f"{np.min([x['psnr_fit_min'] for x in rows]):.2f} dB")
     print(f"PSNR held-out camera: mean {np.mean([x['psnr_held'] for x in rows]):.2f} dB, worst "
           f"{np.min([x['psnr_held'] for x in rows]):.2f} dB")
-    print(f"kept Gaussians: mean {np.mean([x['kept'] for x in rows]):.0f}")
+    print(f"kept Gaussians: mean {np.mean([x['kept'] for x in rows]):.0f}; per frame gap filling added "
+          f"{np.mean([x['filled'] for x in rows]):.1f}, carving removed {np.mean([x['carved'] for x in rows]):.1f}")
     print(f"max distance kept Gaussian -> nearest particle centre: {np.max([x['g2p_max_mm'] for x in rows]):.1f} mm")
     print(f"max distance seen particle -> nearest kept Gaussian: {np.max([x['p2g_max_mm'] for x in rows]):.1f} mm")
 

@@ -12,7 +12,8 @@ import torch
 from workbench.errors import DataError
 from workbench.geometry import PinholeCamera, intrinsics_from_fov, look_at
 from workbench.perception.config import SplatConfig
-from workbench.perception.fitting import farthest_point_sample, fit_frame, plane_background
+from workbench.perception.fitting import (carve_free_space, farthest_point_sample, fill_uncovered, fit_frame,
+                                          plane_background)
 from workbench.perception.gaussians import Gaussians
 from workbench.perception.rasterizer import cameras_to_tensors, render
 
@@ -128,7 +129,8 @@ def cold_fit(scene):
 
 def test_cold_fit_reconstructs_views_and_centres(scene, cold_fit):
     z, m, log = cold_fit
-    assert z.is_finite() and 0 < len(z) <= SplatConfig().num_points
+    assert z.is_finite() and 0 < len(z) <= SplatConfig().num_points + m["num_filled"]
+    assert m["num_filled"] <= 0.1 * SplatConfig().num_points  # gap filling only patches holes
     assert m["iters"] == SplatConfig().iters_cold and len(log) == m["iters"]
     assert log[-1]["loss"] < log[0]["loss"]
     assert min(m["psnr"]) >= 30.0, m
@@ -209,6 +211,49 @@ def test_farthest_point_sample_spreads_points():
     dr = torch.cdist(rnd, rnd) + torch.eye(50) * 10
     assert float(d.min()) > 2 * float(dr.min())  # far more even than random sampling
     assert torch.equal(farthest_point_sample(pts[:10], 50), torch.arange(10))
+
+
+def _single(means, scale=0.003):
+    m = torch.tensor(means, dtype=torch.float32).reshape(-1, 3)
+    n = len(m)
+    q = torch.zeros(n, 4)
+    q[:, 0] = 1
+    return Gaussians(m, q, torch.full((n, 3), scale), torch.full((n,), 0.8), torch.full((n, 3), 0.5))
+
+
+def test_carving_drops_centres_in_observed_free_space(scene):
+    """A centre between a camera and the surface it sees is carved; one on the surface, one hidden
+    behind it and one outside every image are kept."""
+    cams, depth = scene["cams"], scene["bg"][1]  # the empty table: every ray sees z = 0
+    on_table = [0.5, 0.0, 0.0]
+    floating = [0.5, 0.0, 0.02]  # 2 cm above the table: every camera looks through it
+    below = [0.5, 0.0, -0.01]  # behind the observed surface: occluded, not free space
+    far = [5.0, 5.0, 0.02]  # outside every image: no evidence
+    keep = carve_free_space(_single([on_table, floating, below, far]), depth, cams, 0.002)
+    assert keep.tolist() == [True, False, True, True]
+    # a centre within the tolerance in front of the surface is kept
+    assert carve_free_space(_single([[0.5, 0.0, 0.001]]), depth, cams, 0.002).tolist() == [True]
+
+
+def test_gap_filling_covers_lone_clusters_and_ignores_noise():
+    cfg = SplatConfig()
+    g = _single([[0.5, 0.0, 0.005]])
+    rng = np.random.default_rng(0)
+    covered = torch.tensor([0.5, 0.0, 0.008]) + 0.002 * torch.tensor(rng.normal(size=(20, 3)), dtype=torch.float32)
+    lone = torch.tensor([0.56, 0.03, 0.01]) + 0.001 * torch.tensor(rng.normal(size=(4, 3)), dtype=torch.float32)
+    noise = torch.tensor([[0.45, -0.05, 0.01]])  # a single stray pixel
+    pts = torch.cat([covered, lone, noise])
+    cols = torch.full_like(pts, 0.3)
+    rays = torch.tensor([0.0, 0.0, -1.0]).expand_as(pts)  # looking straight down
+    out, added = fill_uncovered(g, pts, cols, cfg, fitted=covered, rays=rays)
+    assert added == 1 and len(out) == 2
+    new = out.means[1]
+    assert float((new[:2] - lone[:, :2].mean(0)).norm()) < 0.003  # on the lone cluster ...
+    assert float(new[2]) < float(lone[:, 2].min())  # ... and behind its surface (cfg.fill_depth)
+    assert torch.allclose(out.colors[1], torch.full((3,), 0.3))
+    # nothing uncovered -> nothing added; an empty state gets Gaussians on its clusters
+    assert fill_uncovered(g, covered, cols[:20], cfg, fitted=covered)[1] == 0
+    assert fill_uncovered(Gaussians.empty(), lone, cols[:4], cfg)[1] == 1
 
 
 @pytest.mark.slow

@@ -262,7 +262,8 @@ def test_mpc_recovers_a_known_push(toy_problem):
         calls.append(z.num_scenes)
         return dyn(z, u)
 
-    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1)
+    # the hidden push starts inside the pile, which the toy model allows: no landing penalty here
+    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0)
     mpc = GradientMPC(counted, cfg, BOUNDS, MAX_LEN, MIN_LEN)
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     K, N, T = 16, 20, 1
@@ -289,9 +290,43 @@ def test_mpc_recovers_a_known_push(toy_problem):
     assert r.plan_s > 0 and set(r.timings) == {"init_s", "optimise_s", "rollout_s"}
 
 
+def test_landing_penalty_counts_material_under_the_put_down_blade():
+    z = pile(60, centre=(0.5, 0.0), radius=0.02, seed=3)
+    mpc = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN, pusher_length=0.10,
+                      pusher_thickness=0.008)
+    on = torch.tensor([[0.5, 0.0, 0.6, 0.0]])  # blade put down across the middle of the pile
+    behind = torch.tensor([[0.45, 0.0, 0.55, 0.0]])  # 3 cm behind the pile's edge
+    side = torch.tensor([[0.5, 0.09, 0.6, 0.09]])  # beside it: the 10 cm blade spans y in [0.04, 0.14]
+    assert float(mpc.landing(z, on)) == pytest.approx(1.0)
+    assert float(mpc.landing(z, behind)) < 1e-6 and float(mpc.landing(z, side)) < 1e-6
+    # the gradient moves a start at the pile's edge off the material (towards -x here)
+    with torch.no_grad():
+        xs = [x for x in np.arange(0.45, 0.50, 0.0005) if 0.05 < float(mpc.landing(z, torch.tensor([[x, 0.0, x + 0.1, 0.0]]))) < 0.95]
+    assert xs, "no partial overlap found"
+    edge = torch.tensor([[xs[0], 0.0, xs[0] + 0.1, 0.0]], dtype=torch.float32, requires_grad=True)
+    lv = mpc.landing(z, edge)
+    lv.sum().backward()
+    assert float(edge.grad[0, 0]) > 0  # increasing x0 would put more material under the blade
+
+
+def test_mpc_avoids_putting_the_pusher_down_on_material():
+    """The hidden push starts 1 cm behind the pile; pushes that land on the pile can reach a similar
+    state in the toy model, but the landing penalty steers the planner to an off-material start."""
+    dyn = ToyPushDynamics()
+    z0 = pile(200, seed=16)
+    u_star = torch.tensor([[0.46, 0.0, 0.505, 0.0]])
+    with torch.no_grad():
+        zt = dyn(z0, u_star)
+    mpc = GradientMPC(dyn, PlanConfig(num_samples=16, num_iters=20, landing_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert float(mpc.landing(z0, r.actions[:1])) < 0.34  # at most one Gaussian's worth under the blade
+    assert chamfer(r.rollout[-1].means, zt.means) < 0.003  # and it still solves the task
+    assert r.cost < 0.05 * r.cost_now
+
+
 def test_mpc_horizon_two_and_warm_start(toy_problem):
     dyn, z0, zt, u_star = toy_problem
-    cfg = PlanConfig(num_samples=6, num_iters=5, horizon=2, lr=0.005)
+    cfg = PlanConfig(num_samples=6, num_iters=5, horizon=2, lr=0.005, landing_weight=0.0)  # u_star lands on the pile
     mpc = GradientMPC(dyn, cfg, BOUNDS, MAX_LEN, MIN_LEN)
     warm = torch.tensor([[0.50, -0.01, 0.52, 0.09], [0.2, 0.0, 0.9, 0.0]])  # 2nd step infeasible: projected
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(1), warm_start=warm)

@@ -43,6 +43,15 @@ class SplatConfig:
     depth_unit: float = spec(0.01, gt=0.0, help="depth residuals are divided by this (m) before the L1")
     # ---- result Z_t
     min_height: float = spec(0.001, help="drop Gaussians whose centre is below this height (m)")
+    carve_tolerance: float = spec(0.002, ge=0.0, help="drop Gaussians whose centre lies this far (m) in front of "
+                                  "the observed surface in some view (free space); 0 = off")
+    fill_distance: float = spec(0.007, ge=0.0, help="observed points this far (m) from every kept centre get a new "
+                                "Gaussian per cluster; 0 = off")
+    fill_distance_unfitted: float = spec(0.004, ge=0.0, help="the same for points the outlier filter removed "
+                                         "(no Gaussian was seeded near them)")
+    fill_min_points: int = spec(3, ge=1, help="a cluster of uncovered points needs this many to get a Gaussian")
+    fill_depth: float = spec(0.003, ge=0.0, help="a gap-filling centre sits this far (m) behind its surface point")
+    fill_scale: float = spec(0.003, gt=0.0, help="std (m) of a gap-filling Gaussian")
     # ---- warm start
     drop_distance: float = spec(0.008, gt=0.0, help="warm start: drop Gaussians with no observed point this close (m)")
     reseed_max: int = spec(30, ge=0, help="warm start: at most this many new Gaussians on uncovered material")

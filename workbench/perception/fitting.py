@@ -22,7 +22,19 @@ World frame: the table top is z = 0, z up, metres. :func:`fit_frame` runs
    of a ~0.3 m scene needs larger steps (defaults: means 6e-4 m, log-scales 0.05, quats 0.01, opacity
    logits 0.05, colours 0.03), chosen by PSNR on simulated frames;
 8. **prune** to Z_t: drop opacity < ``cfg.min_opacity``, centres below ``cfg.min_height`` (1 mm) or
-   outside the grown workspace bounds.
+   outside the grown workspace bounds;
+9. **gap filling** (:func:`fill_uncovered`): observed material points (before the statistical outlier
+   filter, which deletes lone cubes that only 2-12 pixels see) farther than ``cfg.fill_distance`` from every
+   kept centre (``cfg.fill_distance_unfitted`` for the points that filter removed) get a small new
+   Gaussian on the medoid of each such cluster that has at least ``cfg.fill_min_points`` points
+   (isolated noise pixels get none), after dropping the points that another camera looks through (flying
+   pixels at depth edges). Z_t then covers every seen particle, however few pixels see it.
+   New centres sit ``cfg.fill_depth`` behind the surface point along its viewing ray.
+10. **free-space carving** (:func:`carve_free_space`): drop Gaussians whose centre lies more than
+   ``cfg.carve_tolerance`` in front of the observed surface in some view -- the camera sees *through*
+   that spot, so nothing is there. The photometric fit alone leaves a few such "floaters" beside lone
+   cubes (up to ~10.5 mm from any particle centre before this step). It runs after filling, so it
+   also checks the new Gaussians.
 
 Background: ``background = (rgb (V,H,W,3) uint8, depth (V,H,W))`` is the empty-workspace capture of
 each camera (the simulator's ``render_background``; 0 / NaN depth = nothing hit). The Gaussians model
@@ -339,6 +351,97 @@ def prune(g: Gaussians, cfg: SplatConfig, bounds) -> Gaussians:
     return g.index(keep)
 
 
+def not_in_free_space(points: np.ndarray, depth: np.ndarray, cameras: list[PinholeCamera], tolerance: float) -> np.ndarray:
+    """(N,) bool: True where a world point (N, 3) is *not* in observed free space.
+
+    A point is in free space in view v when it projects inside the image and its camera depth is
+    below ``D - tolerance``, D the smallest valid observed depth of the 3 x 3 pixels around it: that
+    camera sees surfaces behind it. Views where it projects outside the image, or onto pixels without
+    depth, say nothing.
+    """
+    n = len(points)
+    keep = np.ones(n, bool)
+    if n == 0:
+        return keep
+    c = np.asarray(points, dtype=np.float64)
+    for v, cam in enumerate(cameras):
+        uv, zc = cam.project(c)
+        j = np.floor(uv[:, 0]).astype(np.int64)
+        i = np.floor(uv[:, 1]).astype(np.int64)
+        inside = (zc > 1e-3) & (j >= 0) & (j < cam.width) & (i >= 0) & (i < cam.height)
+        # the nearest surface around the pixel (3 x 3 minimum of valid depth): a point beside a
+        # silhouette edge is not carved because the pixel it lands on happens to see the table behind
+        dv = np.where(np.isfinite(depth[v]) & (depth[v] > 0), depth[v], np.inf)
+        pad = np.pad(dv, 1, constant_values=np.inf)
+        H, W = dv.shape
+        dmin = np.min([pad[a:a + H, b:b + W] for a in range(3) for b in range(3)], axis=0)
+        d = np.full(n, np.inf)
+        d[inside] = dmin[i[inside], j[inside]]
+        ok = inside & np.isfinite(d)
+        keep &= ~(ok & (zc < d - tolerance))
+    return keep
+
+
+def carve_free_space(g: Gaussians, depth: np.ndarray, cameras: list[PinholeCamera], tolerance: float) -> torch.Tensor:
+    """(N,) bool mask of the Gaussians whose centre is not in observed free space (:func:`not_in_free_space`)."""
+    keep = not_in_free_space(g.means.detach().cpu().numpy(), depth, cameras, tolerance)
+    return torch.as_tensor(keep, device=g.device)
+
+
+def fill_uncovered(g: Gaussians, points: torch.Tensor, colors: torch.Tensor, cfg: SplatConfig,
+                   fitted: torch.Tensor | None = None, rays: torch.Tensor | None = None) -> tuple[Gaussians, int]:
+    """Add a Gaussian on every cluster of observed ``points`` that no kept centre covers (step 10 of
+    the module docstring). A point counts as uncovered farther than ``cfg.fill_distance`` from every
+    centre; points absent from ``fitted`` (the cloud the fit was initialised from: the statistical
+    filter removed them, so no Gaussian was ever seeded there) already farther than
+    ``cfg.fill_distance_unfitted``. With ``rays`` (unit viewing direction of every point), the new
+    centre sits ``cfg.fill_depth`` behind the medoid along its ray: an observed point is on the
+    surface, the material it belongs to lies behind it. Returns (Gaussians, number added)."""
+    if len(points) == 0 or cfg.fill_distance <= 0:
+        return g, 0
+    r = cfg.fill_distance
+    if rays is None:
+        rays = torch.zeros_like(points)
+    if len(g):
+        near = torch.cdist(points, g.means.detach().to(points.dtype)).min(1).values
+        thr = torch.full_like(near, r)
+        if fitted is not None and len(fitted):
+            in_fit = torch.cdist(points, fitted.to(points.dtype)).min(1).values < 1e-6
+            thr = torch.where(in_fit, thr, torch.full_like(thr, min(r, cfg.fill_distance_unfitted)))
+        elif fitted is not None:
+            thr = torch.full_like(thr, min(r, cfg.fill_distance_unfitted))
+        unc, ucol, uray = points[near > thr], colors[near > thr], rays[near > thr]
+    else:
+        unc, ucol, uray = points, colors, rays
+    means, cols = [], []
+    while len(unc):
+        # the uncovered point farthest from the kept centres' cover is as good a seed as any: take the
+        # first, gather its cluster (points within r), place one Gaussian at the cluster's mean
+        d = (unc - unc[0]).norm(dim=1)
+        member = d <= r
+        if int(member.sum()) >= cfg.fill_min_points:
+            # the cluster's medoid (an observed surface point), not its mean, which can fall between cubes
+            cl, cc = unc[member], ucol[member]
+            k = int(torch.argmin((cl - cl.mean(0)).norm(dim=1)))
+            means.append(cl[k] + cfg.fill_depth * uray[member][k])
+            cols.append(cc.mean(0))
+        unc, ucol, uray = unc[~member], ucol[~member], uray[~member]
+    if not means:
+        return g, 0
+    m = torch.stack(means).to(g.dtype if len(g) else points.dtype)
+    k = len(m)
+    new = Gaussians(
+        means=m,
+        quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=m.dtype, device=m.device).expand(k, 4).clone(),
+        scales=torch.full((k, 3), cfg.fill_scale, dtype=m.dtype, device=m.device),
+        opacities=torch.full((k,), cfg.init_opacity, dtype=m.dtype, device=m.device),
+        colors=torch.stack(cols).to(m.dtype).clamp(0, 1),
+    )
+    if len(g) == 0:
+        return new, k
+    return Gaussians(**Gaussians.collate([g.detach(), new]).tensors()), k
+
+
 def fit_frame(
     rgb: np.ndarray,
     depth: np.ndarray,
@@ -354,7 +457,8 @@ def fit_frame(
 
     Metrics: ``psnr`` (dB per view, of the pruned Z_t composited over the background), ``psnr_mean``,
     ``depth_l1`` (m, mean over pixels with valid observed depth), ``num_gaussians`` (kept),
-    ``num_points`` (cloud after cleaning), ``num_reseeded`` / ``num_dropped`` (warm start), ``iters``,
+    ``num_points`` (cloud after cleaning), ``num_reseeded`` / ``num_dropped`` (warm start),
+    ``num_carved`` / ``num_filled`` (steps 10 and 9), ``iters``,
     ``seconds``.
     ``on_iter(i, {"loss", "l1", "ssim", "depth_l1"})`` is called after every iteration.
     """
@@ -380,8 +484,18 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
 
     # ---- point cloud of the material
     pts, cols = lift_points(rgb, depth, cameras)
+    # unit viewing ray of every point (from its camera), carried along for gap filling
+    n_valid = [int((np.isfinite(depth[v]) & (depth[v] > 0)).sum()) for v in range(V)]
+    origins = np.repeat(np.stack([c.position for c in cameras]), n_valid, axis=0)
+    rays = pts - origins
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    cols = np.concatenate([cols, rays], 1)
     pts, cols = crop_points(pts, cols, bounds, Z_CROP_MIN, cfg.max_height)
     pts, cols = pts[pts[:, 2] >= cfg.table_height], cols[pts[:, 2] >= cfg.table_height]
+    raw_points = torch.as_tensor(pts, dtype=dt, device=dev)
+    raw_colors = torch.as_tensor(cols[:, :3], dtype=dt, device=dev)
+    raw_rays = torch.as_tensor(cols[:, 3:], dtype=dt, device=dev)
+    cols = cols[:, :3]
     pts, cols = remove_outliers(pts, cols, cfg.outlier_neighbors, cfg.outlier_std)
     points = torch.as_tensor(pts, dtype=dt, device=dev)
     colors = torch.as_tensor(cols, dtype=dt, device=dev)
@@ -487,6 +601,23 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
 
     # ---- Z_t and metrics
     z = prune(g, cfg, bounds)
+    filled = 0
+    if len(raw_points) > 0 and cfg.fill_distance > 0:
+        # gap filling sees the points the statistical filter removed, so it needs its own check: a point
+        # that another camera looks through (a flying pixel at a depth edge, sensor noise) is dropped
+        ok = np.ones(len(raw_points), bool)
+        if cfg.carve_tolerance > 0:
+            ok = not_in_free_space(raw_points.cpu().numpy(), depth, cameras, cfg.carve_tolerance)
+        okt = torch.as_tensor(ok, device=dev)
+        z, filled = fill_uncovered(z, raw_points[okt], raw_colors[okt], cfg, points, raw_rays[okt])
+        if filled:  # the new centres obey the same rules (height, bounds) as the fitted ones
+            n0 = len(z)
+            z = prune(z, cfg, bounds)
+            filled -= n0 - len(z)
+    n_before = len(z)
+    if cfg.carve_tolerance > 0 and len(z):
+        z = z.index(carve_free_space(z, depth, cameras, cfg.carve_tolerance))
+    carved = n_before - len(z)
     with torch.no_grad():
         out = render(z, viewmats, Ks, W, H, bg_rgb_t, bg_depth_t)
     psnr = [_psnr(out.rgb[v], target[v]) for v in range(V)]
@@ -499,6 +630,8 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
         "num_points": int(len(points)),
         "num_reseeded": reseeded,
         "num_dropped": dropped,
+        "num_carved": carved,
+        "num_filled": filled,
         "iters": done,
         "seconds": time.perf_counter() - t_start,
     }

@@ -36,6 +36,13 @@ class PlanConfig:
     density_cutoff_sigmas: float = spec(5.0, gt=0.0, help="k: a Gaussian's support is its m <= k ellipsoid")
     density_cutoff_radius: float = spec(0.0, ge=0.0, help="> 0: fixed support radius (m) instead of k sigma")
 
+    # -- where the pusher is put down
+    landing_weight: float = spec(
+        1.0, ge=0.0, help="a push whose pusher would be put down on material is scored as this many times the "
+                          "cost of not pushing worse; 0 = off (the simulator pins such cubes into the table)")
+    landing_margin: float = spec(0.006, ge=0.0, help="a Gaussian this close (m) to the put-down blade is under it")
+    landing_count: float = spec(3.0, gt=0.0, help="Gaussians under the blade at which the landing penalty is full")
+
     def check(self) -> str | None:
         if sum(self.init_mix) <= 0:
             return "init_mix needs a positive share"

@@ -97,7 +97,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         timings["splat_s"].append(time.perf_counter() - t0)
 
         # one density field / query set for the planner and the logged costs
-        planner = GradientMPC(model, pcfg, bounds, sim.max_push_length, sim.min_push_length)
+        planner = GradientMPC(model, pcfg, bounds, sim.max_push_length, sim.min_push_length,
+                              sim.pusher_length, sim.pusher_thickness)
         with torch.no_grad():
             d_target = planner.density(z_target).reshape(-1)
 

@@ -12,6 +12,13 @@ after every step: both end points inside the workspace (``bounds = (x_min, x_max
 shrunk by a 10 um safety margin) and ``min_push_length <= |end - start| <= max_push_length``. Every
 sequence that is ever evaluated -- hence the returned one -- satisfies the limits.
 
+Where the pusher is put down: the simulator lowers the blade at the push start, and a blade put
+down on cubes pins them into the table -- physics the dynamics never saw in training (collection
+never lands on material). The objective therefore adds ``landing_weight * c(Z_0, Z_target) *
+landing(u)`` (:meth:`GradientMPC.landing`: the soft, opacity-weighted count of Gaussians under the
+put-down blade, saturated at ``landing_count``), so a landing push scores no better than not pushing
+at all and the gradient moves its start off the material. ``PlanResult.cost`` includes this term.
+
 The dynamics is any callable ``f(z: Gaussians with num_scenes = K, u: (K, 4)) -> Gaussians`` that is
 differentiable in ``u``; :class:`ToyPushDynamics` is an analytic stand-in for tests and smoke runs.
 """
@@ -198,8 +205,11 @@ class GradientMPC:
     """K x N x T gradient MPC with a density-field cost (Algorithm 1, batched over K)."""
 
     def __init__(self, dynamics: Dynamics, cfg: PlanConfig | None = None, bounds: Bounds = (0.35, 0.65, -0.15, 0.15),
-                 max_push_length: float = 0.15, min_push_length: float = 0.005):
+                 max_push_length: float = 0.15, min_push_length: float = 0.005, pusher_length: float = 0.10,
+                 pusher_thickness: float = 0.008):
         self.dynamics = dynamics
+        self.pusher_length = float(pusher_length)
+        self.pusher_thickness = float(pusher_thickness)
         self.cfg = cfg if cfg is not None else PlanConfig()
         self.bounds = tuple(float(b) for b in bounds)
         self.max_push_length = float(max_push_length)
@@ -220,6 +230,47 @@ class GradientMPC:
     def cost(self, z: Gaussians, d_target: torch.Tensor) -> torch.Tensor:
         """(num_scenes,) c(Z, Z_target) given the target's density ``d_target`` (M,)."""
         return density_cost(self.field(z), d_target)
+
+    def landing(self, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
+        """(num_scenes,) soft count of Gaussians under the blade where push u (num_scenes, 4) puts it
+        down, saturated at 1 for ``cfg.landing_count`` Gaussians; differentiable in u.
+
+        The blade is put down at the push start, perpendicular to the push: a ``pusher_length`` x
+        ``pusher_thickness`` rectangle, grown by ``cfg.landing_margin``. Membership is a product of
+        sigmoids of softness 1 mm of the along / across coordinates, weighted by opacity.
+        """
+        c = self.cfg
+        S = z.num_scenes if z.batch is not None else 1
+        b = z.batch_vector()
+        u = u.reshape(S, 4).to(z.dtype)
+        s, e = u[b, :2], u[b, 2:]
+        d = e - s
+        t = d / torch.sqrt((d * d).sum(-1, keepdim=True) + 1e-12)
+        n = torch.stack([-t[:, 1], t[:, 0]], 1)
+        rel = z.means.detach()[:, :2] - s
+        a = (rel * t).sum(-1)
+        w = (rel * n).sum(-1)
+        ha = 0.5 * self.pusher_thickness + c.landing_margin
+        hw = 0.5 * self.pusher_length + c.landing_margin
+        tau = 0.001
+        m = (torch.sigmoid((ha - a.abs()) / tau) * torch.sigmoid((hw - w.abs()) / tau)) * z.opacities.detach()
+        cnt = torch.zeros(S, dtype=m.dtype, device=m.device).index_add_(0, b, m)
+        return (cnt / c.landing_count).clamp(max=1.0)
+
+    def score(self, z0: Gaussians, u: torch.Tensor, d_target: torch.Tensor, cost_now: float) -> torch.Tensor:
+        """(K,) planning objective of K sequences u (K, T, 4) from z0 repeated K times: c(Z_T, Z_target)
+        plus ``landing_weight * cost_now * landing`` summed over the steps (each against that step's state)."""
+        c = self.cfg
+        z = z0
+        pen = 0.0
+        for t in range(u.shape[1]):
+            if c.landing_weight > 0:
+                pen = pen + self.landing(z, u[:, t])
+            z = self.dynamics(z, u[:, t])
+        cost = density_cost(self.field(z), d_target)
+        if c.landing_weight > 0:
+            cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
+        return cost
 
     def rollout(self, z: Gaussians, u: torch.Tensor) -> list[Gaussians]:
         """[Z_0, ..., Z_T] for batched Z_0 (num_scenes = K) and u (K, T, 4): T batched calls of f."""
@@ -360,10 +411,7 @@ class GradientMPC:
         best_u = u0.clone()
         for i in range(N + 1):
             with torch.set_grad_enabled(i < N):
-                z = zK
-                for t in range(T):
-                    z = self.dynamics(z, u[:, t])
-                cost = density_cost(self.field(z), d_target)
+                cost = self.score(zK, u, d_target, cost_now)
             cd = cost.detach().cpu()
             hist[i] = cd
             score = torch.where(torch.isfinite(cd), cd, torch.full_like(cd, float("inf")))
