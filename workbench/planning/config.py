@@ -13,7 +13,7 @@ class PlanConfig:
     """Gradient MPC (Algorithm 1) over a density-field cost. Lengths in metres."""
 
     num_samples: int = spec(16, ge=1, help="K: action sequences optimised together (one batched rollout)")
-    num_iters: int = spec(15, ge=0, help="N: Adam steps on every sequence")
+    num_iters: int = spec(10, ge=0, help="N: Adam steps on every sequence")
     horizon: int = spec(1, ge=1, help="T: pushes per sequence")
     lr: float = spec(0.006, gt=0.0, help="Adam step size; pushes are optimised in metres, so ~ metres per step")
     lr_decay: float = spec(0.3, gt=0.0, le=1.0, help="cosine-anneal the step size to lr * lr_decay at the last step")
@@ -31,11 +31,15 @@ class PlanConfig:
                            "or the sampled field aliases")
     query_heights: tuple[float, ...] = spec(
         (0.005,), help="heights (z) of the query grid layers; e.g. (0.005, 0.015) also sees a second layer")
-    query_margin: float = spec(0.03, ge=0.0, help="the query grid extends this far beyond the workspace (material pushed out counts)")
+    query_margin: float = spec(0.05, ge=0.0, help="the query grid extends this far beyond the workspace; keep it "
+                               ">= splat.region_margin (4 cm), or pushing material off the grid lowers the cost")
     density_min_scale: float = spec(0.012, ge=0.0, help="s_min: covariance floor Sigma + s_min^2 I")
     density_cutoff_sigmas: float = spec(5.0, gt=0.0, help="k: a Gaussian's support is its m <= k ellipsoid")
     density_cutoff_radius: float = spec(0.0, ge=0.0, help="> 0: fixed support radius (m) instead of k sigma")
 
+    threads: int = spec(1, ge=0, le=64, help="torch intra-op threads while planning (0 = leave as is). With the "
+                        "passive OpenMP waiting that workbench sets, 1 thread is faster than 2 (2.2 s vs 2.7 s "
+                        "per plan, idle 2-core machine) and does not stall next to other processes")
     # -- where the pusher is put down
     landing_weight: float = spec(
         1.0, ge=0.0, help="a push whose pusher would be put down on material is scored as this many times the "

@@ -126,6 +126,9 @@ class TaskConfig:
     pattern: str = spec("random", help="redistribute: a pattern name from `patterns`, or 'random'")
     patterns: list[Pattern] = spec(default_factory=_default_patterns)
     target_margin: float = spec(0.01, ge=0.0, help="target regions stay this far inside the workspace")
+    start_margin: float = spec(0.08, ge=0.0, help="the initial pile's centre stays this far inside the workspace "
+                               "(8 cm: the edge of a 4.5 cm pile is 3.5 cm in, so it can be pushed from every "
+                               "side); collection uses sim.pile_margin")
     target_jitter: float = spec(0.03, ge=0.0, help="redistribute: random shift of the pattern anchor")
     success_tolerance: float = spec(1.0, gt=0.0, le=1.0, help="fraction of particles that must be inside")
 

@@ -238,7 +238,9 @@ def make_task(scene: Scene, cfg: TaskConfig, seed: int) -> TaskInstance:
     """
     rng = np.random.default_rng([seed, 7919])
     sim = scene.cfg
-    scene.random_pile(rng)
+    x0, x1, y0, y1 = sim.workspace
+    m = min(cfg.start_margin, 0.5 * (x1 - x0), 0.5 * (y1 - y0))
+    scene.random_pile(rng, center_xy=np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)]))
     init_pos, init_quat = scene.particle_states()
     regions = task_regions(cfg, sim, rng, avoid_xy=init_pos[:, :2].mean(0))
     size = sim.particle_size * (sim.particle_aspect if sim.particle_shape == "capsule" else 1.0)
