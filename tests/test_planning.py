@@ -348,6 +348,14 @@ def test_mpc_survives_degenerate_inputs():
     assert pushes_feasible(r.final_actions, BOUNDS, MAX_LEN, MIN_LEN)
 
 
+def test_query_grid_covers_everything_that_is_reconstructed():
+    """Material pushed beyond the workspace stays in Z_t up to splat.region_margin; if the density
+    grid stopped short of that, pushing material off the grid would lower the cost."""
+    from workbench.perception.config import SplatConfig
+
+    assert PlanConfig().query_margin >= SplatConfig().region_margin
+
+
 def test_plan_config_fields_from_recipe_tables():
     cfg = from_dict(PlanConfig, {"num_samples": 8, "query_heights": [0.005], "init_mix": [1, 0, 0]})
     assert cfg.query_heights == (0.005,) and cfg.init_mix == (1.0, 0.0, 0.0)

@@ -115,3 +115,8 @@ def test_task_targets_are_inside_and_deterministic(task):
     assert m["success"] and m["state_error"] == 0.0
     assert not task_metrics(t1.init_positions, t1, r.task)["success"]
     assert t1.target_obs.rgb.shape == (2, 48, 48, 3)
+    # the initial pile starts task.start_margin inside the workspace (pushable from every side)
+    x0, x1, y0, y1 = r.sim.workspace
+    c = t1.init_positions[:, :2].mean(0)
+    m = r.task.start_margin - 0.01  # the settled pile's mean may shift by a few mm
+    assert x0 + m <= c[0] <= x1 - m and y0 + m <= c[1] <= y1 - m
