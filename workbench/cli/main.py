@@ -6,6 +6,8 @@ with ``--set section.field=value``. Each output directory stores its resolved ``
 
 from __future__ import annotations
 
+import statistics
+
 from pathlib import Path
 
 import typer
@@ -208,7 +210,7 @@ def episode(
     plan_s = s["plan_s"]
     echo_kv(f"episode {s['task']} seed {s['seed']}: {'SUCCESS' if s['success'] else 'not solved'}", {
         "fraction_in_target": s["fraction_in_target"], "state_error_m": s["state_error"], "pushes": s["steps"],
-        "wall_s": s["wall_s"], "median_plan_s": float(sorted(plan_s)[len(plan_s) // 2]) if plan_s else 0.0,
+        "wall_s": s["wall_s"], "median_plan_s": float(statistics.median(plan_s)) if plan_s else 0.0,
         "recording": rec_path, "summary": str(sum_path)})
 
 

@@ -1,0 +1,46 @@
+"""How small can the state error be? The Chamfer floor of a *perfect* manipulation.
+
+The target of every task is one particular arrangement of the 50 particles inside the region(s)
+(``make_task``). Another equally valid arrangement -- every particle inside, evenly spread -- is
+still a few mm per particle away from it, so even a policy with success rate 1 has a state error
+well above 0. This script measures that floor: per task it draws regions with the task's own sampler
+(``task_regions``, default recipe; placement seeds of its own -- the floor depends on the regions'
+size and shape, not on where they are), two arrangements of the same regions with the packing code
+of ``make_task`` and reports the Chamfer distance (the ``state_error`` metric) between them
+(unsettled centres; settling moves them by a few mm at most).
+
+Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset]
+"""
+
+import sys
+
+import numpy as np
+
+from workbench.recipe import load_recipe
+from workbench.sim.tasks import TASKS, arrange_in_regions, chamfer_np, task_regions
+
+
+def main(trials: int = 20, seed_offset: int = 1_000_000) -> None:
+    print(f"state error between two valid target arrangements, {trials} region draws")
+    for task in TASKS:
+        r = load_recipe(overrides=[f"task.name={task}"])
+        sim = r.sim
+        size = sim.particle_size
+        z0 = 0.5 * size
+        errs = []
+        for i in range(trials):
+            rng = np.random.default_rng([seed_offset + i, 7919])
+            # a pile centre as make_task draws it, for the regions' "avoid the pile" rule
+            x0, x1, y0, y1 = sim.workspace
+            m = r.task.start_margin
+            centre = np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)])
+            regions = task_regions(r.task, sim, np.random.default_rng([seed_offset + i, 1]), avoid_xy=centre)
+            a = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 2]), z0)
+            b = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 3]), z0)
+            errs.append(chamfer_np(a, b))
+        e = np.array(errs)
+        print(f"  {task:13s} mean {e.mean() * 1000:.1f} mm  (min {e.min() * 1000:.1f}, max {e.max() * 1000:.1f})")
+
+
+if __name__ == "__main__":
+    main(*(int(a) for a in sys.argv[1:]))
