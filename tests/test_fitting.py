@@ -245,14 +245,16 @@ def test_gap_filling_covers_lone_clusters_and_ignores_noise():
     pts = torch.cat([covered, lone, noise])
     cols = torch.full_like(pts, 0.3)
     rays = torch.tensor([0.0, 0.0, -1.0]).expand_as(pts)  # looking straight down
-    out, added = fill_uncovered(g, pts, cols, cfg, fitted=covered, rays=rays)
+    fitted = torch.zeros(len(pts), dtype=torch.bool)
+    fitted[:20] = True  # the lone cluster and the stray pixel were removed by the outlier filter
+    out, added = fill_uncovered(g, pts, cols, cfg, fitted=fitted, rays=rays)
     assert added == 1 and len(out) == 2
     new = out.means[1]
     assert float((new[:2] - lone[:, :2].mean(0)).norm()) < 0.003  # on the lone cluster ...
     assert float(new[2]) < float(lone[:, 2].min())  # ... and behind its surface (cfg.fill_depth)
     assert torch.allclose(out.colors[1], torch.full((3,), 0.3))
     # nothing uncovered -> nothing added; an empty state gets Gaussians on its clusters
-    assert fill_uncovered(g, covered, cols[:20], cfg, fitted=covered)[1] == 0
+    assert fill_uncovered(g, covered, cols[:20], cfg, fitted=torch.ones(20, dtype=torch.bool))[1] == 0
     assert fill_uncovered(Gaussians.empty(), lone, cols[:4], cfg)[1] == 1
 
 

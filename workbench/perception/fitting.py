@@ -100,15 +100,20 @@ def crop_points(pts, cols, bounds, z_min: float, z_max: float):
     return pts[keep], cols[keep]
 
 
-def remove_outliers(pts: np.ndarray, cols: np.ndarray, neighbors: int, std_ratio: float):
-    """open3d statistical outlier removal (skipped when there are too few points)."""
+def inlier_indices(pts: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
+    """Indices of the points that open3d's statistical outlier removal keeps (all when there are too few)."""
     if len(pts) <= neighbors:
-        return pts, cols
+        return np.arange(len(pts))
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     _, idx = pc.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
-    idx = np.asarray(idx, dtype=np.int64)
+    return np.asarray(idx, dtype=np.int64)
+
+
+def remove_outliers(pts: np.ndarray, cols: np.ndarray, neighbors: int, std_ratio: float):
+    """open3d statistical outlier removal (skipped when there are too few points)."""
+    idx = inlier_indices(pts, neighbors, std_ratio)
     return pts[idx], cols[idx]
 
 
@@ -351,40 +356,50 @@ def prune(g: Gaussians, cfg: SplatConfig, bounds) -> Gaussians:
     return g.index(keep)
 
 
-def not_in_free_space(points: np.ndarray, depth: np.ndarray, cameras: list[PinholeCamera], tolerance: float) -> np.ndarray:
+def nearest_surface_depth(depth: np.ndarray) -> np.ndarray:
+    """(V, H, W): per pixel the smallest valid depth of its 3 x 3 neighbourhood (inf where none). A
+    point beside a silhouette edge is then not carved because the pixel it lands on happens to see
+    the table behind."""
+    out = np.empty(depth.shape, np.float64)
+    for v in range(depth.shape[0]):
+        dv = np.where(np.isfinite(depth[v]) & (depth[v] > 0), depth[v], np.inf)
+        pad = np.pad(dv, 1, constant_values=np.inf)
+        H, W = dv.shape
+        out[v] = np.min([pad[a:a + H, b:b + W] for a in range(3) for b in range(3)], axis=0)
+    return out
+
+
+def not_in_free_space(points: np.ndarray, depth: np.ndarray, cameras: list[PinholeCamera], tolerance: float,
+                      nearest: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: True where a world point (N, 3) is *not* in observed free space.
 
     A point is in free space in view v when it projects inside the image and its camera depth is
     below ``D - tolerance``, D the smallest valid observed depth of the 3 x 3 pixels around it: that
     camera sees surfaces behind it. Views where it projects outside the image, or onto pixels without
-    depth, say nothing.
+    depth, say nothing. ``nearest``: :func:`nearest_surface_depth` of ``depth``, if already computed.
     """
     n = len(points)
     keep = np.ones(n, bool)
     if n == 0:
         return keep
+    dmin = nearest_surface_depth(depth) if nearest is None else nearest
     c = np.asarray(points, dtype=np.float64)
     for v, cam in enumerate(cameras):
         uv, zc = cam.project(c)
         j = np.floor(uv[:, 0]).astype(np.int64)
         i = np.floor(uv[:, 1]).astype(np.int64)
         inside = (zc > 1e-3) & (j >= 0) & (j < cam.width) & (i >= 0) & (i < cam.height)
-        # the nearest surface around the pixel (3 x 3 minimum of valid depth): a point beside a
-        # silhouette edge is not carved because the pixel it lands on happens to see the table behind
-        dv = np.where(np.isfinite(depth[v]) & (depth[v] > 0), depth[v], np.inf)
-        pad = np.pad(dv, 1, constant_values=np.inf)
-        H, W = dv.shape
-        dmin = np.min([pad[a:a + H, b:b + W] for a in range(3) for b in range(3)], axis=0)
         d = np.full(n, np.inf)
-        d[inside] = dmin[i[inside], j[inside]]
+        d[inside] = dmin[v][i[inside], j[inside]]
         ok = inside & np.isfinite(d)
         keep &= ~(ok & (zc < d - tolerance))
     return keep
 
 
-def carve_free_space(g: Gaussians, depth: np.ndarray, cameras: list[PinholeCamera], tolerance: float) -> torch.Tensor:
+def carve_free_space(g: Gaussians, depth: np.ndarray, cameras: list[PinholeCamera], tolerance: float,
+                     nearest: np.ndarray | None = None) -> torch.Tensor:
     """(N,) bool mask of the Gaussians whose centre is not in observed free space (:func:`not_in_free_space`)."""
-    keep = not_in_free_space(g.means.detach().cpu().numpy(), depth, cameras, tolerance)
+    keep = not_in_free_space(g.means.detach().cpu().numpy(), depth, cameras, tolerance, nearest)
     return torch.as_tensor(keep, device=g.device)
 
 
@@ -392,8 +407,9 @@ def fill_uncovered(g: Gaussians, points: torch.Tensor, colors: torch.Tensor, cfg
                    fitted: torch.Tensor | None = None, rays: torch.Tensor | None = None) -> tuple[Gaussians, int]:
     """Add a Gaussian on every cluster of observed ``points`` that no kept centre covers (step 10 of
     the module docstring). A point counts as uncovered farther than ``cfg.fill_distance`` from every
-    centre; points absent from ``fitted`` (the cloud the fit was initialised from: the statistical
-    filter removed them, so no Gaussian was ever seeded there) already farther than
+    centre; points where the bool mask ``fitted`` (P,) is False (not in the cloud the fit was
+    initialised from: the statistical filter removed them, so no Gaussian was ever seeded there)
+    already farther than
     ``cfg.fill_distance_unfitted``. With ``rays`` (unit viewing direction of every point), the new
     centre sits ``cfg.fill_depth`` behind the medoid along its ray: an observed point is on the
     surface, the material it belongs to lies behind it. Returns (Gaussians, number added)."""
@@ -405,11 +421,8 @@ def fill_uncovered(g: Gaussians, points: torch.Tensor, colors: torch.Tensor, cfg
     if len(g):
         near = torch.cdist(points, g.means.detach().to(points.dtype)).min(1).values
         thr = torch.full_like(near, r)
-        if fitted is not None and len(fitted):
-            in_fit = torch.cdist(points, fitted.to(points.dtype)).min(1).values < 1e-6
-            thr = torch.where(in_fit, thr, torch.full_like(thr, min(r, cfg.fill_distance_unfitted)))
-        elif fitted is not None:
-            thr = torch.full_like(thr, min(r, cfg.fill_distance_unfitted))
+        if fitted is not None:
+            thr = torch.where(fitted.to(torch.bool), thr, torch.full_like(thr, min(r, cfg.fill_distance_unfitted)))
         unc, ucol, uray = points[near > thr], colors[near > thr], rays[near > thr]
     else:
         unc, ucol, uray = points, colors, rays
@@ -496,7 +509,10 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
     raw_colors = torch.as_tensor(cols[:, :3], dtype=dt, device=dev)
     raw_rays = torch.as_tensor(cols[:, 3:], dtype=dt, device=dev)
     cols = cols[:, :3]
-    pts, cols = remove_outliers(pts, cols, cfg.outlier_neighbors, cfg.outlier_std)
+    inl = inlier_indices(pts, cfg.outlier_neighbors, cfg.outlier_std)
+    raw_fitted = torch.zeros(len(pts), dtype=torch.bool, device=dev)
+    raw_fitted[torch.as_tensor(inl, device=dev)] = True
+    pts, cols = pts[inl], cols[inl]
     points = torch.as_tensor(pts, dtype=dt, device=dev)
     colors = torch.as_tensor(cols, dtype=dt, device=dev)
 
@@ -601,22 +617,23 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
 
     # ---- Z_t and metrics
     z = prune(g, cfg, bounds)
+    nearest = nearest_surface_depth(depth) if cfg.carve_tolerance > 0 else None
     filled = 0
     if len(raw_points) > 0 and cfg.fill_distance > 0:
         # gap filling sees the points the statistical filter removed, so it needs its own check: a point
         # that another camera looks through (a flying pixel at a depth edge, sensor noise) is dropped
         ok = np.ones(len(raw_points), bool)
         if cfg.carve_tolerance > 0:
-            ok = not_in_free_space(raw_points.cpu().numpy(), depth, cameras, cfg.carve_tolerance)
+            ok = not_in_free_space(raw_points.cpu().numpy(), depth, cameras, cfg.carve_tolerance, nearest)
         okt = torch.as_tensor(ok, device=dev)
-        z, filled = fill_uncovered(z, raw_points[okt], raw_colors[okt], cfg, points, raw_rays[okt])
+        z, filled = fill_uncovered(z, raw_points[okt], raw_colors[okt], cfg, raw_fitted[okt], raw_rays[okt])
         if filled:  # the new centres obey the same rules (height, bounds) as the fitted ones
             n0 = len(z)
             z = prune(z, cfg, bounds)
             filled -= n0 - len(z)
     n_before = len(z)
     if cfg.carve_tolerance > 0 and len(z):
-        z = z.index(carve_free_space(z, depth, cameras, cfg.carve_tolerance))
+        z = z.index(carve_free_space(z, depth, cameras, cfg.carve_tolerance, nearest))
     carved = n_before - len(z)
     with torch.no_grad():
         out = render(z, viewmats, Ks, W, H, bg_rgb_t, bg_depth_t)
