@@ -225,6 +225,9 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     gen = md.split("## Generalisation")[1]
     assert "| sphere | 0.67 [" in gen and "| capsule | 0.67 [" in gen
     assert not (out / "shape.png").exists()
+    # re-running over a glob that now also catches the last report folder: it is skipped, same report
+    again = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, out, "--out", out)
+    assert again.returncode == 0 and (out / "report.md").read_text() == md
 
 
 def test_report_bad_input(tmp_path):

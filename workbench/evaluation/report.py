@@ -54,7 +54,8 @@ def _read_summary(d: Path) -> dict:
 
 def load_results(paths) -> list[dict]:
     """Summaries of the given result directories. A path may also be a ``summary.json`` file or a
-    folder whose sub-directories are result directories (e.g. ``results/``)."""
+    folder whose sub-directories are result directories (e.g. ``results/``). Report folders (a
+    ``report.md`` and no results) are skipped, so ``results/*`` may include the last report."""
     dirs: list[Path] = []
     for p in map(Path, paths):
         if p.is_file() and p.name == "summary.json":
@@ -63,6 +64,8 @@ def load_results(paths) -> list[dict]:
             dirs.append(p)
         elif p.is_dir():
             sub = sorted(c for c in p.iterdir() if (c / "summary.json").is_file())
+            if not sub and (p / "report.md").is_file():
+                continue  # a folder `workbench report` wrote (e.g. caught by results/*): not an input
             if not sub:
                 raise DataError(f"{p}: no summary.json here or one level down (not a `workbench eval` result)")
             dirs.extend(sub)
