@@ -68,6 +68,7 @@ from workbench.perception.config import SplatConfig
 from workbench.perception.gaussians import Gaussians
 from workbench.perception.rasterizer import cameras_to_tensors, render
 from workbench.perception.ssim import ssim_hwc
+from workbench.threads import torch_threads
 
 Z_CROP_MIN = -0.005
 
@@ -475,17 +476,11 @@ def fit_frame(
     ``seconds``.
     ``on_iter(i, {"loss", "l1", "ssim", "depth_l1"})`` is called after every iteration.
     """
-    threads = torch.get_num_threads()
-    if cfg.threads > 0 and cfg.threads != threads:
-        torch.set_num_threads(cfg.threads)
-    try:
-        x0, x1, y0, y1 = bounds
-        m = cfg.region_margin
-        region = (x0 - m, x1 + m, y0 - m, y1 + m)
+    x0, x1, y0, y1 = bounds
+    m = cfg.region_margin
+    region = (x0 - m, x1 + m, y0 - m, y1 + m)
+    with torch_threads(cfg.threads):
         return _fit_frame(rgb, depth, cameras, cfg, region, background, init, on_iter, device)
-    finally:
-        if torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
 
 
 def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, device):

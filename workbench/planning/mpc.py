@@ -36,6 +36,7 @@ import torch
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
 from workbench.planning.density import Bounds, GridDensityField, density_cost
+from workbench.threads import torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
 
@@ -386,14 +387,8 @@ class GradientMPC:
         previous plan shifted by one step, replaces the last sampled candidate."""
         if z0.batch is not None or z_target.batch is not None:
             raise ValueError("plan expects single (unbatched) scenes")
-        threads = torch.get_num_threads()
-        if self.cfg.threads > 0 and self.cfg.threads != threads:
-            torch.set_num_threads(self.cfg.threads)
-        try:
+        with torch_threads(self.cfg.threads):
             return self._plan(z0, z_target, generator, warm_start)
-        finally:
-            if torch.get_num_threads() != threads:
-                torch.set_num_threads(threads)
 
     def _plan(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None,
               warm_start: torch.Tensor | None) -> PlanResult:
