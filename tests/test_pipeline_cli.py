@@ -104,6 +104,24 @@ def test_episode_smoke(pipeline):
         assert r.has(entity, comp), (entity, r.entities())
 
 
+def test_mpc_eval_resume(pipeline):
+    """An MPC evaluation continues with --resume: the summary and every trial carry the same
+    checkpoint id (name + weights hash), and a re-trained checkpoint is refused."""
+    root = pipeline["root"]
+    d = root / "mpc-eval"
+    args = ["eval", "--task", "collect", "--policy", "mpc", "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+            *PLAN_TINY, "--set", "episode.max_pushes=1", "--out", d]
+    run_cli(*args, "--trials", 1)
+    run_cli(*args, "--trials", 2, "--resume")
+    lines = [json.loads(x) for x in (d / "trials.jsonl").read_text().splitlines()]
+    s = json.loads((d / "summary.json").read_text())
+    assert [x["seed"] for x in lines] == [1_000_000, 1_000_001] and s["n"] == 2
+    assert s["checkpoint"].startswith("runA-") and {x["checkpoint"] for x in lines} == {s["checkpoint"]}
+    args_b = [a if a != root / "runA" else root / "runB" for a in args]
+    p = run_cli(*args_b, "--trials", 3, "--resume", check=False)
+    assert p.returncode != 0 and "cannot --resume" in p.stderr
+
+
 @pytest.mark.parametrize("policy", ["random", "heuristic"])
 def test_baseline_episode(pipeline, policy):
     root = pipeline["root"]

@@ -276,14 +276,16 @@ def _resolve_checkpoint(checkpoint, policy: str) -> tuple[str, str | None, dict]
     if policy != "mpc":
         return "", None, {}
     from workbench.dynamics.train import load_checkpoint
-    from workbench.planning.episode import DEFAULT_CHECKPOINT
+    from workbench.planning.episode import DEFAULT_CHECKPOINT, checkpoint_id
 
     ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
     if not ckpt.exists():
         what = "the checkpoint shipped with the package" if not checkpoint else "checkpoint"
         raise DataError(f"{what} not found: {ckpt}")
     _, meta = load_checkpoint(ckpt)
-    return str(ckpt), meta.get("id", ckpt.stem), dict(meta.get("model_config") or {})
+    # the id every trial record carries (run_episode): name + hash of the weights, so that a
+    # --resume with re-trained weights under the same name is refused
+    return str(ckpt), checkpoint_id(ckpt), dict(meta.get("model_config") or {})
 
 
 def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials: int | None = None,
