@@ -200,13 +200,17 @@ def _fake_result(root: Path, name: str, task: str, overrides: list[str], k: int,
 
 
 def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
-    sweep = [_fake_result(tmp_path, f"views-{v}-{t}", t, ["eval.sweep_name=views", f"eval.sweep_value={v}"], k, 4)
+    sweep = [_fake_result(tmp_path, f"views-{v}-{t}", t, ["eval.sweep_name=views", f"eval.sweep_value={v}",
+                                                                   f"cameras.num_views={v}"], k, 4)
              for v, k in ((1, 1), (2, 3)) for t in ("collect", "split")]
     shapes = [_fake_result(tmp_path, f"shape-{s}", "collect", ["eval.sweep_name=shape", f"eval.sweep_value={i}",
-                                                                f"eval.label={s}"], 2, 3)
-              for i, s in enumerate(("sphere", "capsule"))]
+                                                                f"eval.label={s}", f"sim.particle_shape={s}"], 2, 3)
+              for i, s in enumerate(("sphere", "capsule"), start=1)]
+    # the main-table MPC row (4 views, 50 cubes): the views sweep's 4-view point and the cube row
+    main = _fake_result(tmp_path, "mpc-collect", "collect", [], 4, 4)
+    other = _fake_result(tmp_path, "mpc-collect-K8", "collect", ["plan.num_samples=8", "eval.label=K8"], 0, 4)
     out = tmp_path / "report"
-    p = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, "--out", out)
+    p = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, "--out", out)
     md = (out / "report.md").read_text()
     assert "views.png" in p.stdout
     assert "## Table I" in md and "## Table II" in md
@@ -221,12 +225,16 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     assert f"{s['state_error_mean']:.4f} [" in t2 and "views" not in t1 + t2  # sweeps stay out of Tables I/II
     png = out / "views.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
-    assert "![views](views.png)" in md and "| 1 | 0.25 [" in md and "| 2 | 0.75 [" in md
-    gen = md.split("## Generalisation")[1]
-    assert "| sphere | 0.67 [" in gen and "| capsule | 0.67 [" in gen
+    views = md.split("sweep `views`")[1].split("## ")[0]
+    assert "![views](views.png)" in md and "| 1 | 0.25 [" in views and "| 2 | 0.75 [" in views
+    # 4 views comes from the main run (collect only); the K=8 run differs in more than views
+    assert "| 4 | 1.00 [" in views and f"4 (collect) = `{main}`" in views and "K8" not in views
+    gen = md.split("## Zero-shot generalisation")[1]
+    assert "| sphere × 50 | 0.67 [" in gen and "| capsule × 50 | 0.67 [" in gen and "| cube × 50 | 1.00 [" in gen
+    assert "Fraction in target" in gen
     assert not (out / "shape.png").exists()
     # re-running over a glob that now also catches the last report folder: it is skipped, same report
-    again = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, out, "--out", out)
+    again = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, out, "--out", out)
     assert again.returncode == 0 and (out / "report.md").read_text() == md
 
 

@@ -10,7 +10,13 @@
 * per **numeric sweep** (``sweep.name`` = ``views``, ``particles``, ``mp_steps``, ...): two tables
   over the swept values and ``<sweep>.png`` — success rate and state error against the value, one
   line per task (per task and method when a sweep holds several methods), with interval bars.
-* for the **shape** sweep: the generalisation table (one row per shape ``label``).
+* the **generalisation** table (zero-shot): one row per particle shape (the ``shape`` sweep) and
+  per particle count (the ``particles`` sweep), ``shape × count``.
+
+A main-table result that ran a sweep's recipe except for the swept setting (same policy, and the
+same checkpoint except in the ``mp_steps`` sweep) is that sweep's missing point: the 4-view MPC row
+completes a views sweep over 1 and 2 views, the 50-cube row a particles sweep over 25 and 100. The
+report says which points it took from where.
 """
 
 from __future__ import annotations
@@ -30,6 +36,14 @@ SWEEP_TITLES = {
     "mp_steps": ("Message passing in dynamics", "message-passing steps"),
 }
 GENERALISATION = "shape"
+SHAPES = ("cube", "sphere", "capsule")  # sweep values 0, 1, 2 of recipes/generalisation-*.toml
+# where a summary states the value each sweep varies: (section of the summary, key)
+SWEEP_SETTINGS = {
+    "views": ("setting", "num_views"),
+    "particles": ("setting", "num_particles"),
+    "mp_steps": ("model_config", "message_passing_steps"),
+    "shape": ("setting", "particle_shape"),
+}
 REQUIRED = ("task", "policy", "n")
 
 
@@ -82,6 +96,57 @@ def load_results(paths) -> list[dict]:
     return out
 
 
+# ---------------------------------------------------------------------------- sweep reference points
+
+
+def _swept_value(s: dict, name: str):
+    sec, key = SWEEP_SETTINGS[name]
+    return (s.get(sec) or {}).get(key)
+
+
+def _same_but(a: dict, b: dict, name: str) -> bool:
+    """Whether results a and b ran the same experiment except for the value sweep ``name`` varies."""
+    sec_swept, key_swept = SWEEP_SETTINGS[name]
+    if a.get("policy") != b.get("policy") or a["task"] != b["task"]:
+        return False
+    if name != "mp_steps" and a.get("checkpoint") != b.get("checkpoint"):
+        return False
+    for sec in ("setting", "model_config"):
+        da = {k: v for k, v in (a.get(sec) or {}).items() if not (sec == sec_swept and k == key_swept)}
+        db = {k: v for k, v in (b.get(sec) or {}).items() if not (sec == sec_swept and k == key_swept)}
+        if da != db:
+            return False
+    return True
+
+
+def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """Main-table results that are a missing point of a sweep: e.g. the 4-view MPC row of the views
+    sweep, which ran 1 and 2 views with otherwise the same recipe and checkpoint. Returns, per
+    sweep, copies of those results with ``sweep`` filled in and ``inferred`` set."""
+    out: dict[str, list[dict]] = {}
+    for name, members in sweeps.items():
+        if name not in SWEEP_SETTINGS:
+            continue
+        for m in main:
+            v = _swept_value(m, name)
+            if v is None:
+                continue
+            peers = [r for r in members if _same_but(m, r, name)]
+            if not peers or any(_swept_value(r, name) == v for r in members if r["task"] == m["task"]):
+                continue
+            if name == GENERALISATION:
+                if v not in SHAPES:
+                    continue
+                point = {**m, "sweep": {"name": name, "value": float(SHAPES.index(v))}, "label": str(v)}
+            else:
+                if not isinstance(v, (int, float)):
+                    continue
+                point = {**m, "sweep": {"name": name, "value": float(v)}}
+            point["inferred"] = True
+            out.setdefault(name, []).append(point)
+    return out
+
+
 # ---------------------------------------------------------------------------- formatting
 
 
@@ -129,6 +194,26 @@ def _grid(results: list[dict], row_key) -> tuple[list[str], dict]:
             rows.append(r)
         cells[(r, s["task"])] = s
     return rows, cells
+
+
+def fraction_cell(s: dict | None) -> str:
+    if not s or not s.get("n") or s.get("fraction_in_target_mean") is None:
+        return "–" if not s else f"– ({s.get('n', 0)})"
+    return f"{s['fraction_in_target_mean']:.2f} ({s['n']})"
+
+
+def _task_table_of(rows, cells, first_col: str, cell) -> str:
+    return _table([first_col] + [TASK_TITLES[t] for t in TASKS], [[r] + [cell(cells.get((r, t))) for t in TASKS]
+                                                                   for r in rows])
+
+
+def _inferred_note(rs: list[dict], name: str) -> list[str]:
+    inf = [s for s in rs if s.get("inferred")]
+    if not inf:
+        return []
+    items = ", ".join(f"{_num(float(s['sweep']['value'])) if name != GENERALISATION else s['label']} "
+                      f"({s['task']}) = `{s['_dir']}`" for s in inf)
+    return [f"Taken from main-table runs with the same recipe but the swept setting: {items}.", ""]
 
 
 def _task_tables(rows, cells, first_col: str) -> tuple[str, str]:
@@ -197,6 +282,33 @@ def plot_sweep(name: str, results: list[dict], path: Path) -> Path:
 # ---------------------------------------------------------------------------- report
 
 
+def _generalisation_section(sweeps: dict[str, list[dict]]) -> list[str]:
+    """One table over particle shapes and counts: the shape sweep and the particles sweep together."""
+    rs = sorted(sweeps.get(GENERALISATION, []), key=lambda s: float(s["sweep"]["value"]))
+    rs += sorted(sweeps.get("particles", []), key=lambda s: float(s["sweep"]["value"]))
+
+    def key(s):
+        st = s.get("setting") or {}
+        shape = st.get("particle_shape") or (s.get("label") if s["sweep"]["name"] == GENERALISATION else None)
+        shape = shape or f"shape {_num(float(s['sweep']['value']))}"
+        n = st.get("num_particles")
+        return f"{shape} × {n}" if n else str(shape)
+
+    seen, uniq = set(), []
+    for s in rs:  # the training setting may appear in both sweeps
+        k = (key(s), s["task"])
+        if k not in seen:
+            seen.add(k)
+            uniq.append(s)
+    rows, cells = _grid(uniq, key)
+    succ, err = _task_tables(rows, cells, "Particles")
+    return ["## Zero-shot generalisation to other particle shapes and counts", "",
+            "Rows are `shape × number of particles`; the model is evaluated as trained, without fine-tuning.", "",
+            *_inferred_note([s for s in uniq if s["sweep"]["name"] == GENERALISATION], GENERALISATION),
+            "Success rate:", "", succ, "", "State error (m):", "", err, "",
+            "Fraction in target:", "", _task_table_of(rows, cells, "Particles", fraction_cell), ""]
+
+
 def report(result_dirs: list[Path], out_dir: Path) -> Path:
     """Write ``out_dir/report.md`` (and one ``<sweep>.png`` per numeric sweep); return its path."""
     results = load_results(result_dirs)
@@ -209,6 +321,8 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
     for s in results:
         if s.get("sweep"):
             sweeps.setdefault(str(s["sweep"]["name"]), []).append(s)
+    for name, pts in infer_sweep_points(main, sweeps).items():
+        sweeps[name] = sweeps[name] + pts
     conf = results[0].get("confidence", 0.95)
     md = [
         "# Evaluation report",
@@ -222,7 +336,9 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
     if main:
         rows, cells = _grid(main, method_label)
         succ, err = _task_tables(rows, cells, "Method")
-        md += [succ, "", "## Table II: state error in simulation (m)", "", err, ""]
+        md += [succ, "", "## Table II: state error in simulation (m)", "", err, "",
+               "Mean fraction of the particles inside the target region(s) at the end:", "",
+               _task_table_of(rows, cells, "Method", fraction_cell), ""]
     else:
         md += ["(no results outside ablation sweeps)", "", "## Table II: state error in simulation (m)", "",
                "(no results outside ablation sweeps)", ""]
@@ -243,18 +359,11 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
         succ, err = _task_tables(rows, cells, xlabel)
         png = plot_sweep(name, rs, out_dir / f"{_safe_name(name)}.png")
         images.append(png)
-        md += [f"## {title} (sweep `{name}`)", "", f"![{name}]({png.name})", "", "Success rate:", "", succ, "",
-               "State error (m):", "", err, ""]
-    if GENERALISATION in sweeps:
-        rs = sorted(sweeps[GENERALISATION], key=lambda s: float(s["sweep"]["value"]))
-
-        def shape_key(s):
-            return str(s.get("label") or f"shape {_num(float(s['sweep']['value']))}")
-
-        rows, cells = _grid(rs, shape_key)
-        succ, err = _task_tables(rows, cells, "Particle shape")
-        md += ["## Generalisation to other particle shapes (sweep `shape`)", "", "Success rate:", "", succ, "",
-               "State error (m):", "", err, ""]
+        md += [f"## {title} (sweep `{name}`)", "", f"![{name}]({png.name})", "", *_inferred_note(rs, name),
+               "Success rate:", "", succ, "", "State error (m):", "", err, "",
+               "Fraction in target:", "", _task_table_of(rows, cells, xlabel, fraction_cell), ""]
+    if GENERALISATION in sweeps or "particles" in sweeps:
+        md += _generalisation_section(sweeps)
 
     md += ["## Sources", "", _table(
         ["result", "task", "method", "checkpoint", "n", "sweep", "s / trial", "median plan s"],
