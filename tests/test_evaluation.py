@@ -152,10 +152,13 @@ def test_eval_resume_after_truncated_line(evals, tmp_path):
     assert redone["state_error"] == orig["state_error"] and redone["log"][0]["push"] == orig["log"][0]["push"]
     s = json.loads((d / "summary.json").read_text())
     assert s["n"] == 3 and s["seeds"] == [OFFSET, OFFSET + 1, OFFSET + 2] and s["workers"] == 2
-    # a complete evaluation resumed again runs nothing and stays as it is
+    # a complete evaluation resumed again runs nothing and stays as it is; a baseline does not
+    # plan, so another [plan] does not stop it from resuming
     before = (d / "trials.jsonl").read_text()
-    run_cli("eval", "--task", "collect", "--trials", 3, "--policy", "heuristic", *EVAL_TINY, "--out", d, "--resume")
+    run_cli("eval", "--task", "collect", "--trials", 3, "--policy", "heuristic", *EVAL_TINY, "--out", d, "--resume",
+            "--set", "plan.num_samples=5")
     assert (d / "trials.jsonl").read_text() == before
+    assert s["setting"]["plan_sha"] is None and len(s["setting"]["splat_sha"]) == 10
 
 
 def test_eval_refuses_to_mix(evals):

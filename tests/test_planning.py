@@ -324,6 +324,34 @@ def test_mpc_avoids_putting_the_pusher_down_on_material():
     assert r.cost < 0.05 * r.cost_now
 
 
+def test_coarse_term_sees_material_far_from_the_target():
+    """With a 12 mm density floor the fine cost is flat for a pile 20 cm from its target; the
+    coarse term (coarse_scale = 4 cm) gives a gradient that moves the pile towards the target, and
+    it keeps c = 0 for identical sets and the fine cost's value with coarse_scale = 0."""
+    z = pile(80, centre=(0.42, -0.08), radius=0.015, seed=5, dtype=torch.float64)
+    offset = torch.tensor([0.14, 0.15, 0.0], dtype=torch.float64)
+    zt = z.replace(means=z.means + offset)
+    toward = offset / offset.norm()
+    fine = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    both = GradientMPC(ToyPushDynamics(), PlanConfig(coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
+    assert both.density(z).shape[-1] == fine.density(z).shape[-1] + both.coarse.M
+
+    def slope(mpc):
+        d_t = mpc.density(zt)[0]
+        t = torch.zeros((), dtype=torch.float64, requires_grad=True)
+        c = mpc.cost(z.replace(means=z.means + t * toward), d_t)[0]
+        (g,) = torch.autograd.grad(c, t)
+        return float(g), float(c.detach())
+
+    g_fine, c_fine = slope(fine)
+    g_both, c_both = slope(both)
+    assert g_both < 0 and abs(g_fine) < 1e-3 * abs(g_both)
+    assert c_both > c_fine > 0
+    assert float(both.cost(zt, both.density(zt)[0])[0]) == 0.0
+    d_t = fine.density(zt)[0]
+    assert float(fine.cost(z, d_t)[0]) == float(density_cost(fine.field(z), d_t)[0])
+
+
 def test_mpc_horizon_two_and_warm_start(toy_problem):
     dyn, z0, zt, u_star = toy_problem
     cfg = PlanConfig(num_samples=6, num_iters=5, horizon=2, lr=0.005, landing_weight=0.0)  # u_star lands on the pile

@@ -35,6 +35,7 @@ and depends only on the recipe, the checkpoint and its seed.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import signal
@@ -140,11 +141,20 @@ def _signature(recipe) -> dict:
         "sim": d["sim"],
         "cameras": d["cameras"],
         "task": {k: v for k, v in d["task"].items() if k != "seed"},
-        "splat": {k: v for k, v in d["splat"].items() if k not in ("out", "workers", "resume")},
-        "plan": d["plan"],
+        "splat": _splat_signature(d),
+        # the baselines do not plan: their trials do not depend on [plan]
+        "plan": d["plan"] if d["episode"]["policy"] == "mpc" else None,
         "episode": {k: v for k, v in d["episode"].items() if k != "summary"},
         "eval": {"seed_offset": d["eval"]["seed_offset"]},
     }
+
+
+def _splat_signature(d: dict) -> dict:
+    return {k: v for k, v in d["splat"].items() if k not in ("out", "workers", "resume")}
+
+
+def _short_hash(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
 def _first_difference(a, b, where: str = "") -> str:
@@ -261,7 +271,11 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
         "seeds": [r["seed"] for r in records],
         "setting": {"num_views": recipe.cameras.num_views, "num_particles": recipe.sim.num_particles,
                     "particle_shape": recipe.sim.particle_shape, "max_pushes": recipe.episode.max_pushes,
-                    "plan_K": recipe.plan.num_samples, "plan_N": recipe.plan.num_iters},
+                    "plan_K": recipe.plan.num_samples, "plan_N": recipe.plan.num_iters,
+                    # what else a trial depends on, so that results are only compared like with like
+                    "plan_sha": (_short_hash(recipe_to_dict(recipe)["plan"])
+                                 if recipe.episode.policy == "mpc" else None),
+                    "splat_sha": _short_hash(_splat_signature(recipe_to_dict(recipe)))},
     }
     if extra:
         s.update(extra)

@@ -37,6 +37,15 @@ class PlanConfig:
     density_cutoff_sigmas: float = spec(5.0, gt=0.0, help="k: a Gaussian's support is its m <= k ellipsoid")
     density_cutoff_radius: float = spec(0.0, ge=0.0, help="> 0: fixed support radius (m) instead of k sigma")
 
+    # -- optional second, blurred density term: a signal for material far from the target
+    coarse_scale: float = spec(
+        0.0, ge=0.0, help="> 0: add a second density field with covariance floor s = coarse_scale (m) on a grid of "
+                          "pitch coarse_scale / 2; its cost, normalised by the target's energy at each scale, is "
+                          "added with coarse_weight. The fine cost alone is flat for material farther than ~3 "
+                          "density_min_scale from the target. 0 = off (the paper's single-scale cost)")
+    coarse_weight: float = spec(1.0, ge=0.0, help="weight of the coarse term relative to the fine one")
+    coarse_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the coarse field")
+
     threads: int = spec(1, ge=0, le=64, help="torch intra-op threads while planning (0 = leave as is). With the "
                         "passive OpenMP waiting that workbench sets, 1 thread is faster than 2 (2.2 s vs 2.7 s "
                         "per plan, idle 2-core machine) and does not stall next to other processes")

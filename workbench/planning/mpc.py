@@ -219,18 +219,40 @@ class GradientMPC:
         self.field = GridDensityField.over(self.bounds, c.query_spacing, c.query_heights, c.query_margin,
                                            min_scale=c.density_min_scale, cutoff_sigmas=c.density_cutoff_sigmas,
                                            cutoff_radius=c.density_cutoff_radius)
+        self.coarse = None
+        if c.coarse_scale > 0:
+            self.coarse = GridDensityField.over(self.bounds, max(c.query_spacing, c.coarse_scale / 2), c.query_heights,
+                                                c.query_margin, min_scale=c.coarse_scale,
+                                                cutoff_sigmas=c.coarse_cutoff_sigmas)
 
     # -------------------------------------------------------------- pieces
     def project(self, u: torch.Tensor) -> torch.Tensor:
         return project_pushes(u, self.bounds, self.max_push_length, self.min_push_length)
 
     def density(self, z: Gaussians) -> torch.Tensor:
-        """(num_scenes, M) density of z on the query grid."""
-        return self.field(z)
+        """(num_scenes, M) density of z on the query grid; with a coarse term (``coarse_scale`` > 0)
+        the coarse field's values follow the fine field's (M = M_fine + M_coarse)."""
+        d = self.field(z)
+        if self.coarse is not None:
+            d = torch.cat([d, self.coarse(z)], -1)
+        return d
 
     def cost(self, z: Gaussians, d_target: torch.Tensor) -> torch.Tensor:
-        """(num_scenes,) c(Z, Z_target) given the target's density ``d_target`` (M,)."""
-        return density_cost(self.field(z), d_target)
+        """(num_scenes,) c(Z, Z_target) given the target's density ``d_target`` (M,) from :meth:`density`."""
+        return self.cost_of_density(self.density(z), d_target)
+
+    def cost_of_density(self, d: torch.Tensor, d_target: torch.Tensor) -> torch.Tensor:
+        """mean_P |d - d_target|^2 on the fine grid, plus with a coarse term
+        ``coarse_weight * (E_fine / E_coarse) * mean_Pc |d_c - d_target_c|^2``, E = mean square of
+        the target's density at that scale, so that the sum keeps the fine cost's units."""
+        if self.coarse is None:
+            return density_cost(d, d_target)
+        d_target = d_target.reshape(-1)
+        mf = self.field.M
+        fine = density_cost(d[..., :mf], d_target[:mf])
+        tc = d_target[mf:]
+        ratio = float((d_target[:mf] ** 2).mean()) / max(float((tc ** 2).mean()), 1e-30)
+        return fine + self.cfg.coarse_weight * ratio * density_cost(d[..., mf:], tc)
 
     def landing(self, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
         """(num_scenes,) soft count of Gaussians under the blade where push u (num_scenes, 4) puts it
@@ -268,7 +290,7 @@ class GradientMPC:
             if c.landing_weight > 0:
                 pen = pen + self.landing(z, u[:, t])
             z = self.dynamics(z, u[:, t])
-        cost = density_cost(self.field(z), d_target)
+        cost = self.cost(z, d_target)
         if c.landing_weight > 0:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
         return cost
@@ -398,8 +420,8 @@ class GradientMPC:
         z0 = z0.detach()
         z_target = z_target.detach().to(z0.device, z0.dtype)
         with torch.no_grad():
-            d_target = self.field(z_target)[0]
-            cost_now = float(density_cost(self.field(z0), d_target)[0])
+            d_target = self.density(z_target)[0]
+            cost_now = float(self.cost(z0, d_target)[0])
         u0, kinds = self.sample_initial(z0, z_target, generator)
         if warm_start is not None:
             ws = warm_start.detach().to(u0.device, u0.dtype).reshape(-1, 4)[:T]
