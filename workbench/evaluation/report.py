@@ -34,6 +34,7 @@ SWEEP_TITLES = {
     "views": ("Number of views", "number of views"),
     "particles": ("Generalisation to different numbers of particles", "number of particles"),
     "mp_steps": ("Message passing in dynamics", "message-passing steps"),
+    "max_pushes": ("Push budget per episode", "pushes per episode (at most)"),
 }
 GENERALISATION = "shape"
 SHAPES = ("cube", "sphere", "capsule")  # sweep values 0, 1, 2 of recipes/generalisation-*.toml
@@ -43,6 +44,7 @@ SWEEP_SETTINGS = {
     "particles": ("setting", "num_particles"),
     "mp_steps": ("model_config", "message_passing_steps"),
     "shape": ("setting", "particle_shape"),
+    "max_pushes": ("setting", "max_pushes"),
 }
 REQUIRED = ("task", "policy", "n")
 
