@@ -18,7 +18,7 @@ from workbench.errors import DataError
 from workbench.evaluation.eval import read_trials, summarize
 from workbench.evaluation.report import report
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
-from workbench.recipe import load_recipe
+from workbench.recipe import load_recipe, recipe_to_toml
 
 from .conftest import TINY, run_cli
 
@@ -192,13 +192,15 @@ def test_eval_label_and_recordings(evals, random_eval):
 # ---------------------------------------------------------------------------- workbench report
 
 
-def _fake_result(root: Path, name: str, task: str, overrides: list[str], k: int, n: int) -> Path:
+def _fake_result(root: Path, name: str, task: str, overrides: list[str], k: int, n: int, ck: str = "ck") -> Path:
     """A result directory as `workbench eval` writes it, from made-up trial records."""
     r = load_recipe(overrides=[f"task.name={task}", *overrides])
     recs = [_record(OFFSET + i, i < k, 0.002 + 0.001 * i) for i in range(n)]
     d = root / name
     d.mkdir(parents=True)
-    (d / "summary.json").write_text(json.dumps(summarize(recs, r, "ck", n)))
+    (d / "summary.json").write_text(json.dumps(summarize(recs, r, ck, n)))
+    (d / "trials.jsonl").write_text("".join(json.dumps(x) + "\n" for x in recs))
+    (d / "config.toml").write_text(recipe_to_toml(r))
     return d
 
 
@@ -209,8 +211,9 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     shapes = [_fake_result(tmp_path, f"shape-{s}", "collect", ["eval.sweep_name=shape", f"eval.sweep_value={i}",
                                                                 f"eval.label={s}", f"sim.particle_shape={s}"], 2, 3)
               for i, s in enumerate(("sphere", "capsule"), start=1)]
-    # the main-table MPC row (4 views, 50 cubes): the views sweep's 4-view point and the cube row
-    main = _fake_result(tmp_path, "mpc-collect", "collect", [], 4, 4)
+    # the main-table MPC row (4 views, 50 cubes, 6 seeds of which the sweeps ran the first 4 or 3):
+    # the views sweep's 4-view point and the cube row, each on the sweep's seeds
+    main = _fake_result(tmp_path, "mpc-collect", "collect", [], 4, 6)
     other = _fake_result(tmp_path, "mpc-collect-K8", "collect", ["plan.num_samples=8", "eval.label=K8"], 0, 4)
     out = tmp_path / "report"
     p = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, "--out", out)
@@ -231,14 +234,28 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     views = md.split("sweep `views`")[1].split("## ")[0]
     assert "![views](views.png)" in md and "| 1 | 0.25 [" in views and "| 2 | 0.75 [" in views
     # 4 views comes from the main run (collect only); the K=8 run differs in more than views
-    assert "| 4 | 1.00 [" in views and f"4 (collect) = `{main}`" in views and "K8" not in views
+    assert "| 4 | 1.00 [" in views and "(4) |" in views and f"4 (collect) = `{main}` (the 4 of its 6" in views
+    assert "K8" not in views
     gen = md.split("## Zero-shot generalisation")[1]
     assert "| sphere × 50 | 0.67 [" in gen and "| capsule × 50 | 0.67 [" in gen and "| cube × 50 | 1.00 [" in gen
+    assert "(the 3 of its 6 seeds" in gen
     assert "Fraction in target" in gen
     assert not (out / "shape.png").exists()
     # re-running over a glob that now also catches the last report folder: it is skipped, same report
     again = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, out, "--out", out)
     assert again.returncode == 0 and (out / "report.md").read_text() == md
+
+
+def test_report_mp_steps_sweep_is_one_line_over_checkpoints(tmp_path):
+    """Each point of the message-passing sweep is its own checkpoint; the points still form one
+    line (one row per step count), not one 'method' per checkpoint."""
+    pts = [_fake_result(tmp_path, f"mp-{v}", "split", ["eval.sweep_name=mp_steps", f"eval.sweep_value={v}"],
+                        v, 4, ck=f"mp-steps-{v}-abc") for v in (1, 2)]
+    out = tmp_path / "r"
+    report(pts, out)
+    md = (out / "report.md").read_text()
+    assert "| 1 | – | 0.25 [" in md and "| 2 | – | 0.50 [" in md and "· mpc" not in md
+    assert (out / "mp_steps.png").is_file()
 
 
 def test_report_bad_input(tmp_path):

@@ -114,17 +114,42 @@ def _same_but(a: dict, b: dict, name: str) -> bool:
     if name != "mp_steps" and a.get("checkpoint") != b.get("checkpoint"):
         return False
     for sec in ("setting", "model_config"):
-        da = {k: v for k, v in (a.get(sec) or {}).items() if not (sec == sec_swept and k == key_swept)}
-        db = {k: v for k, v in (b.get(sec) or {}).items() if not (sec == sec_swept and k == key_swept)}
-        if da != db:
-            return False
+        da, db = a.get(sec) or {}, b.get(sec) or {}
+        # keys only one side records (older summaries lack the config hashes) are not compared
+        for k in set(da) & set(db):
+            if not (sec == sec_swept and k == key_swept) and da[k] != db[k]:
+                return False
     return True
+
+
+STAT_KEYS = ("n", "trials", "complete", "errors", "successes", "success_rate", "success_ci", "state_error_mean",
+             "state_error_ci", "state_error_median", "fraction_in_target_mean", "steps_mean", "time_per_trial_s",
+             "plan_s_median", "seeds")
+
+
+def restrict_to_seeds(s: dict, seeds: set[int]) -> dict | None:
+    """The statistics of result ``s`` over only the trials of ``seeds``, recomputed from its
+    ``trials.jsonl`` and ``config.toml``; None if those files or some of the seeds are missing."""
+    from workbench.evaluation.eval import TRIALS_FILE, read_trials, summarize
+    from workbench.recipe import recipe_from_toml_text
+
+    d = Path(s["_dir"])
+    if not (d / TRIALS_FILE).is_file() or not (d / "config.toml").is_file():
+        return None
+    records, _ = read_trials(d / TRIALS_FILE)
+    sub = sorted((r for r in records if r["seed"] in seeds), key=lambda r: r["seed"])
+    if {r["seed"] for r in sub} != set(seeds):
+        return None
+    new = summarize(sub, recipe_from_toml_text((d / "config.toml").read_text()), s.get("checkpoint"), len(sub))
+    return {**s, **{k: new[k] for k in STAT_KEYS if k in new}, "restricted_from": s.get("n")}
 
 
 def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[str, list[dict]]:
     """Main-table results that are a missing point of a sweep: e.g. the 4-view MPC row of the views
     sweep, which ran 1 and 2 views with otherwise the same recipe and checkpoint. Returns, per
-    sweep, copies of those results with ``sweep`` filled in and ``inferred`` set."""
+    sweep, copies of those results with ``sweep`` filled in and ``inferred`` set. Where the main
+    result ran more seeds than the sweep's points (50 vs 20), its statistics are recomputed on the
+    sweep's seeds, so that every point of a sweep is measured on the same seeds."""
     out: dict[str, list[dict]] = {}
     for name, members in sweeps.items():
         if name not in SWEEP_SETTINGS:
@@ -136,6 +161,9 @@ def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[
             peers = [r for r in members if _same_but(m, r, name)]
             if not peers or any(_swept_value(r, name) == v for r in members if r["task"] == m["task"]):
                 continue
+            member_seeds = {int(x) for r in peers for x in (r.get("seeds") or [])}
+            if member_seeds and m.get("seeds") and member_seeds < {int(x) for x in m["seeds"]}:
+                m = restrict_to_seeds(m, member_seeds) or m
             if name == GENERALISATION:
                 if v not in SHAPES:
                     continue
@@ -157,6 +185,14 @@ def method_label(s: dict) -> str:
         return str(s["label"])
     ck = s.get("checkpoint")
     return f"{s['policy']} ({ck})" if ck else str(s["policy"])
+
+
+def sweep_method_label(s: dict) -> str:
+    """The method of a sweep point: in the ``mp_steps`` sweep the checkpoint *is* the swept value,
+    so it does not make a method of its own."""
+    if s.get("sweep", {}).get("name") == "mp_steps" and not s.get("label"):
+        return str(s["policy"])
+    return method_label(s)
 
 
 def _num(v: float) -> str:
@@ -214,7 +250,9 @@ def _inferred_note(rs: list[dict], name: str) -> list[str]:
     if not inf:
         return []
     items = ", ".join(f"{_num(float(s['sweep']['value'])) if name != GENERALISATION else s['label']} "
-                      f"({s['task']}) = `{s['_dir']}`" for s in inf)
+                      f"({s['task']}) = `{s['_dir']}`"
+                      + (f" (the {s['n']} of its {s['restricted_from']} seeds that the sweep ran)"
+                         if s.get("restricted_from") else "") for s in inf)
     return [f"Taken from main-table runs with the same recipe but the swept setting: {items}.", ""]
 
 
@@ -236,12 +274,12 @@ def plot_sweep(name: str, results: list[dict], path: Path) -> Path:
     """Success rate and state error against the swept value: one line per task (and method)."""
     from matplotlib.figure import Figure  # Agg canvas; no pyplot state, no display needed
 
-    methods = sorted({method_label(s) for s in results})
+    methods = sorted({sweep_method_label(s) for s in results})
     lines: dict[str, list[dict]] = {}
     for s in results:
         if not s.get("n"):
             continue
-        key = TASK_TITLES.get(s["task"], s["task"]) + (f" – {method_label(s)}" if len(methods) > 1 else "")
+        key = TASK_TITLES.get(s["task"], s["task"]) + (f" – {sweep_method_label(s)}" if len(methods) > 1 else "")
         lines.setdefault(key, []).append(s)
     xlabel = SWEEP_TITLES.get(name, (name, name))[1]
     fig = Figure(figsize=(9.0, 3.6))
@@ -350,12 +388,12 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
         if name == GENERALISATION:
             continue
         title, xlabel = SWEEP_TITLES.get(name, (f"Ablation: {name}", name))
-        rs = sorted(rs, key=lambda s: (method_label(s), float(s["sweep"]["value"])))
-        multi = len({method_label(s) for s in rs}) > 1
+        rs = sorted(rs, key=lambda s: (sweep_method_label(s), float(s["sweep"]["value"])))
+        multi = len({sweep_method_label(s) for s in rs}) > 1
 
         def key(s, multi=multi):
             v = _num(float(s["sweep"]["value"]))
-            return f"{v} · {method_label(s)}" if multi else v
+            return f"{v} · {sweep_method_label(s)}" if multi else v
 
         rows, cells = _grid(rs, key)
         succ, err = _task_tables(rows, cells, xlabel)
