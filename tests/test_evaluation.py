@@ -236,6 +236,11 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     # 4 views comes from the main run (collect only); the K=8 run differs in more than views
     assert "| 4 | 1.00 [" in views and "(4) |" in views and f"4 (collect) = `{main}` (the 4 of its 6" in views
     assert "K8" not in views
+    # the paired tables: every collect row on the 2 seeds the heuristic ran
+    paired = md.split("(paired comparison)")[1].split("## ")[0]
+    row = next(line for line in paired.splitlines() if line.startswith("| mpc (ck) |"))
+    assert row.startswith("| mpc (ck) | 1.00 [") and "(2) |" in row
+    assert "| K8 | 0.00 [" in paired
     gen = md.split("## Zero-shot generalisation")[1]
     assert "| sphere × 50 | 0.67 [" in gen and "| capsule × 50 | 0.67 [" in gen and "| cube × 50 | 1.00 [" in gen
     assert "(the 3 of its 6 seeds" in gen

@@ -10,6 +10,8 @@
 * per **numeric sweep** (``sweep.name`` = ``views``, ``particles``, ``mp_steps``, ...): two tables
   over the swept values and ``<sweep>.png`` — success rate and state error against the value, one
   line per task (per task and method when a sweep holds several methods), with interval bars.
+* when the methods of a task ran different seeds (50 MPC trials, 20 per baseline): Tables I/II
+  again on the seeds all of them ran (a paired comparison);
 * the **generalisation** table (zero-shot): one row per particle shape (the ``shape`` sweep) and
   per particle count (the ``particles`` sweep), ``shape × count``.
 
@@ -142,6 +144,34 @@ def restrict_to_seeds(s: dict, seeds: set[int]) -> dict | None:
         return None
     new = summarize(sub, recipe_from_toml_text((d / "config.toml").read_text()), s.get("checkpoint"), len(sub))
     return {**s, **{k: new[k] for k in STAT_KEYS if k in new}, "restricted_from": s.get("n")}
+
+
+def paired_results(main: list[dict]) -> list[dict] | None:
+    """The main results restricted, per task, to the seeds every result of that task ran; None
+    when they all ran the same seeds already (nothing to pair) or a restriction is impossible."""
+    by_task: dict[str, list[dict]] = {}
+    for s in main:
+        by_task.setdefault(s["task"], []).append(s)
+    out, changed = [], False
+    for t, rs in by_task.items():
+        seed_sets = [{int(x) for x in (s.get("seeds") or [])} for s in rs]
+        if len(rs) < 2 or not all(seed_sets):
+            out += rs
+            continue
+        common = set.intersection(*seed_sets)
+        if not common:
+            out += rs
+            continue
+        for s, ss in zip(rs, seed_sets):
+            if ss == common:
+                out.append(s)
+                continue
+            r = restrict_to_seeds(s, common)
+            if r is None:
+                return None
+            out.append(r)
+            changed = True
+    return out if changed else None
 
 
 def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[str, list[dict]]:
@@ -379,6 +409,15 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
         md += [succ, "", "## Table II: state error in simulation (m)", "", err, "",
                "Mean fraction of the particles inside the target region(s) at the end:", "",
                _task_table_of(rows, cells, "Method", fraction_cell), ""]
+        paired = paired_results(main)
+        if paired is not None:
+            rows, cells = _grid(paired, method_label)
+            succ, err = _task_tables(rows, cells, "Method")
+            md += ["## Tables I and II on the seeds every method ran (paired comparison)", "",
+                   "Where the methods of a task ran different numbers of trials, each row restricted to the seeds "
+                   "that all rows of that task share (statistics recomputed from `trials.jsonl`).", "",
+                   "Success rate:", "", succ, "", "State error (m):", "", err, "",
+                   "Fraction in target:", "", _task_table_of(rows, cells, "Method", fraction_cell), ""]
     else:
         md += ["(no results outside ablation sweeps)", "", "## Table II: state error in simulation (m)", "",
                "(no results outside ablation sweeps)", ""]
