@@ -120,3 +120,18 @@ def test_task_targets_are_inside_and_deterministic(task):
     c = t1.init_positions[:, :2].mean(0)
     m = r.task.start_margin - 0.01  # the settled pile's mean may shift by a few mm
     assert x0 + m <= c[0] <= x1 - m and y0 + m <= c[1] <= y1 - m
+
+
+@pytest.mark.parametrize("shape", ["sphere", "capsule"])
+def test_other_particle_shapes_survive_pushes(shape):
+    """Spheres and capsules stay on the table through pushes across the pile (PyBullet's capsule
+    primitive used to be launched through the table by the box pusher on the first push)."""
+    r = load_recipe(overrides=[f"sim.particle_shape={shape}", "sim.num_particles=30"])
+    with Scene(r.sim, r.cameras) as sc:
+        sc.random_pile(np.random.default_rng(0))
+        c = sc.particle_states()[0][:, :2].mean(0)
+        for k in range(2):
+            res = sc.push(np.array([c[0] - 0.06, c[1] + 0.01 * k, c[0] + 0.04, c[1] + 0.01 * k]))
+            assert not [i for i in res.issues if "table" in i], res.issues
+        pos = sc.particle_states()[0]
+        assert pos[:, 2].min() > 0.0 and pos[:, 2].max() < 0.05

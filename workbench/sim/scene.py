@@ -100,10 +100,15 @@ class Scene:
         if s.particle_shape == "sphere":
             col = c.createCollisionShape(pb.GEOM_SPHERE, radius=s.particle_size / 2)
             return col, dict(shapeType=pb.GEOM_SPHERE, radius=s.particle_size / 2)
-        # capsule: an elongated "almond"; height is the cylinder part
+        # capsule: an elongated "almond"; h is the cylinder part. Its collision shape is a row of
+        # overlapping spheres along the axis (ridges < 0.2 mm deep at 1 cm): PyBullet's own
+        # GEOM_CAPSULE against the box pusher launched capsules through the table on the first
+        # push (every seed), while sphere contacts are as stable as the cubes'.
         r = s.particle_size / 2
         h = max(s.particle_size * s.particle_aspect - s.particle_size, 1e-4)
-        col = c.createCollisionShape(pb.GEOM_CAPSULE, radius=r, height=h)
+        n = max(2, int(math.ceil(h / (0.5 * r))) + 1)
+        offsets = [[0.0, 0.0, float(z)] for z in np.linspace(-h / 2, h / 2, n)]
+        col = c.createCollisionShapeArray([pb.GEOM_SPHERE] * n, radii=[r] * n, collisionFramePositions=offsets)
         return col, dict(shapeType=pb.GEOM_CAPSULE, radius=r, length=h)
 
     @property
