@@ -1,7 +1,7 @@
 """Replanning time of the gradient MPC on real episode states, per planner setting, in one run.
 
     python benchmarks/bench_planner.py [--task split] [--seeds 0 1 2] [--repeats 3]
-                                       [--set plan.coarse_scale=0.04 ...]
+                                       [--set plan.coarse_scale=0.04 --set plan.num_iters=15 ...]
 
 For each seed it builds the task in the simulator and fits the start and target frames exactly as
 ``workbench episode`` does, then times ``GradientMPC.plan`` with the shipped checkpoint under the
@@ -32,10 +32,12 @@ def main() -> None:
     ap.add_argument("--task", default="split")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--set", dest="sets", action="append", default=[],
-                    help="a planner variant: one or more comma-separated section.field=value overrides")
+    ap.add_argument("--set", dest="sets", action="append", default=None,
+                    help="a planner variant: one or more comma-separated section.field=value overrides "
+                         "(default variants: plan.coarse_scale=0.04 and plan.num_iters=15)")
     args = ap.parse_args()
-    variants = [("default", [])] + [(s, s.split(",")) for s in args.sets]
+    sets = args.sets if args.sets is not None else ["plan.coarse_scale=0.04", "plan.num_iters=15"]
+    variants = [("default", [])] + [(s, s.split(",")) for s in sets]
     model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
     model.eval()
     states = []
