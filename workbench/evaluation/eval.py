@@ -243,6 +243,7 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
     k = sum(bool(r["success"]) for r in ok)
     errs = [float(r["state_error"]) for r in ok]
     plan = [float(p) for r in ok for p in r.get("plan_s", [])]
+    sig = _signature(recipe)
     s = {
         "task": recipe.task.name,
         "policy": recipe.episode.policy,
@@ -273,9 +274,8 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
                     "particle_shape": recipe.sim.particle_shape, "max_pushes": recipe.episode.max_pushes,
                     "plan_K": recipe.plan.num_samples, "plan_N": recipe.plan.num_iters,
                     # what else a trial depends on, so that results are only compared like with like
-                    "plan_sha": (_short_hash(recipe_to_dict(recipe)["plan"])
-                                 if recipe.episode.policy == "mpc" else None),
-                    "splat_sha": _short_hash(_splat_signature(recipe_to_dict(recipe)))},
+                    "plan_sha": _short_hash(sig["plan"]) if sig["plan"] is not None else None,
+                    "splat_sha": _short_hash(sig["splat"])},
     }
     if extra:
         s.update(extra)
