@@ -287,10 +287,7 @@ def _inferred_note(rs: list[dict], name: str) -> list[str]:
 
 
 def _task_tables(rows, cells, first_col: str) -> tuple[str, str]:
-    header = [first_col] + [TASK_TITLES[t] for t in TASKS]
-    succ = _table(header, [[r] + [success_cell(cells.get((r, t))) for t in TASKS] for r in rows])
-    err = _table(header, [[r] + [error_cell(cells.get((r, t))) for t in TASKS] for r in rows])
-    return succ, err
+    return _task_table_of(rows, cells, first_col, success_cell), _task_table_of(rows, cells, first_col, error_cell)
 
 
 # ---------------------------------------------------------------------------- plots
