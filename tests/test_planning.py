@@ -20,9 +20,10 @@ from workbench.planning.density import (
     density_slice_image,
     grid_query_points,
     material_query_points,
+    outside_weights,
 )
 from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
-from workbench.planning.mpc import GradientMPC, ToyPushDynamics, project_pushes, pushes_feasible
+from workbench.planning.mpc import GradientMPC, ToyPushDynamics, frozen_parameters, project_pushes, pushes_feasible
 
 BOUNDS = (0.35, 0.65, -0.15, 0.15)
 MAX_LEN, MIN_LEN = 0.15, 0.005
@@ -350,6 +351,58 @@ def test_coarse_term_sees_material_far_from_the_target():
     assert float(both.cost(zt, both.density(zt)[0])[0]) == 0.0
     d_t = fine.density(zt)[0]
     assert float(fine.cost(z, d_t)[0]) == float(density_cost(fine.field(z), d_t)[0])
+
+
+def test_outside_weight_counts_stray_material_more():
+    """Query points where the target has no material get weight 1 + outside_weight: identical sets
+    still cost 0, a uniform weight gives the plain mean, and a Gaussian left 6 cm outside the
+    target raises the cost relative to a shape difference inside it."""
+    zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    heavy = GradientMPC(ToyPushDynamics(), PlanConfig(outside_weight=3.0), BOUNDS, MAX_LEN, MIN_LEN)
+    d_t = plain.density(zt)[0]
+    w = outside_weights(d_t, 3.0, 0.05)
+    assert set(torch.unique(w).tolist()) == {1.0, 4.0}
+    assert float(w[plain.field.points64[:, :2].sub(torch.tensor([0.5, 0.0], dtype=torch.float64)).norm(dim=1)
+                   < 0.02].max()) == 1.0  # inside the pile: weight 1
+    d = plain.density(pile(60, centre=(0.51, 0.0), seed=3, dtype=torch.float64))[0]
+    assert torch.allclose(density_cost(d, d_t, torch.ones_like(d_t)), density_cost(d, d_t))
+    assert float(heavy.cost(zt, d_t)[0]) == 0.0
+    stray = zt.replace(means=zt.means.clone())
+    stray.means[0, 0] += 0.09  # one Gaussian from the rim to 6 cm outside the pile
+    inside = zt.replace(means=zt.means.clone())
+    inside.means[0, :2] = torch.tensor([0.5, 0.0], dtype=torch.float64)  # the same one, moved to the centre
+    ratio = lambda m: float(m.cost(stray, d_t)[0]) / float(m.cost(inside, d_t)[0])  # noqa: E731
+    assert ratio(heavy) > 2.0 * ratio(plain)
+
+
+def test_planning_freezes_model_parameters_and_keeps_the_gradient():
+    """The planner differentiates w.r.t. the pushes only: under frozen_parameters the gradient of the
+    objective w.r.t. u is bit-identical, no weight gradient is made, and requires_grad is restored."""
+    from workbench.dynamics.config import ModelConfig
+    from workbench.dynamics.model import GaussianDynamics
+
+    torch.manual_seed(0)
+    model = GaussianDynamics(ModelConfig(hidden=16, message_hidden=8, message_passing_steps=2)).eval()
+    z0 = pile(40, seed=4)
+    zt = pile(40, centre=(0.52, 0.02), seed=5)
+    mpc = GradientMPC(model, PlanConfig(num_samples=3, num_iters=2), BOUNDS, MAX_LEN, MIN_LEN)
+    d_t = mpc.density(zt)[0]
+    u = torch.tensor([[[0.45, 0.0, 0.53, 0.0]], [[0.5, -0.06, 0.5, 0.02]], [[0.56, 0.03, 0.47, 0.0]]],
+                     requires_grad=True)
+
+    def grad_u():
+        (g,) = torch.autograd.grad(mpc.score(z0.repeat(3), u, d_t, 1.0).sum(), u)
+        return g
+
+    g_trainable = grad_u()
+    with frozen_parameters(model):
+        assert not any(p.requires_grad for p in model.parameters())
+        g_frozen = grad_u()
+    assert g_trainable.abs().sum() > 0 and torch.equal(g_trainable, g_frozen)
+    assert all(p.requires_grad for p in model.parameters())
+    mpc.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert all(p.requires_grad and p.grad is None for p in model.parameters())
 
 
 def test_mpc_horizon_two_and_warm_start(toy_problem):

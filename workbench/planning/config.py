@@ -37,6 +37,13 @@ class PlanConfig:
     density_cutoff_sigmas: float = spec(5.0, gt=0.0, help="k: a Gaussian's support is its m <= k ellipsoid")
     density_cutoff_radius: float = spec(0.0, ge=0.0, help="> 0: fixed support radius (m) instead of k sigma")
 
+    outside_weight: float = spec(
+        0.0, ge=0.0, help="> 0: query points where the target has no material (density <= outside_level x its "
+                          "peak) count 1 + outside_weight times in the cost's mean, so material left outside the "
+                          "target weighs more than shape differences inside it. 0 = the paper's uniform mean")
+    outside_level: float = spec(0.05, gt=0.0, lt=1.0, help="fraction of the target's peak density below which a "
+                                "query point is outside the target")
+
     # -- optional second, blurred density term: a signal for material far from the target
     coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: add a second density field with covariance floor s = coarse_scale (m) on a grid of "

@@ -491,13 +491,25 @@ def density_dense(g: Gaussians, points: torch.Tensor, min_scale: float = 0.0) ->
 # ---------------------------------------------------------------------------- cost
 
 
-def density_cost(d_pred: torch.Tensor, d_target: torch.Tensor) -> torch.Tensor:
+def density_cost(d_pred: torch.Tensor, d_target: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
     """c = mean over P of |d_t(x) - d_target(x)|^2. ``d_pred`` (K, M) or (M,), ``d_target`` (M,)
-    or (1, M) -> (K,) (a 0-d tensor for a 1-D ``d_pred``)."""
+    or (1, M) -> (K,) (a 0-d tensor for a 1-D ``d_pred``). With ``weight`` (M,) >= 0 the mean is
+    weighted: sum_P w |d_t - d_target|^2 / sum_P w (a non-uniform query set)."""
     d_target = d_target.reshape(-1)
     if d_pred.shape[-1] != d_target.shape[0]:
         raise ValueError(f"d_pred has {d_pred.shape[-1]} points, d_target {d_target.shape[0]}")
-    return ((d_pred - d_target) ** 2).mean(-1)
+    if weight is None:
+        return ((d_pred - d_target) ** 2).mean(-1)
+    weight = weight.reshape(-1).to(d_pred.dtype)
+    return ((d_pred - d_target) ** 2 * weight).sum(-1) / weight.sum().clamp_min(1e-30)
+
+
+def outside_weights(d_target: torch.Tensor, weight: float, level: float) -> torch.Tensor:
+    """(M,) query weights 1 + ``weight`` where the target's density is below ``level`` times its
+    peak (outside the target), 1 elsewhere: density there is material where none should be."""
+    d_target = d_target.reshape(-1)
+    peak = d_target.abs().max() if d_target.numel() else d_target.new_zeros(())
+    return 1.0 + weight * (d_target <= level * peak).to(d_target.dtype)
 
 
 # ---------------------------------------------------------------------------- display

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -35,7 +36,7 @@ import torch
 
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
-from workbench.planning.density import Bounds, GridDensityField, density_cost
+from workbench.planning.density import Bounds, GridDensityField, density_cost, outside_weights
 from workbench.threads import torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
@@ -176,6 +177,25 @@ class PlanResult:
 # ---------------------------------------------------------------------------- planner
 
 
+@contextmanager
+def frozen_parameters(module):
+    """Turn off ``requires_grad`` of a torch module's parameters for the duration (restored after).
+
+    The planner differentiates the cost with respect to the pushes only; with trainable
+    parameters autograd would also build and run the weight gradients, and every tensor that
+    depends on the weights alone -- e.g. the model's per-edge features, fixed by Z_0 -- would be
+    part of the backward pass. Freezing leaves d cost / d u bit-identical and cuts a plan's time
+    by about a quarter. Non-modules (e.g. :class:`ToyPushDynamics`) pass through."""
+    params = [p for p in module.parameters() if p.requires_grad] if isinstance(module, torch.nn.Module) else []
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
 def _padded(z: Gaussians) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(S, Nmax, 3) means, (S, Nmax) opacities and (S, Nmax) validity of a (batched) Gaussians."""
     S = z.num_scenes if z.batch is not None else 1
@@ -242,14 +262,17 @@ class GradientMPC:
         return self.cost_of_density(self.density(z), d_target)
 
     def cost_of_density(self, d: torch.Tensor, d_target: torch.Tensor) -> torch.Tensor:
-        """mean_P |d - d_target|^2 on the fine grid, plus with a coarse term
+        """mean_P |d - d_target|^2 on the fine grid (weighted 1 + ``outside_weight`` where the target
+        has no material, when that is > 0), plus with a coarse term
         ``coarse_weight * (E_fine / E_coarse) * mean_Pc |d_c - d_target_c|^2``, E = mean square of
         the target's density at that scale, so that the sum keeps the fine cost's units."""
-        if self.coarse is None:
-            return density_cost(d, d_target)
+        c = self.cfg
         d_target = d_target.reshape(-1)
         mf = self.field.M
-        fine = density_cost(d[..., :mf], d_target[:mf])
+        w = outside_weights(d_target[:mf], c.outside_weight, c.outside_level) if c.outside_weight > 0 else None
+        fine = density_cost(d[..., :mf], d_target[:mf], w)
+        if self.coarse is None:
+            return fine
         tc = d_target[mf:]
         ratio = float((d_target[:mf] ** 2).mean()) / max(float((tc ** 2).mean()), 1e-30)
         return fine + self.cfg.coarse_weight * ratio * density_cost(d[..., mf:], tc)
@@ -409,7 +432,7 @@ class GradientMPC:
         previous plan shifted by one step, replaces the last sampled candidate."""
         if z0.batch is not None or z_target.batch is not None:
             raise ValueError("plan expects single (unbatched) scenes")
-        with torch_threads(self.cfg.threads):
+        with torch_threads(self.cfg.threads), frozen_parameters(self.dynamics):
             return self._plan(z0, z_target, generator, warm_start)
 
     def _plan(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None,
