@@ -288,7 +288,8 @@ def test_mpc_recovers_a_known_push(toy_problem):
     # limits hold for every candidate, before and after optimisation
     for u in (r.initial_actions, r.final_actions, r.actions):
         assert pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
-    assert r.plan_s > 0 and set(r.timings) == {"init_s", "optimise_s", "rollout_s"}
+    assert r.plan_s > 0 and set(r.timings) == {"init_s", "optimise_s", "rollout_s", "rounds"}
+    assert r.timings["rounds"] == 1.0
 
 
 def test_landing_penalty_counts_material_under_the_put_down_blade():
@@ -403,6 +404,24 @@ def test_planning_freezes_model_parameters_and_keeps_the_gradient():
     assert all(p.requires_grad for p in model.parameters())
     mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     assert all(p.requires_grad and p.grad is None for p in model.parameters())
+
+
+def test_retry_rounds_when_no_push_beats_not_pushing(toy_problem):
+    """retry_rounds: a round whose best is no better than not pushing is followed by fresh rounds
+    (at z0 == target every push is worse); a round that improves ends the search."""
+    dyn, z0, zt, _ = toy_problem
+    cfg = PlanConfig(num_samples=4, num_iters=3, landing_weight=0.0, retry_rounds=2)
+    mpc = GradientMPC(dyn, cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    stuck = mpc.plan(z0, z0, torch.Generator().manual_seed(0))
+    assert stuck.timings["rounds"] == 3.0 and stuck.cost_history.shape == (4, 12)
+    assert stuck.initial_actions.shape == (12, 1, 4) and len(stuck.init_kinds) == 12
+    assert stuck.cost == pytest.approx(float(stuck.cost_history.min()), rel=1e-6)
+    assert stuck.cost == pytest.approx(float(stuck.cost_history[stuck.best_iter, stuck.best_index]), rel=1e-6)
+    assert pushes_feasible(stuck.final_actions, BOUNDS, MAX_LEN, MIN_LEN)
+    solved = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert solved.timings["rounds"] == 1.0 and solved.cost < solved.cost_now
+    once = GradientMPC(dyn, PlanConfig(num_samples=4, num_iters=3, landing_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    assert torch.equal(once.plan(z0, zt, torch.Generator().manual_seed(0)).actions, solved.actions)
 
 
 def test_mpc_horizon_two_and_warm_start(toy_problem):

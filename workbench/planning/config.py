@@ -23,6 +23,8 @@ class PlanConfig:
         help="relative shares of initial pushes: (stray material -> unfilled target, "
              "through a random Gaussian in a random direction, through the pile centroid)",
     )
+    retry_rounds: int = spec(0, ge=0, le=8, help="when no candidate is predicted better than not pushing, "
+                             "optimise up to this many more rounds of K fresh samples and keep the best of all")
     approach_distance: float = spec(0.025, ge=0.0, help="initial pushes start this far behind the material")
     init_jitter: float = spec(0.005, ge=0.0, help="std of the random offset of initial start/end points")
     # -- density field d(x) and cost c = mean_P |d - d_target|^2

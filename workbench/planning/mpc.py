@@ -429,30 +429,23 @@ class GradientMPC:
     def plan(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None = None,
              warm_start: torch.Tensor | None = None) -> PlanResult:
         """Optimise K sequences for N steps and return the best. ``warm_start`` (T', 4), e.g. the
-        previous plan shifted by one step, replaces the last sampled candidate."""
+        previous plan shifted by one step, replaces the last sampled candidate.
+
+        With ``retry_rounds`` > 0, a round whose best candidate is predicted no better than not
+        pushing (``cost >= cost_now``) is followed by another round of K freshly sampled
+        candidates (up to ``retry_rounds`` more); the best over all rounds is returned and the
+        result's histories / candidates cover every round (K * rounds columns)."""
         if z0.batch is not None or z_target.batch is not None:
             raise ValueError("plan expects single (unbatched) scenes")
         with torch_threads(self.cfg.threads), frozen_parameters(self.dynamics):
             return self._plan(z0, z_target, generator, warm_start)
 
-    def _plan(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None,
-              warm_start: torch.Tensor | None) -> PlanResult:
-        t_start = time.perf_counter()
+    def _optimise(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float):
+        """N projected Adam steps on K sequences u0 (K, T, 4) together. Returns the cost history
+        (N + 1, K), each candidate's best cost, the iterate it came from, its sequence, and the
+        last iterates."""
         c = self.cfg
-        K, N, T = c.num_samples, c.num_iters, c.horizon
-        z0 = z0.detach()
-        z_target = z_target.detach().to(z0.device, z0.dtype)
-        with torch.no_grad():
-            d_target = self.density(z_target)[0]
-            cost_now = float(self.cost(z0, d_target)[0])
-        u0, kinds = self.sample_initial(z0, z_target, generator)
-        if warm_start is not None:
-            ws = warm_start.detach().to(u0.device, u0.dtype).reshape(-1, 4)[:T]
-            u0[-1, : len(ws)] = self.project(ws)
-            kinds[-1] = "warm"
-        u0 = self.project(u0)
-        t_init = time.perf_counter()
-
+        K, N = u0.shape[0], c.num_iters
         u = u0.clone().requires_grad_(True)
         opt = torch.optim.Adam([u], lr=c.lr)
         zK = z0.repeat(K)
@@ -484,8 +477,42 @@ class GradientMPC:
             opt.step()
             with torch.no_grad():
                 u.copy_(self.project(u))
-        t_opt = time.perf_counter()
+        return hist, best_cost, best_iter, best_u, u.detach()
 
+    def _plan(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None,
+              warm_start: torch.Tensor | None) -> PlanResult:
+        t_start = time.perf_counter()
+        c = self.cfg
+        T = c.horizon
+        z0 = z0.detach()
+        z_target = z_target.detach().to(z0.device, z0.dtype)
+        with torch.no_grad():
+            d_target = self.density(z_target)[0]
+            cost_now = float(self.cost(z0, d_target)[0])
+        init_s = opt_s = 0.0
+        rounds = []  # (u0, kinds, hist, best_cost, best_iter, best_u, u_final) per round
+        for r in range(1 + c.retry_rounds):
+            t0 = time.perf_counter()
+            u0, kinds = self.sample_initial(z0, z_target, generator)
+            if warm_start is not None and r == 0:
+                ws = warm_start.detach().to(u0.device, u0.dtype).reshape(-1, 4)[:T]
+                u0[-1, : len(ws)] = self.project(ws)
+                kinds[-1] = "warm"
+            u0 = self.project(u0)
+            t1 = time.perf_counter()
+            rounds.append((u0, kinds, *self._optimise(z0, u0, d_target, cost_now)))
+            init_s, opt_s = init_s + t1 - t0, opt_s + time.perf_counter() - t1
+            if float(rounds[-1][3].min()) < cost_now:  # a push predicted better than not pushing
+                break
+        u0 = torch.cat([rd[0] for rd in rounds])
+        kinds = [k for rd in rounds for k in rd[1]]
+        hist = torch.cat([rd[2] for rd in rounds], 1)
+        best_cost = torch.cat([rd[3] for rd in rounds])
+        best_iter = torch.cat([rd[4] for rd in rounds])
+        best_u = torch.cat([rd[5] for rd in rounds])
+        u = torch.cat([rd[6] for rd in rounds])
+
+        t_roll = time.perf_counter()
         k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
         actions = best_u[k].detach().clone()
         with torch.no_grad():
@@ -496,5 +523,5 @@ class GradientMPC:
             actions=actions, cost=float(best_cost[k]), cost_now=cost_now, cost_history=hist,
             initial_actions=u0.detach().clone(), final_actions=u.detach().clone(), best_index=k,
             best_iter=int(best_iter[k]), rollout=rollout, init_kinds=kinds, plan_s=t_end - t_start,
-            timings={"init_s": t_init - t_start, "optimise_s": t_opt - t_init, "rollout_s": t_end - t_opt},
+            timings={"init_s": init_s, "optimise_s": opt_s, "rollout_s": t_end - t_roll, "rounds": float(len(rounds))},
         )
