@@ -424,6 +424,32 @@ def test_retry_rounds_when_no_push_beats_not_pushing(toy_problem):
     assert torch.equal(once.plan(z0, zt, torch.Generator().manual_seed(0)).actions, solved.actions)
 
 
+def test_rebalance_samples_move_surplus_to_the_short_region():
+    """init_rebalance: with all material in target disc A (twice its share) and disc B empty, every
+    rebalance push starts at A's material and ends on B's target Gaussians, 10 cm away (the
+    'transfer' kind only sends material that is far from every target Gaussian)."""
+    a, b = (0.45, 0.0), (0.55, 0.0)
+    ga, gb = pile(40, centre=a, radius=0.02, seed=1), pile(40, centre=b, radius=0.02, seed=2)
+    zt = Gaussians(**{k: torch.cat([getattr(ga, k), getattr(gb, k)]) for k in
+                      ("means", "quats", "scales", "opacities", "colors")})
+    z0 = pile(80, centre=a, radius=0.02, seed=3)
+    cfg = PlanConfig(num_samples=12, init_mix=(0.0, 0.0, 0.0), init_rebalance=1.0, init_jitter=0.0)
+    mpc = GradientMPC(ToyPushDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    f = mpc.field
+    assert torch.equal(f.nearest_index(f.points64), torch.arange(f.M))
+    assert torch.equal(f.nearest_index(f.points64 + 0.4 * f.hx), torch.arange(f.M))
+    u, kinds = mpc.sample_initial(z0, zt, torch.Generator().manual_seed(0))
+    assert kinds == ["rebalance"] * 12 and pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
+    start, end = u[:, 0, :2], u[:, 0, 2:]
+    ta, tb = torch.tensor(a), torch.tensor(b)
+    assert ((start - ta).norm(dim=1) < 0.02 + cfg.approach_distance + 1e-6).all()
+    assert ((end - tb).norm(dim=1) < 0.021).all()
+    assert (end[:, 0] > start[:, 0]).all()  # every one pushes from A towards B
+    mixed = GradientMPC(ToyPushDynamics(), PlanConfig(num_samples=12, init_mix=(1.0, 0.0, 0.0), init_rebalance=1.0),
+                        BOUNDS, MAX_LEN, MIN_LEN)
+    assert mixed.sample_initial(z0, zt)[1] == ["transfer"] * 6 + ["rebalance"] * 6
+
+
 def test_mpc_horizon_two_and_warm_start(toy_problem):
     dyn, z0, zt, u_star = toy_problem
     cfg = PlanConfig(num_samples=6, num_iters=5, horizon=2, lr=0.005, landing_weight=0.0)  # u_star lands on the pile

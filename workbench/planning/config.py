@@ -25,6 +25,11 @@ class PlanConfig:
     )
     retry_rounds: int = spec(0, ge=0, le=8, help="when no candidate is predicted better than not pushing, "
                              "optimise up to this many more rounds of K fresh samples and keep the best of all")
+    init_rebalance: float = spec(
+        0.0, ge=0.0, help="relative share (on init_mix's scale) of initial pushes from where the current density "
+                          "most exceeds the target's to the target Gaussian where it falls most short, however "
+                          "far apart: moves material between target regions (split, redistribute), which "
+                          "nearby-target 'stray' pushes never do")
     approach_distance: float = spec(0.025, ge=0.0, help="initial pushes start this far behind the material")
     init_jitter: float = spec(0.005, ge=0.0, help="std of the random offset of initial start/end points")
     # -- density field d(x) and cost c = mean_P |d - d_target|^2
@@ -66,7 +71,7 @@ class PlanConfig:
     landing_count: float = spec(3.0, gt=0.0, help="Gaussians under the blade at which the landing penalty is full")
 
     def check(self) -> str | None:
-        if sum(self.init_mix) <= 0:
+        if sum(self.init_mix) + self.init_rebalance <= 0:
             return "init_mix needs a positive share"
         if not self.query_heights:
             return "query_heights needs at least one height"

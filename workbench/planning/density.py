@@ -418,6 +418,18 @@ class GridDensityField:
         ok, _, _, wx, wy = self.boxes(g)
         return int(((wx * wy) * ok).sum()) * self.nz
 
+    def nearest_index(self, pts: torch.Tensor) -> torch.Tensor:
+        """(...,) index into this field's values of the grid point nearest to each of ``pts``
+        (..., 3) (clamped to the grid; -1 where that grid point is not a query point)."""
+        p = pts.detach().to(torch.float64).cpu()
+        ix = ((p[..., 0] - float(self.xs[0])) / self.hx).round().long().clamp(0, self.nx - 1)
+        iy = ((p[..., 1] - float(self.ys[0])) / self.hy).round().long().clamp(0, self.ny - 1)
+        iz = (p[..., 2:3] - self.zs).abs().argmin(-1)
+        flat = (ix * self.ny + iy) * self.nz + iz
+        if self.col_map is not None:
+            flat = self.col_map[flat]
+        return flat.to(pts.device)
+
     def __call__(self, g: Gaussians) -> torch.Tensor:
         """(num_scenes, M) density of every scene of ``g`` at the grid points."""
         S = g.num_scenes if g.batch is not None else 1

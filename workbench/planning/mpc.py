@@ -42,7 +42,7 @@ from workbench.threads import torch_threads
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
 
 LIMIT_MARGIN = 1e-5  # metres: projected pushes stay this far inside the simulator's limits
-INIT_KINDS = ("transfer", "through_gaussian", "through_centroid")
+INIT_KINDS = ("transfer", "through_gaussian", "through_centroid", "rebalance")
 
 
 # ---------------------------------------------------------------------------- limits
@@ -337,19 +337,25 @@ class GradientMPC:
         """
         c = self.cfg
         K, T = c.num_samples, c.horizon
-        counts = _split_counts(K, c.init_mix)
+        counts = _split_counts(K, (*c.init_mix, c.init_rebalance))
         kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)]).to(z0.device)
         u = z0.means.new_zeros(K, T, 4)
         z = z0.repeat(K)
+        d_t = self.field(z_target)[0] if counts[3] else None
         for t in range(T):
             means, opac, valid = _padded(z)
-            u[:, t] = self.project(self._sample_step(means, opac, valid, z_target, kinds, generator))
+            d_now = None
+            if d_t is not None:  # the scenes' densities (all equal to z0's at t = 0)
+                d_now = self.field(z0).expand(K, -1) if t == 0 else self.field(z)
+            u[:, t] = self.project(self._sample_step(means, opac, valid, z_target, kinds, generator, d_now, d_t))
             if t + 1 < T:
                 z = self.dynamics(z, u[:, t]).detach()
         return u, [INIT_KINDS[int(k)] for k in kinds]
 
-    def _sample_step(self, means, opac, valid, z_target: Gaussians, kinds, gen) -> torch.Tensor:
-        """One push per scene (K, 4) from padded scene tensors (K, N, 3)/(K, N)."""
+    def _sample_step(self, means, opac, valid, z_target: Gaussians, kinds, gen, d_now=None, d_t=None
+                     ) -> torch.Tensor:
+        """One push per scene (K, 4) from padded scene tensors (K, N, 3)/(K, N); ``d_now`` (K, M) and
+        ``d_t`` (M,) are the fine field of the scenes and of the target (for the rebalance kind)."""
         c = self.cfg
         K = means.shape[0]
         dev, dt = means.device, means.dtype
@@ -420,7 +426,28 @@ class GradientMPC:
         else:
             u_t = u_g
 
-        u = torch.where((kinds == 0)[:, None], u_t, torch.where((kinds == 1)[:, None], u_g, u_c))
+        # rebalance: from the largest surplus of density over the target's to the largest deficit
+        u_r = u_c
+        if d_now is not None and len(tgt) and bool((kinds == 3).any()):
+            gi = self.field.nearest_index(means)  # (K, N)
+            ok = gi >= 0
+            gi = gi.clamp_min(0)
+            diff = d_now.gather(1, gi) - d_t[gi]  # (K, N): current minus target at every Gaussian
+            surplus = torch.where(ok & mat, diff.clamp_min(0), torch.zeros_like(diff))
+            a = xy[rows, pick(surplus)]
+            ti = self.field.nearest_index(z_target.means.detach().to(dt))  # (Nt,)
+            tok = ti >= 0
+            ti = ti.clamp_min(0)
+            short = (d_t[ti][None] - d_now[:, ti]).clamp_min(0) * tok.to(dt)  # (K, Nt)
+            short = torch.where(short.sum(1, keepdim=True) > 0, short, torch.ones_like(short))
+            b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
+            dv = b - a
+            dist = dv.norm(dim=1, keepdim=True)
+            dr = torch.where(dist > 1e-6, dv / dist.clamp_min(1e-9), rand_dir)
+            u_r = torch.cat([a - app * dr, b], 1)
+
+        u = torch.where((kinds == 0)[:, None], u_t, torch.where((kinds == 1)[:, None], u_g,
+                        torch.where((kinds == 2)[:, None], u_c, u_r)))
         if c.init_jitter > 0:
             u = u + c.init_jitter * nrm(K, 4)
         return u
