@@ -6,9 +6,12 @@
 For each seed it builds the task in the simulator and fits the start and target frames exactly as
 ``workbench episode`` does, then times ``GradientMPC.plan`` with the shipped checkpoint under the
 default [plan] recipe and under each ``--set`` variant (every variant on the same states, the same
-process, interleaved). It prints the median plan time per setting, its split (initial samples /
-Adam steps / chosen rollout) and the ratio to the first setting. Run it on an idle machine: the
-planner uses ``plan.threads`` (1) torch thread.
+process, interleaved), plus the default recipe run the way the planner ran before 2026-12-15: the
+model's weights trainable (autograd then also builds the weight gradients) and the graph of Z_0
+rebuilt at every forward pass (a plain callable cannot take the prebuilt one). It prints the
+median plan time per setting, its split (initial samples / Adam steps / chosen rollout) and the
+ratio to the first setting. Run it on an idle machine: the planner uses ``plan.threads`` (1) torch
+thread.
 """
 
 from __future__ import annotations
@@ -34,9 +37,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--set", dest="sets", action="append", default=None,
                     help="a planner variant: one or more comma-separated section.field=value overrides "
-                         "(default variants: plan.coarse_scale=0.04 and plan.num_iters=15)")
+                         "(default variants: plan.init_rebalance=0.25, plan.coarse_scale=0.04, plan.num_iters=15)")
     args = ap.parse_args()
-    sets = args.sets if args.sets is not None else ["plan.coarse_scale=0.04", "plan.num_iters=15"]
+    sets = args.sets if args.sets is not None else ["plan.init_rebalance=0.25", "plan.coarse_scale=0.04",
+                                                    "plan.num_iters=15"]
     variants = [("default", [])] + [(s, s.split(",")) for s in sets]
     model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
     model.eval()
@@ -57,6 +61,10 @@ def main() -> None:
         r = load_recipe(overrides=[f"task.name={args.task}", *ov])
         planners.append((name, GradientMPC(model, r.plan, r.sim.workspace, r.sim.max_push_length,
                                            r.sim.min_push_length, r.sim.pusher_length, r.sim.pusher_thickness)))
+    r = load_recipe(overrides=[f"task.name={args.task}"])
+    trainable = GradientMPC(lambda z, u: model(z, u), r.plan, r.sim.workspace, r.sim.max_push_length,
+                            r.sim.min_push_length, r.sim.pusher_length, r.sim.pusher_thickness)
+    planners.append(("default, trainable weights, graph per step", trainable))
     times = {name: [] for name, _ in planners}
     parts = {name: [] for name, _ in planners}
     for seed, z0, zt in states:

@@ -65,9 +65,18 @@ def test_resume_after_kill(tmp_path):
     args = [str(exe), *map(str, _collect_args(out, episodes=4, steps=2))]
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env=dict(os.environ, RERUN_ANALYTICS="0"))
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / "episode_00000" / "frames.npz").exists():
-        time.sleep(0.1)
+    def manifest_episodes() -> list:
+        try:
+            return json.loads((out / "manifest.json").read_text())["episodes"]
+        except (OSError, ValueError, KeyError):  # not written yet (it is replaced atomically)
+            return []
+
+    # kill once the manifest lists a finished episode (the episode folder appears just before the
+    # manifest names it); generous deadline: a loaded machine can take minutes for the first one
+    deadline = time.time() + 600
+    while time.time() < deadline and not manifest_episodes() and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "collect finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done_before = json.loads((out / "manifest.json").read_text())["episodes"]

@@ -379,7 +379,8 @@ def test_outside_weight_counts_stray_material_more():
 
 def test_planning_freezes_model_parameters_and_keeps_the_gradient():
     """The planner differentiates w.r.t. the pushes only: under frozen_parameters the gradient of the
-    objective w.r.t. u is bit-identical, no weight gradient is made, and requires_grad is restored."""
+    objective w.r.t. u is bit-identical, no weight gradient is made, and requires_grad is restored;
+    with the prebuilt graph of Z_0 as well, the whole plan equals the plain one bit for bit."""
     from workbench.dynamics.config import ModelConfig
     from workbench.dynamics.model import GaussianDynamics
 
@@ -402,8 +403,13 @@ def test_planning_freezes_model_parameters_and_keeps_the_gradient():
         g_frozen = grad_u()
     assert g_trainable.abs().sum() > 0 and torch.equal(g_trainable, g_frozen)
     assert all(p.requires_grad for p in model.parameters())
-    mpc.plan(z0, zt, torch.Generator().manual_seed(0))
+    fast = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     assert all(p.requires_grad and p.grad is None for p in model.parameters())
+    # a plain callable: trainable weights and the graph rebuilt at every step -- the same plan, bit for bit
+    plain = GradientMPC(lambda z, u: model(z, u), mpc.cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    slow = plain.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert mpc._first_step_edges(z0.repeat(3)) is not None and plain._first_step_edges(z0.repeat(3)) is None
+    assert torch.equal(fast.actions, slow.actions) and torch.equal(fast.cost_history, slow.cost_history)
 
 
 def test_retry_rounds_when_no_push_beats_not_pushing(toy_problem):

@@ -143,8 +143,22 @@ class GaussianDynamics(nn.Module):
         return torch.cat([z.colors, z.opacities[:, None], rot, logs], -1)
 
     # ------------------------------------------------------------------ forward
-    def forward(self, z: Gaussians, u: torch.Tensor) -> Gaussians:
-        """One step. ``u`` is (num_scenes, 4) (or (4,) for a single scene); returns Z_{t+1}."""
+    def edges(self, z: Gaussians) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The radius graph of z and its edge features: (src (E,), dst (E,), (E, EDGE_DIM)). They
+        depend on z's means only, so a caller that steps the same state under many pushes (the
+        planner's K candidates over N iterations) can build them once and pass them to
+        :meth:`forward`."""
+        cfg = self.cfg
+        edges = radius_graph(z.means, z.batch, cfg.radius, cfg.max_neighbors)
+        src, dst = edges[0], edges[1]
+        # index_select (backward: index_add) is much faster on CPU than tensor[idx] (index_put).
+        rel = (z.means.index_select(0, src) - z.means.index_select(0, dst)) / cfg.radius
+        return src, dst, torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+
+    def forward(self, z: Gaussians, u: torch.Tensor,
+                edges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> Gaussians:
+        """One step. ``u`` is (num_scenes, 4) (or (4,) for a single scene); returns Z_{t+1}.
+        ``edges``: :meth:`edges` of this very z, if already built."""
         cfg = self.cfg
         if u.dim() == 1:
             u = u[None]
@@ -161,11 +175,8 @@ class GaussianDynamics(nn.Module):
         q = self.enc_norm(self.encoder(x))
 
         if cfg.message_passing_steps > 0:
-            edges = radius_graph(means, z.batch, cfg.radius, cfg.max_neighbors)
-            src, dst = edges[0], edges[1]
-            # index_select (backward: index_add) is much faster on CPU than tensor[idx] (index_put).
-            rel = (means.index_select(0, src) - means.index_select(0, dst)) / cfg.radius
-            ef = self.msg_edge(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1))  # (E, m * steps)
+            src, dst, feats = self.edges(z) if edges is None else edges
+            ef = self.msg_edge(feats)  # (E, m * steps)
             deg = torch.zeros(n, dtype=q.dtype, device=q.device).index_add_(
                 0, dst, torch.ones_like(dst, dtype=q.dtype))
             inv_deg = (1.0 / deg.clamp_min(1.0))[:, None]

@@ -303,16 +303,18 @@ class GradientMPC:
         cnt = torch.zeros(S, dtype=m.dtype, device=m.device).index_add_(0, b, m)
         return (cnt / c.landing_count).clamp(max=1.0)
 
-    def score(self, z0: Gaussians, u: torch.Tensor, d_target: torch.Tensor, cost_now: float) -> torch.Tensor:
+    def score(self, z0: Gaussians, u: torch.Tensor, d_target: torch.Tensor, cost_now: float,
+              edges0=None) -> torch.Tensor:
         """(K,) planning objective of K sequences u (K, T, 4) from z0 repeated K times: c(Z_T, Z_target)
-        plus ``landing_weight * cost_now * landing`` summed over the steps (each against that step's state)."""
+        plus ``landing_weight * cost_now * landing`` summed over the steps (each against that step's state).
+        ``edges0``: the dynamics' prebuilt graph of z0 (see :meth:`_first_step_edges`)."""
         c = self.cfg
         z = z0
         pen = 0.0
         for t in range(u.shape[1]):
             if c.landing_weight > 0:
                 pen = pen + self.landing(z, u[:, t])
-            z = self.dynamics(z, u[:, t])
+            z = self.dynamics(z, u[:, t], edges=edges0) if (t == 0 and edges0 is not None) else self.dynamics(z, u[:, t])
         cost = self.cost(z, d_target)
         if c.landing_weight > 0:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
@@ -467,6 +469,16 @@ class GradientMPC:
         with torch_threads(self.cfg.threads), frozen_parameters(self.dynamics):
             return self._plan(z0, z_target, generator, warm_start)
 
+    def _first_step_edges(self, zK: Gaussians):
+        """The graph and edge features of the K copies of Z_0, built once per optimisation when the
+        dynamics can take them (``edges`` method, e.g. :class:`GaussianDynamics`): every first step
+        of every iterate starts from the same Z_0. None otherwise."""
+        build = getattr(self.dynamics, "edges", None)
+        if build is None or getattr(getattr(self.dynamics, "cfg", None), "message_passing_steps", 1) == 0:
+            return None
+        with torch.no_grad():
+            return build(zK)
+
     def _optimise(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float):
         """N projected Adam steps on K sequences u0 (K, T, 4) together. Returns the cost history
         (N + 1, K), each candidate's best cost, the iterate it came from, its sequence, and the
@@ -476,13 +488,14 @@ class GradientMPC:
         u = u0.clone().requires_grad_(True)
         opt = torch.optim.Adam([u], lr=c.lr)
         zK = z0.repeat(K)
+        edges0 = self._first_step_edges(zK)
         hist = torch.empty(N + 1, K, dtype=z0.dtype)
         best_cost = torch.full((K,), float("inf"), dtype=z0.dtype)
         best_iter = torch.zeros(K, dtype=torch.long)
         best_u = u0.clone()
         for i in range(N + 1):
             with torch.set_grad_enabled(i < N):
-                cost = self.score(zK, u, d_target, cost_now)
+                cost = self.score(zK, u, d_target, cost_now, edges0)
             cd = cost.detach().cpu()
             hist[i] = cd
             score = torch.where(torch.isfinite(cd), cd, torch.full_like(cd, float("inf")))
