@@ -113,8 +113,12 @@ def test_mpc_eval_resume(pipeline):
             *PLAN_TINY, "--set", "episode.max_pushes=1", "--out", d]
     run_cli(*args, "--trials", 1)
     run_cli(*args, "--trials", 2, "--resume")
-    lines = [json.loads(x) for x in (d / "trials.jsonl").read_text().splitlines()]
     s = json.loads((d / "summary.json").read_text())
+    run_cli(*args, "--trials", 2, "--resume", "--workers", 3)  # nothing to run: re-summarises only
+    lines = [json.loads(x) for x in (d / "trials.jsonl").read_text().splitlines()]
+    again = json.loads((d / "summary.json").read_text())
+    assert again["workers"] == s["workers"] != 3 and again["wall_s_this_run"] == s["wall_s_this_run"]
+    s = again
     assert [x["seed"] for x in lines] == [1_000_000, 1_000_001] and s["n"] == 2
     assert s["checkpoint"].startswith("runA-") and {x["checkpoint"] for x in lines} == {s["checkpoint"]}
     args_b = [a if a != root / "runA" else root / "runB" for a in args]

@@ -357,7 +357,10 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
     wall0 = time.perf_counter()
     fh = open(trials_path, "a")
 
+    ran = []
+
     def finished(r: dict) -> None:
+        ran.append(r["seed"])
         fh.write(json.dumps(r, default=_json_default) + "\n")
         fh.flush()
         os.fsync(fh.fileno())
@@ -390,8 +393,14 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
         fh.close()
         bar.close()
         ordered = [done[s] for s in seeds if s in done]
-        summary = summarize(ordered, recipe, ckpt_id, trials,
-                            extra={"out": str(out), "wall_s_this_run": time.perf_counter() - wall0,
-                                   "workers": workers, **extra})
+        run = {"wall_s_this_run": time.perf_counter() - wall0, "workers": workers}
+        if not ran and (out / SUMMARY_FILE).is_file():
+            # nothing ran this time (a --resume that only re-summarises): keep how the trials were run
+            try:
+                prev = json.loads((out / SUMMARY_FILE).read_text())
+                run = {k: prev[k] for k in run if k in prev} or run
+            except (OSError, ValueError):
+                pass
+        summary = summarize(ordered, recipe, ckpt_id, trials, extra={"out": str(out), **run, **extra})
         write_text_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2, default=_json_default) + "\n")
     return summary
