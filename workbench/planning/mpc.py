@@ -314,7 +314,10 @@ class GradientMPC:
         for t in range(u.shape[1]):
             if c.landing_weight > 0:
                 pen = pen + self.landing(z, u[:, t])
-            z = self.dynamics(z, u[:, t], edges=edges0) if (t == 0 and edges0 is not None) else self.dynamics(z, u[:, t])
+            if t == 0 and edges0 is not None:
+                z = self.dynamics(z, u[:, t], edges=edges0)
+            else:
+                z = self.dynamics(z, u[:, t])
         cost = self.cost(z, d_target)
         if c.landing_weight > 0:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
