@@ -288,8 +288,8 @@ def test_mpc_recovers_a_known_push(toy_problem):
     # limits hold for every candidate, before and after optimisation
     for u in (r.initial_actions, r.final_actions, r.actions):
         assert pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
-    assert r.plan_s > 0 and set(r.timings) == {"init_s", "optimise_s", "rollout_s", "rounds"}
-    assert r.timings["rounds"] == 1.0
+    assert r.plan_s > 0 and set(r.timings) == {"init_s", "optimise_s", "rollout_s", "rounds", "fallback"}
+    assert r.timings["rounds"] == 1.0 and r.timings["fallback"] == 0.0
 
 
 def test_landing_penalty_counts_material_under_the_put_down_blade():
@@ -454,6 +454,28 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
     mixed = GradientMPC(ToyPushDynamics(), PlanConfig(num_samples=12, init_mix=(1.0, 0.0, 0.0), init_rebalance=1.0),
                         BOUNDS, MAX_LEN, MIN_LEN)
     assert mixed.sample_initial(z0, zt)[1] == ["transfer"] * 6 + ["rebalance"] * 6
+
+
+def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):
+    """fallback_coarse_scale: when no candidate beats not pushing (at z0 == target none can), one
+    more round on the cost plus the coarse term runs and its best is executed; the result reports that
+    push's objective on the planner's own cost. A round that improves never falls back."""
+    dyn, z0, zt, _ = toy_problem
+    base = dict(num_samples=4, num_iters=3, landing_weight=0.0)
+    plain = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
+    fb = GradientMPC(dyn, PlanConfig(**base, fallback_coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
+    assert fb.fallback is not None and fb.fallback.coarse is not None and fb.coarse is None
+    r = fb.plan(z0, z0, torch.Generator().manual_seed(0))
+    assert r.timings["fallback"] == 1.0 and r.timings["rounds"] == 2.0
+    assert r.cost_history.shape == (4, 8) and len(r.init_kinds) == 8
+    assert all(k.startswith("coarse:") for k in r.init_kinds[4:]) and r.best_index >= 4
+    assert pushes_feasible(r.final_actions, BOUNDS, MAX_LEN, MIN_LEN) and pushes_feasible(r.actions, BOUNDS, MAX_LEN,
+                                                                                            MIN_LEN)
+    d0 = plain.density(z0)[0]
+    assert r.cost == pytest.approx(float(plain.score(z0.repeat(1), r.actions[None], d0, r.cost_now)[0]), rel=1e-5)
+    solved = fb.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert solved.timings["fallback"] == 0.0 and solved.cost < solved.cost_now
+    assert torch.equal(solved.actions, plain.plan(z0, zt, torch.Generator().manual_seed(0)).actions)
 
 
 def test_mpc_horizon_two_and_warm_start(toy_problem):

@@ -30,6 +30,10 @@ class PlanConfig:
                           "most exceeds the target's to the target Gaussian where it falls most short, however "
                           "far apart: moves material between target regions (split, redistribute), which "
                           "nearby-target 'stray' pushes never do")
+    fallback_coarse_scale: float = spec(
+        0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
+                          "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "
+                          "and execute its best. 0 = off")
     approach_distance: float = spec(0.025, ge=0.0, help="initial pushes start this far behind the material")
     init_jitter: float = spec(0.005, ge=0.0, help="std of the random offset of initial start/end points")
     # -- density field d(x) and cost c = mean_P |d - d_target|^2

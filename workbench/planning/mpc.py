@@ -25,6 +25,7 @@ differentiable in ``u``; :class:`ToyPushDynamics` is an analytic stand-in for te
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from contextlib import contextmanager
@@ -239,6 +240,11 @@ class GradientMPC:
         self.field = GridDensityField.over(self.bounds, c.query_spacing, c.query_heights, c.query_margin,
                                            min_scale=c.density_min_scale, cutoff_sigmas=c.density_cutoff_sigmas,
                                            cutoff_radius=c.density_cutoff_radius)
+        self.fallback = None  # the planner of the fallback round: this one plus a coarse term
+        if c.fallback_coarse_scale > 0:
+            fb = dataclasses.replace(c, coarse_scale=c.fallback_coarse_scale, fallback_coarse_scale=0.0, retry_rounds=0)
+            self.fallback = GradientMPC(dynamics, fb, bounds, max_push_length, min_push_length, pusher_length,
+                                        pusher_thickness)
         self.coarse = None
         if c.coarse_scale > 0:
             self.coarse = GridDensityField.over(self.bounds, max(c.query_spacing, c.coarse_scale / 2), c.query_heights,
@@ -466,7 +472,14 @@ class GradientMPC:
         With ``retry_rounds`` > 0, a round whose best candidate is predicted no better than not
         pushing (``cost >= cost_now``) is followed by another round of K freshly sampled
         candidates (up to ``retry_rounds`` more); the best over all rounds is returned and the
-        result's histories / candidates cover every round (K * rounds columns)."""
+        result's histories / candidates cover every round (K * rounds columns).
+
+        With ``fallback_coarse_scale`` > 0, when still no candidate beats not pushing, one more round
+        optimises K fresh samples on the cost plus a coarse term at that scale (see ``coarse_scale``)
+        and its best is executed: the fine cost is flat for material far from the target, so the
+        "least bad" push on it is arbitrary (it can shove a far pile off the table). That round's
+        columns of ``cost_history`` are on its own objective; ``cost`` is the chosen push's
+        objective on this planner's cost, and ``timings["fallback"]`` is 1."""
         if z0.batch is not None or z_target.batch is not None:
             raise ValueError("plan expects single (unbatched) scenes")
         with torch_threads(self.cfg.threads), frozen_parameters(self.dynamics):
@@ -554,17 +567,31 @@ class GradientMPC:
         best_iter = torch.cat([rd[4] for rd in rounds])
         best_u = torch.cat([rd[5] for rd in rounds])
         u = torch.cat([rd[6] for rd in rounds])
+        k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
+        actions, cost = best_u[k].detach().clone(), float(best_cost[k])
+        best_it = int(best_iter[k])
+
+        fell_back = self.fallback is not None and not cost < cost_now
+        if fell_back:  # no push beats not pushing: one round on the cost with the coarse term, whose best is executed
+            fb = self.fallback._plan(z0, z_target, generator, None)
+            init_s, opt_s = init_s + fb.timings["init_s"], opt_s + fb.timings["optimise_s"]
+            k, best_it = len(kinds) + fb.best_index, fb.best_iter
+            u0, u = torch.cat([u0, fb.initial_actions]), torch.cat([u, fb.final_actions])
+            hist = torch.cat([hist, fb.cost_history], 1)
+            kinds = kinds + [f"coarse:{x}" for x in fb.init_kinds]
+            actions = fb.actions
+            with torch.no_grad():  # its objective on this planner's cost, as every other candidate's
+                cost = float(self.score(z0.repeat(1), actions[None], d_target, cost_now)[0])
 
         t_roll = time.perf_counter()
-        k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
-        actions = best_u[k].detach().clone()
         with torch.no_grad():
             traj = self.rollout(z0.repeat(1), actions[None])
         rollout = [z0] + [s.scene(0).detach() for s in traj[1:]]
         t_end = time.perf_counter()
         return PlanResult(
-            actions=actions, cost=float(best_cost[k]), cost_now=cost_now, cost_history=hist,
+            actions=actions, cost=cost, cost_now=cost_now, cost_history=hist,
             initial_actions=u0.detach().clone(), final_actions=u.detach().clone(), best_index=k,
-            best_iter=int(best_iter[k]), rollout=rollout, init_kinds=kinds, plan_s=t_end - t_start,
-            timings={"init_s": init_s, "optimise_s": opt_s, "rollout_s": t_end - t_roll, "rounds": float(len(rounds))},
+            best_iter=best_it, rollout=rollout, init_kinds=kinds, plan_s=t_end - t_start,
+            timings={"init_s": init_s, "optimise_s": opt_s, "rollout_s": t_end - t_roll,
+                     "rounds": float(len(rounds) + fell_back), "fallback": float(fell_back)},
         )
