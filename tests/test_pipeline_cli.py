@@ -91,6 +91,7 @@ def test_episode_smoke(pipeline):
     for k in ("task", "seed", "success", "fraction_in_target", "state_error", "steps", "wall_s", "plan_s", "checkpoint"):
         assert k in s
     assert s["task"] == "split" and 1 <= s["steps"] <= 2 and len(s["plan_s"]) == s["steps"]
+    assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])  # both off by default
     assert "num_samples = 3" in (root / "ep.config.toml").read_text()  # the resolved recipe beside the output
     _verify(rrd)
     r = read_rrd(rrd)

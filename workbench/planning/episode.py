@@ -178,6 +178,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                      "cost_after": cost_after, "predicted_cost": float(plan.cost) if plan is not None else None,
                      "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
                      "physics_issues": res.issues, "splat_psnr": m_fit.get("psnr_mean")}
+            if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
+                entry["plan_rounds"] = int(plan.timings.get("rounds", 1))
+                entry["plan_fallback"] = bool(plan.timings.get("fallback", 0))
             steps_log.append(entry)
             if rec:
                 rec.set_time(push=step)
