@@ -556,21 +556,21 @@ class GradientMPC:
                 kinds[-1] = "warm"
             u0 = self.project(u0)
             t1 = time.perf_counter()
-            rounds.append((u0, kinds, *self._optimise(z0, u0, d_target, cost_now)))
+            hist, best_cost, best_iter, best_u, u = self._optimise(z0, u0, d_target, cost_now)
+            rounds.append((u0, kinds, hist, best_cost, best_iter, best_u, u))
             init_s, opt_s = init_s + t1 - t0, opt_s + time.perf_counter() - t1
-            if float(rounds[-1][3].min()) < cost_now:  # a push predicted better than not pushing
+            if float(best_cost.min()) < cost_now:  # a push predicted better than not pushing
                 break
-        u0 = torch.cat([rd[0] for rd in rounds])
-        kinds = [k for rd in rounds for k in rd[1]]
-        hist = torch.cat([rd[2] for rd in rounds], 1)
-        best_cost = torch.cat([rd[3] for rd in rounds])
-        best_iter = torch.cat([rd[4] for rd in rounds])
-        best_u = torch.cat([rd[5] for rd in rounds])
-        u = torch.cat([rd[6] for rd in rounds])
+        u0s, kind_lists, hists, best_costs, best_iters, best_us, finals = zip(*rounds)
+        u0, u, best_u = torch.cat(u0s), torch.cat(finals), torch.cat(best_us)
+        kinds = [k for ks in kind_lists for k in ks]
+        hist = torch.cat(hists, 1)
+        best_cost, best_iter = torch.cat(best_costs), torch.cat(best_iters)
         k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
         actions, cost = best_u[k].detach().clone(), float(best_cost[k])
         best_it = int(best_iter[k])
 
+        rollout = None
         fell_back = self.fallback is not None and not cost < cost_now
         if fell_back:  # no push beats not pushing: one round on the cost with the coarse term, whose best is executed
             fb = self.fallback._plan(z0, z_target, generator, None)
@@ -579,14 +579,15 @@ class GradientMPC:
             u0, u = torch.cat([u0, fb.initial_actions]), torch.cat([u, fb.final_actions])
             hist = torch.cat([hist, fb.cost_history], 1)
             kinds = kinds + [f"coarse:{x}" for x in fb.init_kinds]
-            actions = fb.actions
+            actions, rollout = fb.actions, fb.rollout  # the same dynamics predicted it already
             with torch.no_grad():  # its objective on this planner's cost, as every other candidate's
                 cost = float(self.score(z0.repeat(1), actions[None], d_target, cost_now)[0])
 
         t_roll = time.perf_counter()
-        with torch.no_grad():
-            traj = self.rollout(z0.repeat(1), actions[None])
-        rollout = [z0] + [s.scene(0).detach() for s in traj[1:]]
+        if rollout is None:
+            with torch.no_grad():
+                traj = self.rollout(z0.repeat(1), actions[None])
+            rollout = [z0] + [s.scene(0).detach() for s in traj[1:]]
         t_end = time.perf_counter()
         return PlanResult(
             actions=actions, cost=cost, cost_now=cost_now, cost_history=hist,
