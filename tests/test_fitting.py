@@ -161,6 +161,29 @@ def test_warm_start_tracks_a_moved_cube(scene, cold_fit):
     assert int(near_new.sum()) >= 3
 
 
+def test_repeated_warm_fits_of_a_static_frame_do_not_inflate(scene, cold_fit):
+    """Re-fitting one unchanged frame must not pile up Gaussians: the render saturates, but the
+    planner's density field adds them up. Capped (default) the count and opacity mass stay at the
+    cold fit's; uncapped (warm_count_cap = 0) they grow with every fit."""
+    z0, m0, _ = cold_fit
+    mass0 = float(z0.opacities.sum())
+    runs = {}
+    for cap in (1.0, 0.0):
+        cfg = SplatConfig(warm_count_cap=cap, iters_warm=20)
+        z, counts, masses = z0, [], []
+        for _ in range(4):
+            z, m = fit_frame(scene["rgb"], scene["depth"], scene["cams"], cfg, BOUNDS, background=scene["bg"], init=z)
+            counts.append(len(z))
+            masses.append(float(z.opacities.sum()))
+            assert min(m["psnr"]) >= 30.0, m
+        runs[cap] = (counts, masses)
+    counts, masses = runs[1.0]
+    assert max(counts) <= SplatConfig().num_points + m0["num_filled"] + 10
+    assert max(abs(x / mass0 - 1) for x in masses) < 0.08, (mass0, masses)
+    counts_u, masses_u = runs[0.0]
+    assert counts_u[-1] > counts[-1] + 20 and masses_u[-1] > masses[-1]  # the failure the cap prevents
+
+
 def test_fit_without_background_uses_the_table_plane(scene):
     cfg = SplatConfig(iters_cold=30, num_points=150)
     z, m = fit_frame(scene["rgb"], scene["depth"], scene["cams"], cfg, BOUNDS)

@@ -92,6 +92,10 @@ def test_episode_smoke(pipeline):
         assert k in s
     assert s["task"] == "split" and 1 <= s["steps"] <= 2 and len(s["plan_s"]) == s["steps"]
     assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])  # both off by default
+    # every particle left outside is listed (none when all are in), farthest from the target first
+    assert len(s["outside"]) == round((1 - s["fraction_in_target"]) * 12)
+    d = [o["distance"] for o in s["outside"]]
+    assert d == sorted(d, reverse=True) and all(x > 0 for x in d)
     assert "num_samples = 3" in (root / "ep.config.toml").read_text()  # the resolved recipe beside the output
     _verify(rrd)
     r = read_rrd(rrd)

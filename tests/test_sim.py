@@ -101,6 +101,19 @@ def test_region_shapes():
     assert ring.area() == pytest.approx(np.pi * (0.05**2 - 0.03**2), rel=0.05)
 
 
+def test_region_distance_matches_geometry():
+    """Distance to a region: 0 inside, the exact geometric distance outside (to ~grid resolution)."""
+    ring = Region([Shape(kind="ring", radius=0.05, inner_radius=0.03)], np.array([0.5, 0.0]))
+    pts = np.array([[0.54, 0.0], [0.5, 0.0], [0.57, 0.0], [0.5, -0.08], [0.5 + 0.06 / np.sqrt(2), 0.06 / np.sqrt(2)]])
+    want = [0.0, 0.03, 0.02, 0.03, 0.01]
+    assert ring.distance(pts) == pytest.approx(want, abs=5e-4)
+    a = Region([Shape(kind="disc", radius=0.02)], np.array([0.4, 0.0]))
+    b = Region([Shape(kind="rect", size=(0.02, 0.04))], np.array([0.6, 0.0]))
+    task = _toy_task([a, b], np.zeros((1, 3)))
+    # nearest region wins: 3 cm from the disc edge / 1 cm from the rect's left side
+    assert task.distance(np.array([[0.45, 0.0], [0.58, 0.0], [0.6, 0.0]])) == pytest.approx([0.03, 0.01, 0.0], abs=5e-4)
+
+
 @pytest.mark.parametrize("task", ["collect", "split", "redistribute"])
 def test_task_targets_are_inside_and_deterministic(task):
     r = load_recipe(overrides=[f"task.name={task}", "sim.num_particles=20", "cameras.width=48",

@@ -57,3 +57,8 @@ class SplatConfig:
     reseed_max: int = spec(30, ge=0, help="warm start: at most this many new Gaussians on uncovered material")
     reseed_distance: float = spec(0.004, gt=0.0, help="a point this far (m) from every centre is uncovered")
     reseed_min_points: int = spec(5, ge=1, help="re-seed only when at least this many points are uncovered")
+    warm_count_cap: float = spec(
+        1.0, ge=0.0, help="warm start: when kept + re-seeded Gaussians exceed this x M, farthest-point-sample them "
+                          "down to it. The render saturates where Gaussians pile up, but the density field adds "
+                          "them up: uncapped, re-fitting one static frame 12 times grows 289 -> 380 Gaussians and "
+                          "the density cost against its own cold fit 0 -> 2.4. 0 = off")

@@ -46,7 +46,8 @@ Warm start (``init`` given, e.g. Z_{t-1}): start from ``init`` minus the Gaussia
 new cloud within ``cfg.drop_distance`` (material that was pushed away); where at least
 ``cfg.reseed_min_points`` points are farther than ``cfg.reseed_distance`` from every centre (uncovered
 material), add Gaussians farthest-point-sampled there (``max(cfg.reseed_max, M - kept)`` of them, so
-the count stays near M); run ``cfg.iters_warm`` iterations.
+the count stays near M); when kept + re-seeded exceed ``cfg.warm_count_cap`` x M, farthest-point-sample
+them down to that (redundant, overlapping Gaussians go first); run ``cfg.iters_warm`` iterations.
 
 Never uses segmentation masks or particle poses. Inputs with a view without any valid depth raise
 :class:`~workbench.errors.DataError`; an empty workspace returns an empty :class:`Gaussians` with a
@@ -528,6 +529,7 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
     # ---- initial Gaussians
     reseeded = 0
     dropped = 0
+    capped = 0
     if init is None:
         iters = cfg.iters_cold
         if len(points) == 0:
@@ -558,6 +560,13 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
                 new = init_gaussians(points[pick], colors[pick], cfg)
                 g0 = Gaussians(**Gaussians.collate([g0, new]).tensors()) if len(g0) else new
                 reseeded = len(pick)
+        cap = int(round(cfg.warm_count_cap * cfg.num_points))
+        if cfg.warm_count_cap > 0 and len(g0) > cap:
+            # redundant Gaussians sit close together: farthest-point sampling removes them first and keeps
+            # the spread-out re-seeded ones; the survivors keep their order
+            keep = torch.sort(farthest_point_sample(g0.means, cap)).values
+            capped = len(g0) - cap
+            g0 = g0.index(keep)
 
     if len(points) == 0:
         warnings.warn("fit_frame: no material points inside the workspace; returning empty Gaussians",
@@ -642,6 +651,7 @@ def _fit_frame(rgb, depth, cameras, cfg, bounds, background, init, on_iter, devi
         "num_points": int(len(points)),
         "num_reseeded": reseeded,
         "num_dropped": dropped,
+        "num_capped": capped,
         "num_carved": carved,
         "num_filled": filled,
         "iters": done,

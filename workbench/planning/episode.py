@@ -50,6 +50,20 @@ def clip_push(u: np.ndarray, sim) -> np.ndarray:
     return np.concatenate([s, end])
 
 
+def _outside_report(pos: np.ndarray, task, z) -> list[dict]:
+    """The particles left outside the target at the end, farthest first: their index, distance (m) to
+    the nearest target region, and distance (m) to the nearest Gaussian of the last fit ("was it seen")."""
+    idx = np.flatnonzero(~task.contains(pos[:, :2]))
+    if len(idx) == 0:
+        return []
+    dist = task.distance(pos[idx, :2])
+    g = z.means.detach().cpu().numpy().astype(np.float64)
+    seen = (np.linalg.norm(pos[idx, None, :] - g[None], axis=-1).min(1) if len(g)
+            else np.full(len(idx), np.inf))
+    order = np.argsort(-dist)
+    return [{"particle": int(idx[i]), "distance": float(dist[i]), "nearest_gaussian": float(seen[i])} for i in order]
+
+
 def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, progress: bool = True,
                 policy: str = "mpc") -> dict:
     """Run one closed-loop episode for ``recipe.task`` (name, seed); returns the summary dict.
@@ -187,6 +201,11 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 rec.log_push(u, label=f"u{step}")
                 rec.log_scalars("episode", {"cost_before": cost_now, "cost_after": cost_after,
                                             "predicted_cost": entry["predicted_cost"], "plan_s": plan_s})
+        outside = _outside_report(pos, task, z)
+        if progress and outside:
+            far = ", ".join(f"{o['distance'] * 1000:.1f}" for o in outside[:8])
+            print(f"outside the target: {len(outside)} particle(s), {far}{' ...' if len(outside) > 8 else ''} mm "
+                  f"from it", flush=True)
         summary = {
             "task": tcfg.name,
             "seed": tcfg.seed,
@@ -195,6 +214,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "fraction_in_target": metrics["fraction_in_target"],
             "state_error": metrics["state_error"],
             "region_fractions": metrics["region_fractions"],
+            "outside": outside,
             "steps": len([s for s in steps_log if "error" not in s]),
             "wall_s": time.perf_counter() - wall0,
             "plan_s": timings["plan_s"],

@@ -70,6 +70,26 @@ class Region:
             return mid
         return ins[np.argmin(np.linalg.norm(ins - mid, axis=1))]
 
+    def distance(self, xy: np.ndarray, resolution: float = 0.0005) -> np.ndarray:
+        """Table-plane distance (m) from each point to the region: 0 inside, else to the nearest
+        inside sample of a ``resolution`` grid over the bbox (exact to ~resolution / 2)."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))[:, :2]
+        out = np.zeros(len(xy))
+        outside = ~self.contains(xy)
+        if not outside.any():
+            return out
+        x0, x1, y0, y1 = self.bbox()
+        gx = np.arange(x0 - resolution, x1 + 2 * resolution, resolution)
+        gy = np.arange(y0 - resolution, y1 + 2 * resolution, resolution)
+        g = np.stack(np.meshgrid(gx, gy), -1).reshape(-1, 2)
+        ins = g[self.contains(g)]
+        if len(ins) == 0:
+            out[outside] = np.inf
+            return out
+        for i in np.flatnonzero(outside):
+            out[i] = float(np.sqrt(((ins - xy[i]) ** 2).sum(1).min()))
+        return out
+
     def outline(self, n: int = 96) -> list[np.ndarray]:
         """Closed table-plane outlines (list of (k,2) arrays) for drawing."""
         out = []
@@ -158,6 +178,10 @@ class TaskInstance:
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
         return np.any([r.contains(xy) for r in self.regions], axis=0)
+
+    def distance(self, xy: np.ndarray) -> np.ndarray:
+        """Distance (m) from each table-plane point to the nearest target region (0 inside)."""
+        return np.min([r.distance(xy) for r in self.regions], axis=0)
 
 
 def task_regions(cfg: TaskConfig, sim: SimConfig, rng: np.random.Generator, avoid_xy: np.ndarray | None = None
