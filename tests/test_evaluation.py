@@ -273,3 +273,30 @@ def test_report_bad_input(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DataError, match="no summary.json"):
         report([tmp_path / "empty"], tmp_path / "r2")
+
+
+def test_failure_stats_counts_near_misses(tmp_path):
+    """The 'why trials failed' table: near misses by the farthest outside particle, uneven splits,
+    unseen particles; results without ``outside`` records (older runs) are left out."""
+    from workbench.evaluation.report import _failure_section, failure_stats
+
+    def out(*mm, unseen=0):
+        return [{"particle": i, "distance": d / 1000, "nearest_gaussian": 0.02 if i < unseen else 0.003}
+                for i, d in enumerate(sorted(mm, reverse=True))]
+
+    recs = [dict(_record(OFFSET + 0, True, 0.01), outside=[]),
+            dict(_record(OFFSET + 1, False, 0.02), outside=out(1.0, 0.5)),  # <= 2 mm
+            dict(_record(OFFSET + 2, False, 0.02), outside=out(4.0)),  # <= 5 mm
+            dict(_record(OFFSET + 3, False, 0.03), outside=out(30.0, 1.0, unseen=1)),  # far, one unseen
+            dict(_record(OFFSET + 4, False, 0.02), outside=[]),  # all inside: an uneven split
+            {"trial": 5, "seed": OFFSET + 5, "task": "collect", "policy": "mpc", "error": "PhysicsError: x"}]
+    (tmp_path / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    s = {"_dir": str(tmp_path), "task": "collect", "policy": "mpc", "checkpoint": "ck", "label": ""}
+    f = failure_stats(s)
+    assert f["n"] == 5 and f["failed"] == 4 and f["split_only"] == 1
+    assert f["within"] == {2.0: 1, 5.0: 2, 10.0: 2}
+    assert f["outside_median"] == 1.5 and f["particles"] == 5 and f["unseen"] == 1
+    md = "\n".join(_failure_section([s]))
+    assert "| 4 / 5 | 1 | 2 | 2 | 1 | 1.5 | 1 / 5 |" in md
+    (tmp_path / "trials.jsonl").write_text(json.dumps(_record(OFFSET, False, 0.02)) + "\n")  # no 'outside'
+    assert failure_stats(s) is None and _failure_section([s]) == []

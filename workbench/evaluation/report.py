@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import statistics
 from pathlib import Path
 
 from workbench.errors import DataError
@@ -205,6 +206,57 @@ def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[
             point["inferred"] = True
             out.setdefault(name, []).append(point)
     return out
+
+
+# ---------------------------------------------------------------------------- why trials failed
+
+NEAR_MISS_MM = (2.0, 5.0, 10.0)
+
+
+def failure_stats(s: dict) -> dict | None:
+    """How the failed trials of result ``s`` ended, from the ``outside`` lists in its ``trials.jsonl``
+    (episodes record, per particle left outside the target, its distance to the region and to the
+    nearest Gaussian of the last fit). None where no trial records it (results made before it existed)."""
+    from workbench.evaluation.eval import TRIALS_FILE, read_trials
+
+    path = Path(s["_dir"]) / TRIALS_FILE
+    if not path.is_file():
+        return None
+    trials = [t for t in read_trials(path)[0] if "error" not in t and "outside" in t]
+    if not trials:
+        return None
+    failed = [t for t in trials if not t["success"]]
+    far = [max((o["distance"] for o in t["outside"]), default=0.0) * 1000 for t in failed]
+    parts = [o for t in failed for o in t["outside"]]
+    return {
+        "n": len(trials),
+        "failed": len(failed),
+        "split_only": sum(1 for t in failed if not t["outside"]),  # all inside, but a region holds too few
+        "within": {mm: sum(1 for x in far if 0 < x <= mm) for mm in NEAR_MISS_MM},
+        "outside_median": float(statistics.median([len(t["outside"]) for t in failed])) if failed else 0.0,
+        "particles": len(parts),
+        "unseen": sum(1 for o in parts if o["nearest_gaussian"] > 0.01),
+    }
+
+
+def _failure_section(main: list[dict]) -> list[str]:
+    rows = []
+    for s in main:
+        f = failure_stats(s)
+        if f is None:
+            continue
+        rows.append([method_label(s), TASK_TITLES.get(s["task"], s["task"]), f"{f['failed']} / {f['n']}",
+                     *[str(f["within"][mm]) for mm in NEAR_MISS_MM], str(f["split_only"]), _num(f["outside_median"]),
+                     f"{f['unseen']} / {f['particles']}"])
+    if not rows:
+        return []
+    head = ["Method", "Task", "failed", *[f"all out ≤ {_num(mm)} mm" for mm in NEAR_MISS_MM],
+            "all in, uneven split", "median left out", "left out and unseen"]
+    return ["## Why trials failed", "",
+            "Failed trials by the distance of their farthest particle outside the target region(s) (cumulative "
+            "columns); *uneven split* trials have every particle inside but a region with too few; *unseen* "
+            "particles had no Gaussian of the last fit within 1 cm. Only results whose episodes record the "
+            "particles left outside.", "", _table(head, rows), ""]
 
 
 # ---------------------------------------------------------------------------- formatting
@@ -418,6 +470,8 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
     else:
         md += ["(no results outside ablation sweeps)", "", "## Table II: state error in simulation (m)", "",
                "(no results outside ablation sweeps)", ""]
+
+    md += _failure_section(main)
 
     images = []
     for name, rs in sweeps.items():
