@@ -202,7 +202,10 @@ def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[
             else:
                 if not isinstance(v, (int, float)):
                     continue
-                point = {**m, "sweep": {"name": name, "value": float(v)}}
+                # drawn as a point of the sweep's own curve: it takes the label its peers carry
+                labels = {str(r.get("label") or "") for r in peers}
+                point = {**m, "sweep": {"name": name, "value": float(v)},
+                         "label": labels.pop() if len(labels) == 1 else m.get("label", "")}
             point["inferred"] = True
             out.setdefault(name, []).append(point)
     return out
