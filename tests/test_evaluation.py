@@ -246,6 +246,8 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     assert "(the 3 of its 6 seeds" in gen
     assert "Fraction in target" in gen
     assert not (out / "shape.png").exists()
+    sources = md.split("## Sources")[1]
+    assert "| shape=sphere |" in sources and "| views=2 |" in sources  # a shape point is named, not numbered
     # re-running over a glob that now also catches the last report folder: it is skipped, same report
     again = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, out, "--out", out)
     assert again.returncode == 0 and (out / "report.md").read_text() == md

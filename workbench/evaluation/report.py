@@ -404,6 +404,15 @@ def plot_sweep(name: str, results: list[dict], path: Path) -> Path:
 # ---------------------------------------------------------------------------- report
 
 
+def _sweep_text(s: dict) -> str:
+    """``name=value`` of a result's sweep point; the shape sweep names its shape (``shape=sphere``)."""
+    sw = s.get("sweep")
+    if not sw:
+        return "–"
+    shape = (s.get("setting") or {}).get("particle_shape") if sw["name"] == GENERALISATION else None
+    return f"{sw['name']}={shape or _num(float(sw['value']))}"
+
+
 def _generalisation_section(sweeps: dict[str, list[dict]]) -> list[str]:
     """One table over particle shapes and counts: the shape sweep and the particles sweep together."""
     rs = sorted(sweeps.get(GENERALISATION, []), key=lambda s: float(s["sweep"]["value"]))
@@ -501,7 +510,7 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
     md += ["## Sources", "", _table(
         ["result", "task", "method", "checkpoint", "n", "sweep", "s / trial", "median plan s"],
         [[f"`{s['_dir']}`", s["task"], method_label(s), str(s.get("checkpoint") or "–"), str(s["n"]),
-          f"{s['sweep']['name']}={_num(float(s['sweep']['value']))}" if s.get("sweep") else "–",
+          _sweep_text(s),
           f"{s['time_per_trial_s']:.1f}" if s.get("time_per_trial_s") is not None else "–",
           f"{s['plan_s_median']:.3f}" if s.get("plan_s_median") is not None else "–"]
          for s in results]), ""]
