@@ -18,6 +18,7 @@ from workbench.errors import DataError
 from workbench.evaluation.eval import read_trials, summarize
 from workbench.evaluation.report import report
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
+from workbench.planning.config import EpisodeConfig
 from workbench.recipe import load_recipe, recipe_to_toml
 
 from .conftest import TINY, run_cli
@@ -223,11 +224,13 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     t1 = md.split("## Table I")[1].split("## Table II")[0]
     t2 = md.split("## Table II")[1].split("##")[0]
     assert "| Method | Collection | Splitting | Redistributing |" in t1
-    heur = next(line for line in t1.splitlines() if line.startswith("| heuristic |"))
+    # the tiny evaluations ran 1 push, the made-up results the default budget: rows name their budget
+    n = EpisodeConfig().max_pushes
+    heur = next(line for line in t1.splitlines() if line.startswith("| heuristic, ≤ 1 push |"))
     s = json.loads((evals["heur"] / "summary.json").read_text())
     lo, hi = s["success_ci"]
     assert f"{s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] (2)" in heur and heur.endswith("| – | – |")
-    assert "| random pushes | – |" in t1 and "(1) | – |" in t1
+    assert "| random pushes, ≤ 1 push | – |" in t1 and "(1) | – |" in t1
     assert f"{s['state_error_mean']:.4f} [" in t2 and "views" not in t1 + t2  # sweeps stay out of Tables I/II
     png = out / "views.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
@@ -238,9 +241,9 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     assert "K8" not in views
     # the paired tables: every collect row on the 2 seeds the heuristic ran
     paired = md.split("(paired comparison)")[1].split("## ")[0]
-    row = next(line for line in paired.splitlines() if line.startswith("| mpc (ck) |"))
-    assert row.startswith("| mpc (ck) | 1.00 [") and "(2) |" in row
-    assert "| K8 | 0.00 [" in paired
+    row = next(line for line in paired.splitlines() if line.startswith(f"| mpc (ck), ≤ {n} pushes |"))
+    assert row.startswith(f"| mpc (ck), ≤ {n} pushes | 1.00 [") and "(2) |" in row
+    assert f"| K8, ≤ {n} pushes | 0.00 [" in paired
     gen = md.split("## Zero-shot generalisation")[1]
     assert "| sphere × 50 | 0.67 [" in gen and "| capsule × 50 | 0.67 [" in gen and "| cube × 50 | 1.00 [" in gen
     assert "(the 3 of its 6 seeds" in gen
@@ -263,6 +266,24 @@ def test_report_mp_steps_sweep_is_one_line_over_checkpoints(tmp_path):
     md = (out / "report.md").read_text()
     assert "| 1 | – | 0.25 [" in md and "| 2 | – | 0.50 [" in md and "· mpc" not in md
     assert (out / "mp_steps.png").is_file()
+
+
+def test_report_rows_name_the_push_budget_when_it_differs(tmp_path):
+    """The same method at two push budgets is two rows of Table I (named with the budget), not one
+    row overwritten; with one budget throughout the names stay bare."""
+    a = _fake_result(tmp_path, "mpc-split", "split", [], 3, 4)
+    b = _fake_result(tmp_path, "mpc-10-split", "split", ["episode.max_pushes=10"], 1, 4)
+    c = _fake_result(tmp_path, "heuristic-split", "split", ["episode.policy=heuristic"], 0, 4, ck="")
+    report([a, b, c], tmp_path / "r")
+    t1 = (tmp_path / "r" / "report.md").read_text().split("## Table I")[1].split("## Table II")[0]
+    n = EpisodeConfig().max_pushes
+    assert f"| mpc (ck), ≤ {n} pushes | – | 0.75 [" in t1 and "| mpc (ck), ≤ 10 pushes | – | 0.25 [" in t1
+    assert f"| heuristic, ≤ {n} pushes | – | 0.00 [" in t1
+    sources = (tmp_path / "r" / "report.md").read_text().split("## Sources")[1]
+    assert f"| 4 | {n} | – |" in sources and "| 4 | 10 | – |" in sources
+    report([a, c], tmp_path / "r2")
+    t1 = (tmp_path / "r2" / "report.md").read_text().split("## Table I")[1].split("## Table II")[0]
+    assert "| mpc (ck) | – | 0.75 [" in t1 and "pushes" not in t1
 
 
 def test_report_bad_input(tmp_path):

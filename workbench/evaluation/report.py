@@ -4,7 +4,8 @@
 
 * **Table I** (success rate) and **Table II** (state error, m) in the paper's layout: one row per
   method (the result's ``label``, else its policy and checkpoint id), one column per task
-  (collect / split / redistribute). Each cell is ``value [lo, hi] (n)``: the success rate with
+  (collect / split / redistribute); when the rows ran different push budgets, each row name
+  carries its own (``, ≤ 10 pushes``). Each cell is ``value [lo, hi] (n)``: the success rate with
   its Wilson interval, or the mean state error with its bootstrap interval, over ``n`` trials.
   Results that belong to a sweep are left out of these two tables.
 * per **numeric sweep** (``sweep.name`` = ``views``, ``particles``, ``mp_steps``, ...): two tables
@@ -244,11 +245,12 @@ def failure_stats(s: dict) -> dict | None:
 
 def _failure_section(main: list[dict]) -> list[str]:
     rows = []
+    name = main_row_key(main)
     for s in main:
         f = failure_stats(s)
         if f is None:
             continue
-        rows.append([method_label(s), TASK_TITLES.get(s["task"], s["task"]), f"{f['failed']} / {f['n']}",
+        rows.append([name(s), TASK_TITLES.get(s["task"], s["task"]), f"{f['failed']} / {f['n']}",
                      *[str(f["within"][mm]) for mm in NEAR_MISS_MM], str(f["split_only"]), _num(f["outside_median"]),
                      f"{f['unseen']} / {f['particles']}"])
     if not rows:
@@ -270,6 +272,27 @@ def method_label(s: dict) -> str:
         return str(s["label"])
     ck = s.get("checkpoint")
     return f"{s['policy']} ({ck})" if ck else str(s["policy"])
+
+
+def _budget(s: dict):
+    return (s.get("setting") or {}).get("max_pushes")
+
+
+def main_row_key(results: list[dict]):
+    """Row names of Tables I/II (and of the tables built from the same results): the method label,
+    plus the push budget (``, ≤ 10 pushes``) when the results do not all share one budget -- the
+    same method at two budgets is two rows, not one row and a clash."""
+    budgets = {_budget(s) for s in results if _budget(s) is not None}
+    if len(budgets) < 2:
+        return method_label
+
+    def key(s: dict) -> str:
+        b = _budget(s)
+        if b is None:
+            return method_label(s)
+        return f"{method_label(s)}, ≤ {_num(float(b))} push{'es' if float(b) != 1 else ''}"
+
+    return key
 
 
 def sweep_method_label(s: dict) -> str:
@@ -465,14 +488,14 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
     ]
     md += ["## Table I: manipulation success rate in simulation (max = 1.0)", ""]
     if main:
-        rows, cells = _grid(main, method_label)
+        rows, cells = _grid(main, main_row_key(main))
         succ, err = _task_tables(rows, cells, "Method")
         md += [succ, "", "## Table II: state error in simulation (m)", "", err, "",
                "Mean fraction of the particles inside the target region(s) at the end:", "",
                _task_table_of(rows, cells, "Method", fraction_cell), ""]
         paired = paired_results(main)
         if paired is not None:
-            rows, cells = _grid(paired, method_label)
+            rows, cells = _grid(paired, main_row_key(paired))
             succ, err = _task_tables(rows, cells, "Method")
             md += ["## Tables I and II on the seeds every method ran (paired comparison)", "",
                    "Where the methods of a task ran different numbers of trials, each row restricted to the seeds "
@@ -508,9 +531,9 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
         md += _generalisation_section(sweeps)
 
     md += ["## Sources", "", _table(
-        ["result", "task", "method", "checkpoint", "n", "sweep", "s / trial", "median plan s"],
+        ["result", "task", "method", "checkpoint", "n", "pushes (at most)", "sweep", "s / trial", "median plan s"],
         [[f"`{s['_dir']}`", s["task"], method_label(s), str(s.get("checkpoint") or "–"), str(s["n"]),
-          _sweep_text(s),
+          _num(float(_budget(s))) if _budget(s) is not None else "–", _sweep_text(s),
           f"{s['time_per_trial_s']:.1f}" if s.get("time_per_trial_s") is not None else "–",
           f"{s['plan_s_median']:.3f}" if s.get("plan_s_median") is not None else "–"]
          for s in results]), ""]

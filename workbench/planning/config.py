@@ -84,7 +84,9 @@ class PlanConfig:
 
 @dataclass
 class EpisodeConfig:
-    max_pushes: int = spec(10, ge=1)
+    max_pushes: int = spec(20, ge=1, help="stop after this many pushes (or on success); Ravens and Dyn-Res "
+                           "allow 20. With 10: success 0.45 / 0.10 / 0.15 instead of 0.75 / 0.35 / 0.35 "
+                           "(collect / split / redistribute, seeds 0-19)")
     policy: Literal["mpc", "random", "heuristic"] = spec(
         "mpc", help="mpc = gradient MPC with the GNN; random / heuristic = baselines without a model")
     checkpoint: str = spec("", help="'' = the checkpoint shipped with the package")
