@@ -279,6 +279,9 @@ def test_report_rows_name_the_push_budget_when_it_differs(tmp_path):
     n = EpisodeConfig().max_pushes
     assert f"| mpc (ck), ≤ {n} pushes | – | 0.75 [" in t1 and "| mpc (ck), ≤ 10 pushes | – | 0.25 [" in t1
     assert f"| heuristic, ≤ {n} pushes | – | 0.00 [" in t1
+    # rows of one budget stand together: the default budget's MPC and heuristic, then the 10-push MPC
+    order = [line.split(" | ")[0] for line in t1.splitlines() if line.startswith("| ") and "pushes" in line]
+    assert order == [f"| mpc (ck), ≤ {n} pushes", f"| heuristic, ≤ {n} pushes", "| mpc (ck), ≤ 10 pushes"]
     sources = (tmp_path / "r" / "report.md").read_text().split("## Sources")[1]
     assert f"| 4 | {n} | – |" in sources and "| 4 | 10 | – |" in sources
     report([a, c], tmp_path / "r2")

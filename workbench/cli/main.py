@@ -258,9 +258,10 @@ def report_cmd(
     out: Path = typer.Option(..., "--out", help="report directory (report.md and one PNG per ablation sweep)"),
 ):
     """Tables I/II (success rate, state error) and ablation plots from evaluation results."""
-    from workbench.evaluation.report import report
+    from workbench.evaluation.report import load_results, report
 
     path = report(list(results), out)
+    results = load_results(list(results))  # the result directories read (a report folder among them is not one)
     import re
 
     pngs = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", path.read_text())

@@ -278,6 +278,19 @@ def _budget(s: dict):
     return (s.get("setting") or {}).get("max_pushes")
 
 
+POLICY_ORDER = ("mpc", "heuristic", "random")
+
+
+def _main_order(s: dict):
+    """Row order of Tables I/II: unlabelled rows (the methods as the recipes define them) before
+    labelled variants; within each, the larger push budget first, then MPC, heuristic, random --
+    so the rows one compares (same budget, same seeds) stand together."""
+    b = _budget(s)
+    pol = s.get("policy")
+    return (bool(s.get("label")), -(float(b) if b is not None else 0.0),
+            POLICY_ORDER.index(pol) if pol in POLICY_ORDER else len(POLICY_ORDER), method_label(s), s["_dir"])
+
+
 def main_row_key(results: list[dict]):
     """Row names of Tables I/II (and of the tables built from the same results): the method label,
     plus the push budget (``, ≤ 10 pushes``) when the results do not all share one budget -- the
@@ -470,7 +483,7 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
     if out_dir.exists() and not out_dir.is_dir():
         raise DataError(f"report output {out_dir} is a file, not a directory")
     out_dir.mkdir(parents=True, exist_ok=True)
-    main = [s for s in results if not s.get("sweep")]
+    main = sorted((s for s in results if not s.get("sweep")), key=_main_order)
     sweeps: dict[str, list[dict]] = {}
     for s in results:
         if s.get("sweep"):
