@@ -258,14 +258,15 @@ def report_cmd(
     out: Path = typer.Option(..., "--out", help="report directory (report.md and one PNG per ablation sweep)"),
 ):
     """Tables I/II (success rate, state error) and ablation plots from evaluation results."""
-    from workbench.evaluation.report import load_results, report
+    from workbench.evaluation.report import report
 
     path = report(list(results), out)
-    results = load_results(list(results))  # the result directories read (a report folder among them is not one)
     import re
 
-    pngs = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", path.read_text())
-    echo_kv(f"report {path}", {"results": len(results), "plots": ", ".join(pngs) or "-"})
+    text = path.read_text()
+    pngs = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", text)
+    read = re.search(r"^(\d+) result directories", text, re.M)  # a report folder among the paths is not one
+    echo_kv(f"report {path}", {"results": int(read.group(1)) if read else len(results), "plots": ", ".join(pngs) or "-"})
 
 
 @app.command("recipe")
