@@ -19,6 +19,7 @@ from workbench.planning.density import (
     density_dense,
     density_slice_image,
     grid_query_points,
+    leak_cost,
     material_query_points,
     outside_weights,
 )
@@ -375,6 +376,55 @@ def test_outside_weight_counts_stray_material_more():
     inside.means[0, :2] = torch.tensor([0.5, 0.0], dtype=torch.float64)  # the same one, moved to the centre
     ratio = lambda m: float(m.cost(stray, d_t)[0]) / float(m.cost(inside, d_t)[0])  # noqa: E731
     assert ratio(heavy) > 2.0 * ratio(plain)
+
+
+def test_leak_term_sees_material_just_outside_the_target():
+    """The 12 mm fine cost cannot tell a Gaussian 5 mm beyond the target's rim from one 15 mm
+    beyond it; the sharp leak term can, and its gradient pulls the stray one back in. The leak
+    field's values follow the fine (and coarse) ones, leak_cost is the mean of d^2 where the target
+    has less than leak_level of its peak, and leak_weight = 0 leaves the paper's cost."""
+    zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    leak = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    both = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
+    assert plain.leak is None and leak.density(zt).shape[-1] == plain.field.M + leak.leak.M
+    assert both.density(zt).shape[-1] == plain.field.M + both.coarse.M + both.leak.M
+    assert torch.equal(both.density(zt)[0, -both.leak.M:], leak.leak(zt)[0])
+
+    rim = int(zt.means[:, :2].sub(torch.tensor([0.5, 0.0], dtype=torch.float64)).norm(dim=1).argmax())
+
+    def moved(x: float) -> Gaussians:  # the rim Gaussian put at (x, 0)
+        z = zt.replace(means=zt.means.clone())
+        z.means[rim, :2] = torch.tensor([x, 0.0], dtype=torch.float64)
+        return z
+
+    def cost_and_slope(mpc, x):  # cost, and d cost / dx of the rim Gaussian (> 0: pulled inwards)
+        d_t = mpc.density(zt)[0]
+        t = torch.zeros((), dtype=torch.float64, requires_grad=True)
+        z = moved(x)
+        shift = torch.zeros_like(z.means)
+        shift[rim, 0] = 1.0
+        c = mpc.cost(z.replace(means=z.means + t * shift), d_t)[0]
+        (g,) = torch.autograd.grad(c, t)
+        return float(c.detach()), float(g)
+
+    near_p, far_p = cost_and_slope(plain, 0.535), cost_and_slope(plain, 0.545)
+    near_l, far_l = cost_and_slope(leak, 0.535), cost_and_slope(leak, 0.545)
+    assert abs(far_p[0] - near_p[0]) < 0.01 * near_p[0]  # the fine cost: flat beyond the rim
+    assert far_l[0] > 1.3 * near_l[0]  # the leak term: farther out costs more
+    assert far_l[1] > 30 * abs(far_p[1]) > 0  # ... and pulls it back (88x here)
+    assert cost_and_slope(leak, 0.5)[0] < near_l[0]  # at the centre it costs least
+
+    d_t = leak.leak(zt)[0]
+    peak = float(d_t.max())
+    d = leak.leak(moved(0.55))[0]
+    out = d_t <= 0.05 * peak
+    assert torch.isclose(leak_cost(d, d_t, 0.05), (d[out] ** 2).sum() / d.numel())
+    assert 0.0 <= float(leak_cost(d_t, d_t, 0.05)) <= (0.05 * peak) ** 2  # the target: its own fringe only
+    assert float(PlanConfig().leak_weight) == 0.0
+    off = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    d_tp = plain.density(zt)[0]
+    assert float(off.cost(moved(0.55), d_tp)[0]) == float(density_cost(plain.field(moved(0.55)), d_tp)[0])
 
 
 def test_planning_freezes_model_parameters_and_keeps_the_gradient():

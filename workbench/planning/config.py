@@ -64,6 +64,21 @@ class PlanConfig:
     coarse_weight: float = spec(1.0, ge=0.0, help="weight of the coarse term relative to the fine one")
     coarse_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the coarse field")
 
+    # -- optional sharp "leak" term: material just outside the target's support
+    leak_weight: float = spec(
+        0.0, ge=0.0, help="> 0: add a term for material outside the target: a second, sharp density field (floor "
+                          "leak_scale) on a grid of pitch leak_spacing, and the mean over its points where the "
+                          "target's sharp density is below leak_level x its peak of the current density squared, "
+                          "normalised like the coarse term. The 12 mm fine field blurs a region's edge by ~2 cm, so "
+                          "a cube a few mm outside costs about as much as one inside; the sharp field's support "
+                          "ends near the edge of the target arrangement. 0 = off (the paper's cost)")
+    leak_scale: float = spec(0.004, gt=0.0, help="s_min of the leak field (m)")
+    leak_spacing: float = spec(0.005, gt=0.0, help="pitch of the leak field's grid (m); <= ~2.5 leak_scale")
+    leak_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the leak field: a penalty needs no 5-sigma tails, and "
+                                     "each Gaussian then visits ~2.5x fewer grid points")
+    leak_level: float = spec(0.05, gt=0.0, lt=1.0, help="fraction of the target's sharp peak density below which "
+                             "a leak-grid point is outside the target")
+
     threads: int = spec(1, ge=0, le=64, help="torch intra-op threads while planning (0 = leave as is). With the "
                         "passive OpenMP waiting that workbench sets, 1 thread is faster than 2 (2.2 s vs 2.7 s "
                         "per plan, idle 2-core machine) and does not stall next to other processes")

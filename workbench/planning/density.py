@@ -524,6 +524,18 @@ def outside_weights(d_target: torch.Tensor, weight: float, level: float) -> torc
     return 1.0 + weight * (d_target <= level * peak).to(d_target.dtype)
 
 
+def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float) -> torch.Tensor:
+    """mean over P of d_t(x)^2 at the points where the target's density is below ``level`` times its
+    peak (zero elsewhere): material where the target has none. (K, M) or (M,) -> (K,) or 0-d.
+    Zero for the target itself only up to its density below the level (its own fringe)."""
+    d_target = d_target.reshape(-1)
+    if d_pred.shape[-1] != d_target.shape[0]:
+        raise ValueError(f"d_pred has {d_pred.shape[-1]} points, d_target {d_target.shape[0]}")
+    peak = d_target.abs().max() if d_target.numel() else d_target.new_zeros(())
+    out = (d_target <= level * peak).to(d_pred.dtype)
+    return (d_pred ** 2 * out).mean(-1)
+
+
 # ---------------------------------------------------------------------------- display
 
 

@@ -37,7 +37,7 @@ import torch
 
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
-from workbench.planning.density import Bounds, GridDensityField, density_cost, outside_weights
+from workbench.planning.density import Bounds, GridDensityField, density_cost, leak_cost, outside_weights
 from workbench.threads import torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
@@ -250,6 +250,10 @@ class GradientMPC:
             self.coarse = GridDensityField.over(self.bounds, max(c.query_spacing, c.coarse_scale / 2), c.query_heights,
                                                 c.query_margin, min_scale=c.coarse_scale,
                                                 cutoff_sigmas=c.coarse_cutoff_sigmas)
+        self.leak = None
+        if c.leak_weight > 0:
+            self.leak = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
+                                              min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
 
     # -------------------------------------------------------------- pieces
     def project(self, u: torch.Tensor) -> torch.Tensor:
@@ -257,11 +261,10 @@ class GradientMPC:
 
     def density(self, z: Gaussians) -> torch.Tensor:
         """(num_scenes, M) density of z on the query grid; with a coarse term (``coarse_scale`` > 0)
-        the coarse field's values follow the fine field's (M = M_fine + M_coarse)."""
-        d = self.field(z)
-        if self.coarse is not None:
-            d = torch.cat([d, self.coarse(z)], -1)
-        return d
+        and a leak term (``leak_weight`` > 0) their fields' values follow the fine field's, in that
+        order (M = M_fine + M_coarse + M_leak)."""
+        parts = [f(z) for f in (self.field, self.coarse, self.leak) if f is not None]
+        return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
 
     def cost(self, z: Gaussians, d_target: torch.Tensor) -> torch.Tensor:
         """(num_scenes,) c(Z, Z_target) given the target's density ``d_target`` (M,) from :meth:`density`."""
@@ -277,11 +280,18 @@ class GradientMPC:
         mf = self.field.M
         w = outside_weights(d_target[:mf], c.outside_weight, c.outside_level) if c.outside_weight > 0 else None
         fine = density_cost(d[..., :mf], d_target[:mf], w)
-        if self.coarse is None:
-            return fine
-        tc = d_target[mf:]
-        ratio = float((d_target[:mf] ** 2).mean()) / max(float((tc ** 2).mean()), 1e-30)
-        return fine + self.cfg.coarse_weight * ratio * density_cost(d[..., mf:], tc)
+        e_fine = float((d_target[:mf] ** 2).mean())
+        cost, at = fine, mf
+        if self.coarse is not None:
+            tc = d_target[at: at + self.coarse.M]
+            ratio = e_fine / max(float((tc ** 2).mean()), 1e-30)
+            cost = cost + c.coarse_weight * ratio * density_cost(d[..., at: at + self.coarse.M], tc)
+            at += self.coarse.M
+        if self.leak is not None:
+            tl = d_target[at: at + self.leak.M]
+            ratio = e_fine / max(float((tl ** 2).mean()), 1e-30)
+            cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level)
+        return cost
 
     def landing(self, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
         """(num_scenes,) soft count of Gaussians under the blade where push u (num_scenes, 4) puts it
