@@ -419,8 +419,18 @@ def test_leak_term_sees_material_just_outside_the_target():
     peak = float(d_t.max())
     d = leak.leak(moved(0.55))[0]
     out = d_t <= 0.05 * peak
-    assert torch.isclose(leak_cost(d, d_t, 0.05), (d[out] ** 2).sum() / d.numel())
-    assert 0.0 <= float(leak_cost(d_t, d_t, 0.05)) <= (0.05 * peak) ** 2  # the target: its own fringe only
+    assert torch.isclose(leak_cost(d, d_t, 0.05), d[out].sum() / d.numel())
+    assert torch.isclose(leak_cost(d, d_t, 0.05, "squared"), (d[out] ** 2).sum() / d.numel())
+    assert 0.0 <= float(leak_cost(d_t, d_t, 0.05)) <= 0.05 * peak  # the target: its own fringe only
+
+    # far from the target, power 1 counts material, power 2 rewards scattering it
+    far = pile(40, centre=(0.40, -0.10), radius=0.01, seed=4, dtype=torch.float64)
+    spread = far.replace(means=far.means + torch.cat([(far.means[:, :2] - far.means[:, :2].mean(0)) * 3.0,
+                                                      torch.zeros(len(far), 1, dtype=torch.float64)], 1))
+    lin = [float(leak_cost(leak.leak(g)[0], d_t, 0.05)) for g in (far, spread)]
+    sq = [float(leak_cost(leak.leak(g)[0], d_t, 0.05, "squared")) for g in (far, spread)]
+    assert abs(lin[1] - lin[0]) < 0.02 * lin[0]
+    assert sq[1] < 0.5 * sq[0]
     assert float(PlanConfig().leak_weight) == 0.0
     off = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_tp = plain.density(zt)[0]

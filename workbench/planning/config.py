@@ -66,12 +66,18 @@ class PlanConfig:
 
     # -- optional sharp "leak" term: material just outside the target's support
     leak_weight: float = spec(
-        0.0, ge=0.0, help="> 0: add a term for material outside the target: a second, sharp density field (floor "
-                          "leak_scale) on a grid of pitch leak_spacing, and the mean over its points where the "
-                          "target's sharp density is below leak_level x its peak of the current density squared, "
-                          "normalised like the coarse term. The 12 mm fine field blurs a region's edge by ~2 cm, so "
-                          "a cube a few mm outside costs about as much as one inside; the sharp field's support "
-                          "ends near the edge of the target arrangement. 0 = off (the paper's cost)")
+        0.0, ge=0.0, help="> 0: add a term for material outside the target, on a second, sharp density field "
+                          "(floor leak_scale, grid pitch leak_spacing); its points where the target's sharp "
+                          "density is below leak_level x its peak are 'outside'. The 12 mm fine field blurs a "
+                          "region's edge by ~2 cm, so a cube a few mm outside costs about as much as one inside; "
+                          "the sharp field's support ends near the edge of the target arrangement. Scaled by the "
+                          "fine cost's target energy. 0 = off (the paper's cost)")
+    leak_kind: Literal["mass", "squared"] = spec(
+        "mass", help="mass: the material of Z_0 not predicted inside the target, (M(Z_0) - M_inside(Z_T)) / "
+                     "M(target), M = mean density over the leak grid: moving, spreading, lifting or losing "
+                     "material outside changes nothing; squared: mean of d^2 over the outside points / the "
+                     "target's mean d^2, which also falls when material outside is spread out, lifted off the "
+                     "query layer or pushed off the grid (far piles were scattered instead of brought in)")
     leak_scale: float = spec(0.004, gt=0.0, help="s_min of the leak field (m)")
     leak_spacing: float = spec(0.005, gt=0.0, help="pitch of the leak field's grid (m); <= ~2.5 leak_scale")
     leak_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the leak field: a penalty needs no 5-sigma tails, and "

@@ -524,16 +524,29 @@ def outside_weights(d_target: torch.Tensor, weight: float, level: float) -> torc
     return 1.0 + weight * (d_target <= level * peak).to(d_target.dtype)
 
 
-def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float) -> torch.Tensor:
-    """mean over P of d_t(x)^2 at the points where the target's density is below ``level`` times its
-    peak (zero elsewhere): material where the target has none. (K, M) or (M,) -> (K,) or 0-d.
-    Zero for the target itself only up to its density below the level (its own fringe)."""
+def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: str = "mass",
+              mass0: torch.Tensor | float | None = None) -> torch.Tensor:
+    """Material outside the target: at the points where the target's density is below ``level``
+    times its peak ("outside"). (K, M) or (M,) -> (K,) or 0-d.
+
+    ``kind = "squared"``: mean over P of d^2 at the outside points (spreading material out there
+    also lowers it). ``kind = "mass"``: ``mass0`` minus the mean over P of d at the inside points,
+    ``mass0`` = the mean of d over every point of the state the material comes from (default: of
+    ``d_pred`` itself, which makes it the mean of d at the outside points): material that is moved,
+    spread, lifted or lost anywhere but into the target changes nothing. For the target itself
+    either is only its own fringe below the level."""
     d_target = d_target.reshape(-1)
     if d_pred.shape[-1] != d_target.shape[0]:
         raise ValueError(f"d_pred has {d_pred.shape[-1]} points, d_target {d_target.shape[0]}")
     peak = d_target.abs().max() if d_target.numel() else d_target.new_zeros(())
     out = (d_target <= level * peak).to(d_pred.dtype)
-    return (d_pred ** 2 * out).mean(-1)
+    if kind == "squared":
+        return (d_pred ** 2 * out).mean(-1)
+    if kind != "mass":
+        raise ValueError(f"unknown leak kind {kind!r}")
+    if mass0 is None:
+        return (d_pred * out).mean(-1)
+    return mass0 - (d_pred * (1.0 - out)).mean(-1)
 
 
 # ---------------------------------------------------------------------------- display

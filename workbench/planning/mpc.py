@@ -266,11 +266,21 @@ class GradientMPC:
         parts = [f(z) for f in (self.field, self.coarse, self.leak) if f is not None]
         return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
 
-    def cost(self, z: Gaussians, d_target: torch.Tensor) -> torch.Tensor:
-        """(num_scenes,) c(Z, Z_target) given the target's density ``d_target`` (M,) from :meth:`density`."""
-        return self.cost_of_density(self.density(z), d_target)
+    def cost(self, z: Gaussians, d_target: torch.Tensor, mass0: float | None = None) -> torch.Tensor:
+        """(num_scenes,) c(Z, Z_target) given the target's density ``d_target`` (M,) from :meth:`density`;
+        ``mass0``: see :meth:`leak_mass` (None: the material of ``z`` itself)."""
+        return self.cost_of_density(self.density(z), d_target, mass0)
 
-    def cost_of_density(self, d: torch.Tensor, d_target: torch.Tensor) -> torch.Tensor:
+    def leak_mass(self, z0: Gaussians) -> float | None:
+        """M(Z_0) of the "mass" leak term: the mean density of a single scene over the leak grid --
+        the material a plan starts from, which every candidate's Z_T is charged for unless it lies
+        inside the target. None without that term."""
+        if self.leak is None or self.cfg.leak_kind != "mass":
+            return None
+        with torch.no_grad():
+            return float(self.leak(z0.detach())[0].mean())
+
+    def cost_of_density(self, d: torch.Tensor, d_target: torch.Tensor, mass0: float | None = None) -> torch.Tensor:
         """mean_P |d - d_target|^2 on the fine grid (weighted 1 + ``outside_weight`` where the target
         has no material, when that is > 0), plus with a coarse term
         ``coarse_weight * (E_fine / E_coarse) * mean_Pc |d_c - d_target_c|^2``, E = mean square of
@@ -289,8 +299,10 @@ class GradientMPC:
             at += self.coarse.M
         if self.leak is not None:
             tl = d_target[at: at + self.leak.M]
-            ratio = e_fine / max(float((tl ** 2).mean()), 1e-30)
-            cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level)
+            ref = tl ** 2 if c.leak_kind == "squared" else tl
+            ratio = e_fine / max(float(ref.mean()), 1e-30)
+            cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level,
+                                                            c.leak_kind, mass0)
         return cost
 
     def landing(self, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
@@ -320,11 +332,14 @@ class GradientMPC:
         return (cnt / c.landing_count).clamp(max=1.0)
 
     def score(self, z0: Gaussians, u: torch.Tensor, d_target: torch.Tensor, cost_now: float,
-              edges0=None) -> torch.Tensor:
+              edges0=None, mass0: float | None = None) -> torch.Tensor:
         """(K,) planning objective of K sequences u (K, T, 4) from z0 repeated K times: c(Z_T, Z_target)
         plus ``landing_weight * cost_now * landing`` summed over the steps (each against that step's state).
-        ``edges0``: the dynamics' prebuilt graph of z0 (see :meth:`_first_step_edges`)."""
+        ``edges0``: the dynamics' prebuilt graph of z0 (see :meth:`_first_step_edges`); ``mass0``: see
+        :meth:`leak_mass` (None: computed from z0)."""
         c = self.cfg
+        if mass0 is None and self.leak is not None and c.leak_kind == "mass":
+            mass0 = self.leak_mass(z0.scene(0) if z0.batch is not None else z0)
         z = z0
         pen = 0.0
         for t in range(u.shape[1]):
@@ -334,7 +349,7 @@ class GradientMPC:
                 z = self.dynamics(z, u[:, t], edges=edges0)
             else:
                 z = self.dynamics(z, u[:, t])
-        cost = self.cost(z, d_target)
+        cost = self.cost(z, d_target, mass0)
         if c.landing_weight > 0:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
         return cost
@@ -515,13 +530,14 @@ class GradientMPC:
         opt = torch.optim.Adam([u], lr=c.lr)
         zK = z0.repeat(K)
         edges0 = self._first_step_edges(zK)
+        mass0 = self.leak_mass(z0)
         hist = torch.empty(N + 1, K, dtype=z0.dtype)
         best_cost = torch.full((K,), float("inf"), dtype=z0.dtype)
         best_iter = torch.zeros(K, dtype=torch.long)
         best_u = u0.clone()
         for i in range(N + 1):
             with torch.set_grad_enabled(i < N):
-                cost = self.score(zK, u, d_target, cost_now, edges0)
+                cost = self.score(zK, u, d_target, cost_now, edges0, mass0)
             cd = cost.detach().cpu()
             hist[i] = cd
             score = torch.where(torch.isfinite(cd), cd, torch.full_like(cd, float("inf")))

@@ -1,0 +1,128 @@
+"""The end game of failed episodes: continue near misses for a few more pushes per planner setting.
+
+    python benchmarks/bench_endgame.py results/main/mpc-split [--pushes 5] [--max-distance 0.01]
+                                       [--seeds 1000008 1000011 ...] [--set plan.leak_weight=1 ...]
+
+Most failed trials end with a few cubes just outside the target (`outside` in trials.jsonl). This
+picks the failed trials of a result directory whose every left-out particle lies within
+``--max-distance`` of the target, replays their logged pushes in the simulator (bit-identical:
+the check against the logged metrics is printed) to their end state, and from that same state
+continues each for up to ``--pushes`` more pushes under the directory's own recipe and under each
+``--set`` variant (fresh fit of the end state, the same planner seed per trial). It prints, per
+setting, how many trials reach success, the mean state error at the end and the median plan time,
+next to the first setting. The directory's own recipe is the control: it says what more pushes
+alone would do. Not a substitute for whole episodes: it measures the end game only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from workbench.dynamics.train import load_checkpoint
+from workbench.perception.fitting import fit_frame
+from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push
+from workbench.planning.mpc import GradientMPC
+from workbench.recipe import load_recipe
+from workbench.sim.scene import Scene
+from workbench.sim.tasks import make_task, task_metrics
+
+
+def replay(recipe, trial: dict):
+    """The scene after the trial's logged pushes, rendered exactly as the episode rendered it."""
+    scene = Scene(recipe.sim, recipe.cameras)
+    task = make_task(scene, recipe.task, trial["seed"])
+    bg = scene.render_background()
+    scene.render()
+    for e in trial["log"]:
+        scene.push(np.asarray(e["push"], dtype=np.float64))
+        scene.render()
+    return scene, task, bg
+
+
+def continue_trial(recipe, model, scene, task, bg, end_state, seed: int, pushes: int) -> dict:
+    sim, cams = recipe.sim, scene.cameras
+    fit = lambda o, init=None: fit_frame(o.rgb, o.depth, cams, recipe.splat, sim.workspace,  # noqa: E731
+                                         background=(bg.rgb, bg.depth), init=init)[0]
+    scene.set_particle_states(*end_state)
+    zt = fit(task.target_obs)
+    z = fit(scene.render())
+    planner = GradientMPC(model, recipe.plan, sim.workspace, sim.max_push_length, sim.min_push_length,
+                          sim.pusher_length, sim.pusher_thickness)
+    gen = torch.Generator().manual_seed(seed)
+    m = task_metrics(scene.particle_states()[0], task, recipe.task)
+    plan_s, n = [], 0
+    while not m["success"] and n < pushes:
+        p = planner.plan(z, zt, gen)
+        plan_s.append(p.plan_s)
+        scene.push(clip_push(p.action, sim))
+        z = fit(scene.render(), init=z)
+        m = task_metrics(scene.particle_states()[0], task, recipe.task)
+        n += 1
+    return {"success": m["success"], "pushes": n, "state_error": m["state_error"],
+            "fraction_in_target": m["fraction_in_target"], "plan_s": plan_s}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("results", type=Path, help="a result directory of workbench eval (trials.jsonl, config.toml)")
+    ap.add_argument("--pushes", type=int, default=5, help="extra pushes per trial at most")
+    ap.add_argument("--max-distance", type=float, default=0.01,
+                    help="near miss: every left-out particle within this distance (m) of the target")
+    ap.add_argument("--seeds", type=int, nargs="*", default=None, help="these failed trials instead")
+    ap.add_argument("--set", dest="sets", action="append", default=[],
+                    help="a planner variant: comma-separated section.field=value overrides (repeatable)")
+    args = ap.parse_args()
+    trials = [json.loads(line) for line in (args.results / "trials.jsonl").read_text().splitlines() if line.strip()]
+    failed = [t for t in trials if not t["success"] and "error" not in t]
+    if args.seeds:
+        picked = [t for t in failed if t["seed"] in set(args.seeds)]
+    else:
+        picked = [t for t in failed if t["outside"] and max(o["distance"] for o in t["outside"]) <= args.max_distance]
+    variants = [("recipe of the results", [])] + [(s, s.split(",")) for s in args.sets]
+    recipes = [load_recipe(args.results / "config.toml", ov) for _, ov in variants]
+    model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
+    model.eval()
+    print(f"{args.results}: {len(picked)} of {len(failed)} failed trials "
+          f"({'given seeds' if args.seeds else f'all left-out particles within {args.max_distance * 1000:.0f} mm'}), "
+          f"up to {args.pushes} more pushes each", flush=True)
+    out = {name: [] for name, _ in variants}
+    for t in picked:
+        t0 = time.perf_counter()
+        for r in recipes:
+            r.task.seed = t["seed"]
+        scene, task, bg = replay(recipes[0], t)
+        try:
+            end = scene.particle_states()
+            m = task_metrics(end[0], task, recipes[0].task)
+            same = abs(m["state_error"] - t["state_error"]) < 1e-9
+            row = []
+            for (name, _), r in zip(variants, recipes):
+                res = continue_trial(r, model, scene, task, bg, end, t["seed"], args.pushes)
+                out[name].append(res)
+                row.append(f"{'ok' if res['success'] else '--'} {res['pushes']}")
+        finally:
+            scene.close()
+        print(f"  seed {t['seed']}: replay {'matches the log' if same else 'DIFFERS from the log'}, "
+              f"{len(t['outside'])} left out; " + " | ".join(row) + f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if not picked:
+        return
+    base = max(sum(r["success"] for r in out[variants[0][0]]), 1)
+    print(f"\n{'setting':48s} {'success':>8s} {'pushes':>7s} {'SE mm':>6s} {'plan s':>7s}  success vs first")
+    for name, _ in variants:
+        rs = out[name]
+        k = sum(r["success"] for r in rs)
+        ps = [s for r in rs for s in r["plan_s"]]
+        print(f"{name[:48]:48s} {k:4d}/{len(rs):<3d} {np.mean([r['pushes'] for r in rs]):7.1f} "
+              f"{1000 * np.mean([r['state_error'] for r in rs]):6.1f} "
+              f"{statistics.median(ps) if ps else float('nan'):7.2f}  x{k / base:.1f}")
+
+
+if __name__ == "__main__":
+    main()
