@@ -8,7 +8,8 @@ picks the failed trials of a result directory whose every left-out particle lies
 ``--max-distance`` of the target, replays their logged pushes in the simulator (bit-identical:
 the check against the logged metrics is printed) to their end state, and from that same state
 continues each for up to ``--pushes`` more pushes under the directory's own recipe and under each
-``--set`` variant (fresh fit of the end state, the same planner seed per trial). It prints, per
+``--set`` variant (a fresh scene set to the end state and a fresh fit of it, the same planner seed
+per trial). It prints, per
 setting, how many trials reach success, the mean state error at the end and the median plan time,
 next to the first setting. The directory's own recipe is the control: it says what more pushes
 alone would do. Not a substitute for whole episodes: it measures the end game only.
@@ -46,25 +47,30 @@ def replay(recipe, trial: dict):
     return scene, task, bg
 
 
-def continue_trial(recipe, model, scene, task, bg, end_state, seed: int, pushes: int) -> dict:
-    sim, cams = recipe.sim, scene.cameras
-    fit = lambda o, init=None: fit_frame(o.rgb, o.depth, cams, recipe.splat, sim.workspace,  # noqa: E731
-                                         background=(bg.rgb, bg.depth), init=init)[0]
-    scene.set_particle_states(*end_state)
-    zt = fit(task.target_obs)
-    z = fit(scene.render())
-    planner = GradientMPC(model, recipe.plan, sim.workspace, sim.max_push_length, sim.min_push_length,
-                          sim.pusher_length, sim.pusher_thickness)
-    gen = torch.Generator().manual_seed(seed)
-    m = task_metrics(scene.particle_states()[0], task, recipe.task)
-    plan_s, n = [], 0
-    while not m["success"] and n < pushes:
-        p = planner.plan(z, zt, gen)
-        plan_s.append(p.plan_s)
-        scene.push(clip_push(p.action, sim))
-        z = fit(scene.render(), init=z)
+def continue_trial(recipe, model, end_state, seed: int, pushes: int, plan_seed: int) -> dict:
+    """From ``end_state`` (positions, quaternions) in a fresh scene of the trial's task: fit the
+    target and the state, then plan and push until success or ``pushes`` pushes."""
+    sim = recipe.sim
+    with Scene(sim, recipe.cameras) as scene:
+        task = make_task(scene, recipe.task, seed)
+        bg = scene.render_background()
+        fit = lambda o, init=None: fit_frame(o.rgb, o.depth, scene.cameras, recipe.splat,  # noqa: E731
+                                             sim.workspace, background=(bg.rgb, bg.depth), init=init)[0]
+        zt = fit(task.target_obs)
+        scene.set_particle_states(*end_state)
+        z = fit(scene.render())
+        planner = GradientMPC(model, recipe.plan, sim.workspace, sim.max_push_length, sim.min_push_length,
+                              sim.pusher_length, sim.pusher_thickness)
+        gen = torch.Generator().manual_seed(plan_seed)
         m = task_metrics(scene.particle_states()[0], task, recipe.task)
-        n += 1
+        plan_s, n = [], 0
+        while not m["success"] and n < pushes:
+            p = planner.plan(z, zt, gen)
+            plan_s.append(p.plan_s)
+            scene.push(clip_push(p.action, sim))
+            z = fit(scene.render(), init=z)
+            m = task_metrics(scene.particle_states()[0], task, recipe.task)
+            n += 1
     return {"success": m["success"], "pushes": n, "state_error": m["state_error"],
             "fraction_in_target": m["fraction_in_target"], "plan_s": plan_s}
 
@@ -76,6 +82,8 @@ def main() -> None:
     ap.add_argument("--max-distance", type=float, default=0.01,
                     help="near miss: every left-out particle within this distance (m) of the target")
     ap.add_argument("--seeds", type=int, nargs="*", default=None, help="these failed trials instead")
+    ap.add_argument("--plan-seed-offset", type=int, default=17,
+                    help="the planner's generator seed is the trial's seed plus this (not the episode's own)")
     ap.add_argument("--set", dest="sets", action="append", default=[],
                     help="a planner variant: comma-separated section.field=value overrides (repeatable)")
     args = ap.parse_args()
@@ -97,18 +105,18 @@ def main() -> None:
         t0 = time.perf_counter()
         for r in recipes:
             r.task.seed = t["seed"]
-        scene, task, bg = replay(recipes[0], t)
+        scene, task, _ = replay(recipes[0], t)
         try:
             end = scene.particle_states()
             m = task_metrics(end[0], task, recipes[0].task)
-            same = abs(m["state_error"] - t["state_error"]) < 1e-9
-            row = []
-            for (name, _), r in zip(variants, recipes):
-                res = continue_trial(r, model, scene, task, bg, end, t["seed"], args.pushes)
-                out[name].append(res)
-                row.append(f"{'ok' if res['success'] else '--'} {res['pushes']}")
         finally:
             scene.close()
+        same = abs(m["state_error"] - t["state_error"]) < 1e-9
+        row = []
+        for (name, _), r in zip(variants, recipes):
+            res = continue_trial(r, model, end, t["seed"], args.pushes, t["seed"] + args.plan_seed_offset)
+            out[name].append(res)
+            row.append(f"{'ok' if res['success'] else '--'} {res['pushes']}")
         print(f"  seed {t['seed']}: replay {'matches the log' if same else 'DIFFERS from the log'}, "
               f"{len(t['outside'])} left out; " + " | ".join(row) + f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
     if not picked:
