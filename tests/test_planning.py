@@ -264,8 +264,9 @@ def test_mpc_recovers_a_known_push(toy_problem):
         calls.append(z.num_scenes)
         return dyn(z, u)
 
-    # the hidden push starts inside the pile, which the toy model allows: no landing penalty here
-    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0)
+    # the hidden push starts inside the pile, which the toy model allows: no landing penalty here;
+    # the paper's cost (no leak term), whose optimum is c = 0 -- with the leak term see below
+    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0, leak_weight=0.0)
     mpc = GradientMPC(counted, cfg, BOUNDS, MAX_LEN, MIN_LEN)
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     K, N, T = 16, 20, 1
@@ -291,6 +292,11 @@ def test_mpc_recovers_a_known_push(toy_problem):
         assert pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
     assert r.plan_s > 0 and set(r.timings) == {"init_s", "optimise_s", "rollout_s", "rounds", "fallback"}
     assert r.timings["rounds"] == 1.0 and r.timings["fallback"] == 0.0
+    # with the default leak term the optimum keeps the target's own fringe as cost, and the same push is found
+    leaky = GradientMPC(dyn, PlanConfig(num_samples=16, num_iters=20, landing_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    assert leaky.leak is not None
+    r2 = leaky.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert r2.cost < 0.2 * r2.cost_now and chamfer(r2.rollout[-1].means, zt.means) < 0.003
 
 
 def test_landing_penalty_counts_material_under_the_put_down_blade():
@@ -335,8 +341,8 @@ def test_coarse_term_sees_material_far_from_the_target():
     offset = torch.tensor([0.14, 0.15, 0.0], dtype=torch.float64)
     zt = z.replace(means=z.means + offset)
     toward = offset / offset.norm()
-    fine = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
-    both = GradientMPC(ToyPushDynamics(), PlanConfig(coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
+    fine = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    both = GradientMPC(ToyPushDynamics(), PlanConfig(coarse_scale=0.04, leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     assert both.density(z).shape[-1] == fine.density(z).shape[-1] + both.coarse.M
 
     def slope(mpc):
@@ -360,8 +366,8 @@ def test_outside_weight_counts_stray_material_more():
     still cost 0, a uniform weight gives the plain mean, and a Gaussian left 6 cm outside the
     target raises the cost relative to a shape difference inside it."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
-    heavy = GradientMPC(ToyPushDynamics(), PlanConfig(outside_weight=3.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    heavy = GradientMPC(ToyPushDynamics(), PlanConfig(outside_weight=3.0, leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_t = plain.density(zt)[0]
     w = outside_weights(d_t, 3.0, 0.05)
     assert set(torch.unique(w).tolist()) == {1.0, 4.0}
@@ -381,10 +387,11 @@ def test_outside_weight_counts_stray_material_more():
 def test_leak_term_sees_material_just_outside_the_target():
     """The 12 mm fine cost cannot tell a Gaussian 5 mm beyond the target's rim from one 15 mm
     beyond it; the sharp leak term can, and its gradient pulls the stray one back in. The leak
-    field's values follow the fine (and coarse) ones, leak_cost is the mean of d^2 where the target
-    has less than leak_level of its peak, and leak_weight = 0 leaves the paper's cost."""
+    field's values follow the fine (and coarse) ones; the "mass" form charges a plan for the
+    material of Z_0 not inside the target, so losing, lifting or spreading material outside changes
+    nothing (the "squared" form rewards spreading it); leak_weight = 0 leaves the paper's cost."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     leak = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
     both = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
     assert plain.leak is None and leak.density(zt).shape[-1] == plain.field.M + leak.leak.M
@@ -431,7 +438,23 @@ def test_leak_term_sees_material_just_outside_the_target():
     sq = [float(leak_cost(leak.leak(g)[0], d_t, 0.05, "squared")) for g in (far, spread)]
     assert abs(lin[1] - lin[0]) < 0.02 * lin[0]
     assert sq[1] < 0.5 * sq[0]
-    assert float(PlanConfig().leak_weight) == 0.0
+
+    # mass form against the material a plan starts from: lost or lifted material outside still counts
+    z0 = moved(0.56)
+    mass0 = leak.leak_mass(z0)
+    assert mass0 == pytest.approx(float(leak.leak(z0)[0].mean()))
+    lost = z0.replace(opacities=z0.opacities.clone())
+    lost.opacities[rim] = 0.0
+    lifted = z0.replace(means=z0.means.clone())
+    lifted.means[rim, 2] += 0.03
+    d_tp = leak.density(zt)[0]
+    c0 = float(leak.cost(z0, d_tp, mass0)[0])
+    assert float(leak.cost(z0, d_tp)[0]) == pytest.approx(c0)  # mass0 of z itself: the same
+    for g in (lost, lifted):
+        fine_drop = float(plain.cost(z0, plain.density(zt)[0])[0] - plain.cost(g, plain.density(zt)[0])[0])
+        assert float(leak.cost(g, d_tp, mass0)[0]) == pytest.approx(c0 - fine_drop, rel=1e-6)
+        assert float(leak.cost(g, d_tp)[0]) < c0 - fine_drop  # without mass0, vanishing would pay
+    assert float(leak.cost(moved(0.5), d_tp, mass0)[0]) < c0
     off = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_tp = plain.density(zt)[0]
     assert float(off.cost(moved(0.55), d_tp)[0]) == float(density_cost(plain.field(moved(0.55)), d_tp)[0])

@@ -66,7 +66,7 @@ class PlanConfig:
 
     # -- optional sharp "leak" term: material just outside the target's support
     leak_weight: float = spec(
-        0.0, ge=0.0, help="> 0: add a term for material outside the target, on a second, sharp density field "
+        1.0, ge=0.0, help="> 0: add a term for material outside the target, on a second, sharp density field "
                           "(floor leak_scale, grid pitch leak_spacing); its points where the target's sharp "
                           "density is below leak_level x its peak are 'outside'. The 12 mm fine field blurs a "
                           "region's edge by ~2 cm, so a cube a few mm outside costs about as much as one inside; "
@@ -107,7 +107,7 @@ class PlanConfig:
 class EpisodeConfig:
     max_pushes: int = spec(20, ge=1, help="stop after this many pushes (or on success); Ravens and Dyn-Res "
                            "allow 20. With 10: success 0.45 / 0.10 / 0.15 instead of 0.75 / 0.35 / 0.35 "
-                           "(collect / split / redistribute, seeds 0-19)")
+                           "(collect / split / redistribute, seeds 0-19, without the leak term)")
     policy: Literal["mpc", "random", "heuristic"] = spec(
         "mpc", help="mpc = gradient MPC with the GNN; random / heuristic = baselines without a model")
     checkpoint: str = spec("", help="'' = the checkpoint shipped with the package")

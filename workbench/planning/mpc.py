@@ -3,8 +3,9 @@
 ``GradientMPC.plan(z0, z_target)`` samples K push sequences of horizon T near the material, rolls
 all K out together through the dynamics f (one *batched* call per horizon step: the K candidates
 are the K scenes of one batched :class:`Gaussians`), scores c(Z_T, Z_target) with the density-field
-cost of :mod:`workbench.planning.density`, and takes N Adam steps on every sequence at once; the
-best (sequence, iterate) seen is returned.
+cost of :mod:`workbench.planning.density` (by default plus the *leak term*: the material of Z_0
+not predicted inside the target's sharp support, see ``PlanConfig.leak_weight``), and takes N Adam
+steps on every sequence at once; the best (sequence, iterate) seen is returned.
 
 Pushes are ``u = (x0, y0, x1, y1)`` in metres and are optimised directly in those units (so an
 Adam step moves an end point by about ``lr`` metres), with a projection onto the simulator's limits
