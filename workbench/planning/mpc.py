@@ -285,7 +285,10 @@ class GradientMPC:
         """mean_P |d - d_target|^2 on the fine grid (weighted 1 + ``outside_weight`` where the target
         has no material, when that is > 0), plus with a coarse term
         ``coarse_weight * (E_fine / E_coarse) * mean_Pc |d_c - d_target_c|^2``, E = mean square of
-        the target's density at that scale, so that the sum keeps the fine cost's units."""
+        the target's density at that scale, so that the sum keeps the fine cost's units; plus with a
+        leak term ``leak_weight * E_fine / R * leak_cost(d_l, d_target_l, mass0)``
+        (:func:`~workbench.planning.density.leak_cost`), R = the target's mean density on the leak
+        grid (its mean square for ``leak_kind = "squared"``)."""
         c = self.cfg
         d_target = d_target.reshape(-1)
         mf = self.field.M
