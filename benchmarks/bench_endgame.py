@@ -36,15 +36,16 @@ from workbench.sim.tasks import make_task, task_metrics
 
 
 def replay(recipe, trial: dict):
-    """The scene after the trial's logged pushes, rendered exactly as the episode rendered it."""
+    """The scene and task after the trial's logged pushes. The episode's renders are repeated in its
+    order: without them the replay does not reproduce the logged end state."""
     scene = Scene(recipe.sim, recipe.cameras)
     task = make_task(scene, recipe.task, trial["seed"])
-    bg = scene.render_background()
+    scene.render_background()
     scene.render()
     for e in trial["log"]:
         scene.push(np.asarray(e["push"], dtype=np.float64))
         scene.render()
-    return scene, task, bg
+    return scene, task
 
 
 def continue_trial(recipe, model, end_state, seed: int, pushes: int, plan_seed: int) -> dict:
@@ -105,7 +106,7 @@ def main() -> None:
         t0 = time.perf_counter()
         for r in recipes:
             r.task.seed = t["seed"]
-        scene, task, _ = replay(recipes[0], t)
+        scene, task = replay(recipes[0], t)
         try:
             end = scene.particle_states()
             m = task_metrics(end[0], task, recipes[0].task)
