@@ -64,7 +64,7 @@ class PlanConfig:
     coarse_weight: float = spec(1.0, ge=0.0, help="weight of the coarse term relative to the fine one")
     coarse_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the coarse field")
 
-    # -- optional sharp "leak" term: material just outside the target's support
+    # -- sharp "leak" term (on by default): material just outside the target's support
     leak_weight: float = spec(
         1.0, ge=0.0, help="> 0: add a term for material outside the target, on a second, sharp density field "
                           "(floor leak_scale, grid pitch leak_spacing); its points where the target's sharp "

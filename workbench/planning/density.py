@@ -520,8 +520,14 @@ def outside_weights(d_target: torch.Tensor, weight: float, level: float) -> torc
     """(M,) query weights 1 + ``weight`` where the target's density is below ``level`` times its
     peak (outside the target), 1 elsewhere: density there is material where none should be."""
     d_target = d_target.reshape(-1)
+    return 1.0 + weight * outside_mask(d_target, level).to(d_target.dtype)
+
+
+def outside_mask(d_target: torch.Tensor, level: float) -> torch.Tensor:
+    """(M,) bool: the query points where the target's density is at most ``level`` times its peak."""
+    d_target = d_target.reshape(-1)
     peak = d_target.abs().max() if d_target.numel() else d_target.new_zeros(())
-    return 1.0 + weight * (d_target <= level * peak).to(d_target.dtype)
+    return d_target <= level * peak
 
 
 def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: str = "mass",
@@ -538,8 +544,7 @@ def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: 
     d_target = d_target.reshape(-1)
     if d_pred.shape[-1] != d_target.shape[0]:
         raise ValueError(f"d_pred has {d_pred.shape[-1]} points, d_target {d_target.shape[0]}")
-    peak = d_target.abs().max() if d_target.numel() else d_target.new_zeros(())
-    out = (d_target <= level * peak).to(d_pred.dtype)
+    out = outside_mask(d_target, level).to(d_pred.dtype)
     if kind == "squared":
         return (d_pred ** 2 * out).mean(-1)
     if kind != "mass":
