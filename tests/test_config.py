@@ -57,3 +57,41 @@ def test_recipe_files_in_repo_are_valid():
     assert files, "recipes/ holds the commands' default recipes"
     for f in files:
         load_recipe(f)
+
+
+def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
+    """A resolved config of an older schema reads as the run it records, not with today's defaults."""
+    import tomllib
+
+    from workbench.recipe import SCHEMA_VERSION, save_resolved
+
+    r = load_recipe()
+    assert r.plan.leak_weight > 0  # the current default: the leak term is on
+    p = save_resolved(r, tmp_path)
+    data = tomllib.loads(p.read_text())
+    assert data["schema"] == SCHEMA_VERSION >= 2
+    assert load_recipe(p) == r and recipe_from_toml_text(p.read_text()) == r
+
+    # a schema-1 output (written before the leak term existed) ran without it
+    del data["plan"]["leak_weight"]
+    data["schema"] = 1
+    import tomli_w
+
+    old = tmp_path / "old.toml"
+    old.write_text(tomli_w.dumps(data))
+    assert load_recipe(old).plan.leak_weight == 0.0
+    assert recipe_from_toml_text(old.read_text()).plan.leak_weight == 0.0
+    # an explicit value in an old file is kept; a hand-written recipe (no schema) gets today's default
+    data["plan"]["leak_weight"] = 0.5
+    old.write_text(tomli_w.dumps(data))
+    assert load_recipe(old).plan.leak_weight == 0.5
+    hand = tmp_path / "hand.toml"
+    hand.write_text("[plan]\nnum_iters = 3\n")
+    assert load_recipe(hand).plan.leak_weight == r.plan.leak_weight
+
+    for bad, needle in ((SCHEMA_VERSION + 1, "newer workbench"), (0, "positive integer"), ("2", "positive")):
+        data["schema"] = bad
+        old.write_text(tomli_w.dumps(data))
+        with pytest.raises(ConfigError, match=needle) as e:
+            load_recipe(old)
+        assert "\n" not in str(e.value)

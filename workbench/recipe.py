@@ -6,6 +6,12 @@ A recipe is a :class:`Recipe` whose sections belong to the pipeline stages (``[s
 what it changes. :func:`load_recipe` reads a TOML file, applies the CLI's named options and
 ``--set section.field=value`` overrides and validates; :func:`save_resolved` stores the resolved
 config beside every output.
+
+A resolved config carries ``schema = SCHEMA_VERSION``. When a new field's default would change
+what an older output did (the leak term, on by default since schema 2), reading a config of an
+older schema first fills that field with the value the output ran with (:data:`MIGRATIONS`), so
+``eval --resume``, the report and the benchmarks re-read old result directories as they ran. A
+file without ``schema`` is a hand-written recipe and gets the current defaults.
 """
 
 from __future__ import annotations
@@ -29,6 +35,34 @@ from workbench.recording.config import RecordConfig
 from workbench.sim.config import CameraConfig, CollectConfig, SimConfig, TaskConfig
 
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
+
+SCHEMA_VERSION = 2
+"""Layout version of the resolved configs that :func:`save_resolved` writes. Bump it whenever a new
+field's default is not what older outputs did, and add the step to :data:`MIGRATIONS`."""
+
+
+def _v1_to_v2(data: dict) -> None:
+    # schema 2 added the planner's leak term, on by default; every output before it ran without it
+    data.setdefault("plan", {}).setdefault("leak_weight", 0.0)
+
+
+MIGRATIONS = {1: _v1_to_v2}
+"""``MIGRATIONS[v]`` turns a resolved config of schema v into one of schema v + 1 (in place)."""
+
+
+def upgrade(data: dict, source: str = "recipe") -> dict:
+    """Pop ``schema`` from a recipe dict and apply the migrations from it to :data:`SCHEMA_VERSION`."""
+    v = data.pop("schema", None)
+    if v is None:
+        return data
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ConfigError(f"{source}: schema must be a positive integer, got {v!r}")
+    if v > SCHEMA_VERSION:
+        raise ConfigError(f"{source}: written by a newer workbench (schema {v}; this one reads up to "
+                          f"{SCHEMA_VERSION}); update the workbench")
+    for step in range(v, SCHEMA_VERSION):
+        MIGRATIONS[step](data)
+    return data
 
 @dataclass
 class Recipe:
@@ -87,6 +121,7 @@ def load_recipe(path: str | Path | None = None, overrides: list[str] | None = No
             data = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"malformed TOML in {p}: {e}") from None
+        upgrade(data, str(p))
     for section, fields_ in (updates or {}).items():
         for k, v in fields_.items():
             if v is not None:
@@ -109,11 +144,12 @@ def recipe_to_dict(recipe) -> dict:
 
 
 def recipe_to_toml(recipe) -> str:
-    return tomli_w.dumps(recipe_to_dict(recipe))
+    """The resolved recipe as TOML, stamped with ``schema = SCHEMA_VERSION``."""
+    return tomli_w.dumps({"schema": SCHEMA_VERSION, **recipe_to_dict(recipe)})
 
 
-def recipe_from_toml_text(text: str):
-    return from_dict(Recipe, tomllib.loads(text))
+def recipe_from_toml_text(text: str, source: str = "recipe"):
+    return from_dict(Recipe, upgrade(tomllib.loads(text), source))
 
 
 def save_resolved(recipe, directory: str | Path, name: str = "config.toml") -> Path:

@@ -169,7 +169,7 @@ def _check_resumable(out: Path, recipe, records: list[dict], ckpt_id) -> None:
     cfg_path = out / "config.toml"
     if cfg_path.is_file():
         try:
-            old = recipe_from_toml_text(cfg_path.read_text())
+            old = recipe_from_toml_text(cfg_path.read_text(), str(cfg_path))
         except WorkbenchError as e:
             raise DataError(f"{cfg_path}: unreadable ({e}); cannot --resume") from None
         except Exception as e:  # noqa: BLE001  (malformed TOML)

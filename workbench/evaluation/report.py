@@ -144,7 +144,7 @@ def restrict_to_seeds(s: dict, seeds: set[int]) -> dict | None:
     sub = sorted((r for r in records if r["seed"] in seeds), key=lambda r: r["seed"])
     if {r["seed"] for r in sub} != set(seeds):
         return None
-    new = summarize(sub, recipe_from_toml_text((d / "config.toml").read_text()), s.get("checkpoint"), len(sub))
+    new = summarize(sub, recipe_from_toml_text((d / "config.toml").read_text(), str(d / "config.toml")), s.get("checkpoint"), len(sub))
     return {**s, **{k: new[k] for k in STAT_KEYS if k in new}, "restricted_from": s.get("n")}
 
 
