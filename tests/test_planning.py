@@ -654,3 +654,57 @@ def test_random_policy_goes_through_material():
         rel = pts[0, :2] - s
         along, across = rel @ d, abs(rel @ np.array([-d[1], d[0]]))
         assert across < 1e-6 and 0.02 - 1e-9 <= along <= 0.05 + 1e-9  # starts behind the particle
+
+
+def _union(*gs: Gaussians) -> Gaussians:
+    return Gaussians(*(torch.cat([getattr(g, f) for g in gs]) for f in ("means", "quats", "scales", "opacities",
+                                                                          "colors")))
+
+
+def test_grid_box_mean_matches_a_brute_force_average():
+    from workbench.planning.density import grid_box_mean
+
+    f = GridDensityField.over((0.0, 0.04, 0.0, 0.03), 0.005, (0.005, 0.015))
+    v = torch.rand(f.M, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    got = grid_box_mean(v, f, 0.01)  # a 3 x 3 box of columns
+    pts = f.points64
+    for i in range(0, f.M, 7):
+        near = ((pts[:, :2] - pts[i, :2]).abs().max(1).values <= 0.005 + 1e-9) & (pts[:, 2] == pts[i, 2])
+        assert float(got[i]) == pytest.approx(float(v[near].mean()))
+    with pytest.raises(ValueError, match="full grid"):
+        grid_box_mean(v[:10], f.near([pile(3)], 0.01), 0.01)
+
+
+def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
+    """Split-like target: two discs of 30 Gaussians. In a state with 45 / 15, moving 8 Gaussians of
+    the overfilled disc towards the other costs more under the "mass" form (they leave the target)
+    but less under the "capped" form (the overfilled disc's surplus earns no credit); the capped
+    term is zero for the target itself and still charges material left outside."""
+    dt = torch.float64
+    a, b, mid = (0.43, 0.0), (0.57, 0.0), (0.50, 0.0)
+    zt = _union(pile(30, a, 0.03, 1, dt), pile(30, b, 0.03, 2, dt))
+    over = _union(pile(45, a, 0.03, 13, dt), pile(15, b, 0.03, 14, dt))
+    moved = _union(pile(37, a, 0.03, 13, dt), pile(8, mid, 0.01, 15, dt), pile(15, b, 0.03, 14, dt))
+    balanced = _union(pile(37, a, 0.03, 13, dt), pile(23, b, 0.03, 16, dt))
+    costs = {}
+    for kind in ("mass", "capped"):
+        m = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, leak_kind=kind), BOUNDS, MAX_LEN, MIN_LEN)
+        d_t = m.density(zt)[0]
+        costs[kind] = [float(m.cost(s, d_t, m.leak_mass(over))[0]) for s in (zt, over, moved, balanced)]
+        d_l = m.leak(zt)[0]
+        if kind == "capped":
+            assert float(leak_cost(d_l, d_l, m.cfg.leak_level, "capped", cap=m._leak_cap(d_l))) == 0.0
+            with pytest.raises(ValueError, match="needs cap"):
+                leak_cost(d_l, d_l, 0.05, "capped")
+    mass, capped = costs["mass"], costs["capped"]
+    assert capped[0] == pytest.approx(0.0, abs=1e-12)
+    assert mass[2] > mass[1]  # the mass form: a barrier between the regions
+    assert capped[2] < 0.95 * capped[1]  # the capped form: downhill towards balance
+    assert capped[3] < capped[2] < capped[1] and mass[3] < mass[1]
+    # material left far outside is still charged by the capped term
+    far = _union(pile(37, a, 0.03, 13, dt), pile(23, (0.57, 0.12), 0.01, 16, dt))
+    m = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, leak_kind="capped"), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    d_t, d_p = m.density(zt)[0], plain.density(zt)[0]
+    extra = lambda s: float(m.cost(s, d_t)[0] - plain.cost(s, d_p)[0])  # noqa: E731
+    assert extra(far) > extra(balanced) + 0.1

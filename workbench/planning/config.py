@@ -72,12 +72,18 @@ class PlanConfig:
                           "region's edge by ~2 cm, so a cube a few mm outside costs about as much as one inside; "
                           "the sharp field's support ends near the edge of the target arrangement. Scaled by the "
                           "fine cost's target energy. 0 = off (the paper's cost)")
-    leak_kind: Literal["mass", "squared"] = spec(
+    leak_kind: Literal["mass", "squared", "capped"] = spec(
         "mass", help="mass: the material of Z_0 not predicted inside the target, (M(Z_0) - M_inside(Z_T)) / "
                      "M(target), M = mean density over the leak grid: moving, spreading, lifting or losing "
                      "material outside changes nothing; squared: mean of d^2 over the outside points / the "
                      "target's mean d^2, which also falls when material outside is spread out, lifted off the "
-                     "query layer or pushed off the grid (far piles were scattered instead of brought in)")
+                     "query layer or pushed off the grid (far piles were scattered instead of brought in); "
+                     "capped: the target's credit minus the state's, credit = mean over the inside points of "
+                     "min(d, cap), cap = the target's sharp density smoothed over leak_cap_width: material "
+                     "inside earns credit only up to the target's local density, so overfilling one split "
+                     "region earns nothing and its surplus may leave it for free")
+    leak_cap_width: float = spec(0.02, gt=0.0, help="capped leak term: width (m) of the box over which the "
+                                 "target's sharp density is averaged into the cap (smooths the cube-sized lumps)")
     leak_scale: float = spec(0.004, gt=0.0, help="s_min of the leak field (m)")
     leak_spacing: float = spec(0.005, gt=0.0, help="pitch of the leak field's grid (m); <= ~2.5 leak_scale")
     leak_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the leak field: a penalty needs no 5-sigma tails, and "

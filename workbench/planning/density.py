@@ -530,8 +530,21 @@ def outside_mask(d_target: torch.Tensor, level: float) -> torch.Tensor:
     return d_target <= level * peak
 
 
+def grid_box_mean(values: torch.Tensor, field: "GridDensityField", width: float) -> torch.Tensor:
+    """Values (M,) on a full grid ``field`` averaged over a ``width`` x ``width`` box of columns
+    around each point, at each height (the box is cut at the grid's edges). (M,) -> (M,)."""
+    if field.col_map is not None:
+        raise ValueError("grid_box_mean needs a full grid (no keep mask)")
+    v = values.reshape(field.nx, field.ny, field.nz).permute(2, 0, 1)[:, None]  # (nz, 1, nx, ny)
+    kx = 2 * int(round(0.5 * width / field.hx)) + 1
+    ky = 2 * int(round(0.5 * width / field.hy)) + 1
+    out = torch.nn.functional.avg_pool2d(v, (kx, ky), stride=1, padding=(kx // 2, ky // 2),
+                                         count_include_pad=False)
+    return out[:, 0].permute(1, 2, 0).reshape(-1)
+
+
 def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: str = "mass",
-              mass0: torch.Tensor | float | None = None) -> torch.Tensor:
+              mass0: torch.Tensor | float | None = None, cap: torch.Tensor | None = None) -> torch.Tensor:
     """Material outside the target: at the points where the target's density is below ``level``
     times its peak ("outside"). (K, M) or (M,) -> (K,) or 0-d.
 
@@ -540,11 +553,22 @@ def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: 
     ``mass0`` = the mean of d over every point of the state the material comes from (default: of
     ``d_pred`` itself, which makes it the mean of d at the outside points): material that is moved,
     spread, lifted or lost anywhere but into the target changes nothing. For the target itself
-    either is only its own fringe below the level."""
+    either is only its own fringe below the level.
+
+    ``kind = "capped"``: the target's credit minus the state's, credit = mean over P of min(d, cap)
+    at the inside points, ``cap`` (M,) = the target's density smoothed (:func:`grid_box_mean`):
+    material inside the target earns credit only up to the target's local density, so overfilling
+    one region earns nothing and its surplus can leave it for free. Zero for the target itself."""
     d_target = d_target.reshape(-1)
     if d_pred.shape[-1] != d_target.shape[0]:
         raise ValueError(f"d_pred has {d_pred.shape[-1]} points, d_target {d_target.shape[0]}")
     out = outside_mask(d_target, level).to(d_pred.dtype)
+    if kind == "capped":
+        if cap is None:
+            raise ValueError("the capped leak term needs cap")
+        cap = cap.reshape(-1).to(d_pred.dtype)
+        inside = 1.0 - out
+        return (torch.minimum(d_target, cap) * inside).mean() - (torch.minimum(d_pred, cap) * inside).mean(-1)
     if kind == "squared":
         return (d_pred ** 2 * out).mean(-1)
     if kind != "mass":

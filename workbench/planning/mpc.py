@@ -38,7 +38,8 @@ import torch
 
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
-from workbench.planning.density import Bounds, GridDensityField, density_cost, leak_cost, outside_weights
+from workbench.planning.density import (Bounds, GridDensityField, density_cost, grid_box_mean, leak_cost,
+                                       outside_weights)
 from workbench.threads import torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
@@ -305,9 +306,19 @@ class GradientMPC:
             tl = d_target[at: at + self.leak.M]
             ref = tl ** 2 if c.leak_kind == "squared" else tl
             ratio = e_fine / max(float(ref.mean()), 1e-30)
+            cap = self._leak_cap(tl) if c.leak_kind == "capped" else None
             cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level,
-                                                            c.leak_kind, mass0)
+                                                            c.leak_kind, mass0, cap)
         return cost
+
+    def _leak_cap(self, d_target_leak: torch.Tensor) -> torch.Tensor:
+        """The capped leak term's cap: the target's leak-field density smoothed over a
+        ``leak_cap_width`` box (kept for the last target seen: it is the same through a plan)."""
+        t = d_target_leak.detach()
+        key = getattr(self, "_cap_key", None)
+        if key is None or key[0].shape != t.shape or not torch.equal(key[0], t):
+            self._cap_key = (t.clone(), grid_box_mean(t, self.leak, self.cfg.leak_cap_width))
+        return self._cap_key[1]
 
     def landing(self, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
         """(num_scenes,) soft count of Gaussians under the blade where push u (num_scenes, 4) puts it
