@@ -323,6 +323,17 @@ def test_failure_stats_counts_near_misses(tmp_path):
     assert f["within"] == {2.0: 1, 5.0: 2, 10.0: 2}
     assert f["outside_median"] == 1.5 and f["particles"] == 5 and f["unseen"] == 1
     md = "\n".join(_failure_section([s]))
-    assert "| 4 / 5 | 1 | 2 | 2 | 1 | 1.5 | 1 / 5 |" in md
+    assert "| 4 / 5 | 1 | 2 | 2 | 0 | 1 | 1.5 | 1 / 5 |" in md
+    assert f["region_short"] == 0  # not a split result
+
+    # split: a region below task.split_min_fraction (0.3 here, from the directory's config.toml)
+    from workbench.recipe import save_resolved
+
+    save_resolved(load_recipe(overrides=["task.name=split"]), tmp_path)
+    split = [dict(r, task="split", region_fractions=fr) for r, fr in
+             zip(recs[:5], ([0.5, 0.5], [0.7, 0.28], [0.6, 0.3], [0.9, 0.1], [0.8, 0.2]))]
+    (tmp_path / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in split))
+    f = failure_stats(dict(s, task="split"))
+    assert f["region_short"] == 3 and f["split_only"] == 1
     (tmp_path / "trials.jsonl").write_text(json.dumps(_record(OFFSET, False, 0.02)) + "\n")  # no 'outside'
     assert failure_stats(s) is None and _failure_section([s]) == []

@@ -231,16 +231,30 @@ def failure_stats(s: dict) -> dict | None:
         return None
     failed = [t for t in trials if not t["success"]]
     far = [max((o["distance"] for o in t["outside"]), default=0.0) * 1000 for t in failed]
+    floor = _split_floor(path.parent) if s.get("task") == "split" else None
+    short = sum(1 for t in failed if floor is not None and min(t.get("region_fractions") or [1.0]) < floor - 1e-9)
     parts = [o for t in failed for o in t["outside"]]
     return {
         "n": len(trials),
         "failed": len(failed),
         "split_only": sum(1 for t in failed if not t["outside"]),  # all inside, but a region holds too few
+        "region_short": short,  # a region holds too few (split), whether or not material is left outside
         "within": {mm: sum(1 for x in far if 0 < x <= mm) for mm in NEAR_MISS_MM},
         "outside_median": float(statistics.median([len(t["outside"]) for t in failed])) if failed else 0.0,
         "particles": len(parts),
         "unseen": sum(1 for o in parts if o["nearest_gaussian"] > 0.01),
     }
+
+
+def _split_floor(d: Path) -> float | None:
+    """``task.split_min_fraction`` of the result directory ``d`` (None without a readable config)."""
+    from workbench.errors import WorkbenchError
+    from workbench.recipe import recipe_from_toml_text
+
+    try:
+        return recipe_from_toml_text((d / "config.toml").read_text(), str(d / "config.toml")).task.split_min_fraction
+    except (OSError, WorkbenchError):
+        return None
 
 
 def _failure_section(main: list[dict]) -> list[str]:
@@ -251,15 +265,18 @@ def _failure_section(main: list[dict]) -> list[str]:
         if f is None:
             continue
         rows.append([name(s), TASK_TITLES.get(s["task"], s["task"]), f"{f['failed']} / {f['n']}",
-                     *[str(f["within"][mm]) for mm in NEAR_MISS_MM], str(f["split_only"]), _num(f["outside_median"]),
+                     *[str(f["within"][mm]) for mm in NEAR_MISS_MM], str(f["region_short"]), str(f["split_only"]),
+                     _num(f["outside_median"]),
                      f"{f['unseen']} / {f['particles']}"])
     if not rows:
         return []
     head = ["Method", "Task", "failed", *[f"all out ≤ {_num(mm)} mm" for mm in NEAR_MISS_MM],
-            "all in, uneven split", "median left out", "left out and unseen"]
+            "a region short", "all in, uneven split", "median left out", "left out and unseen"]
     return ["## Why trials failed", "",
             "Failed trials by the distance of their farthest particle outside the target region(s) (cumulative "
-            "columns); *uneven split* trials have every particle inside but a region with too few; *unseen* "
+            "columns); *a region short*: a split region holds fewer than task.split_min_fraction of the particles "
+            "(with or without particles left outside); *uneven split* trials have every particle inside but a region "
+            "with too few; *unseen* "
             "particles had no Gaussian of the last fit within 1 cm. Only results whose episodes record the "
             "particles left outside.", "", _table(head, rows), ""]
 
