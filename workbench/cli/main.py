@@ -260,13 +260,8 @@ def report_cmd(
     """Tables I/II (success rate, state error) and ablation plots from evaluation results."""
     from workbench.evaluation.report import report
 
-    path = report(list(results), out)
-    import re
-
-    text = path.read_text()
-    pngs = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", text)
-    read = re.search(r"^(\d+) result directories", text, re.M)  # a report folder among the paths is not one
-    echo_kv(f"report {path}", {"results": int(read.group(1)) if read else len(results), "plots": ", ".join(pngs) or "-"})
+    r = report(list(results), out)
+    echo_kv(f"report {r.path}", {"results": r.results, "plots": ", ".join(p.name for p in r.plots) or "-"})
 
 
 @app.command("recipe")

@@ -28,6 +28,7 @@ import json
 import math
 import re
 import statistics
+from dataclasses import dataclass
 from pathlib import Path
 
 from workbench.errors import DataError
@@ -493,8 +494,17 @@ def _generalisation_section(sweeps: dict[str, list[dict]]) -> list[str]:
             "Fraction in target:", "", _task_table_of(rows, cells, "Particles", fraction_cell), ""]
 
 
-def report(result_dirs: list[Path], out_dir: Path) -> Path:
-    """Write ``out_dir/report.md`` (and one ``<sweep>.png`` per numeric sweep); return its path."""
+@dataclass(frozen=True)
+class ReportOutput:
+    """What :func:`report` wrote: ``report.md``, how many result directories it read, its plots."""
+
+    path: Path
+    results: int
+    plots: list[Path]
+
+
+def report(result_dirs: list[Path], out_dir: Path) -> ReportOutput:
+    """Write ``out_dir/report.md`` (and one ``<sweep>.png`` per numeric sweep)."""
     results = load_results(result_dirs)
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -571,4 +581,4 @@ def report(result_dirs: list[Path], out_dir: Path) -> Path:
     tmp = path.with_name("report.md.tmp")
     tmp.write_text("\n".join(md))
     tmp.replace(path)
-    return path
+    return ReportOutput(path, len(results), images)
