@@ -266,7 +266,7 @@ def test_mpc_recovers_a_known_push(toy_problem):
 
     # the hidden push starts inside the pile, which the toy model allows: no landing penalty here;
     # the paper's cost (no leak term), whose optimum is c = 0 -- with the leak term see below
-    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0, leak_weight=0.0)
+    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0, leak_weight=0.0, coarse_scale=0.0)
     mpc = GradientMPC(counted, cfg, BOUNDS, MAX_LEN, MIN_LEN)
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     K, N, T = 16, 20, 1
@@ -341,7 +341,7 @@ def test_coarse_term_sees_material_far_from_the_target():
     offset = torch.tensor([0.14, 0.15, 0.0], dtype=torch.float64)
     zt = z.replace(means=z.means + offset)
     toward = offset / offset.norm()
-    fine = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    fine = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     both = GradientMPC(ToyPushDynamics(), PlanConfig(coarse_scale=0.04, leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     assert both.density(z).shape[-1] == fine.density(z).shape[-1] + both.coarse.M
 
@@ -366,8 +366,8 @@ def test_outside_weight_counts_stray_material_more():
     still cost 0, a uniform weight gives the plain mean, and a Gaussian left 6 cm outside the
     target raises the cost relative to a shape difference inside it."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    heavy = GradientMPC(ToyPushDynamics(), PlanConfig(outside_weight=3.0, leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    heavy = GradientMPC(ToyPushDynamics(), PlanConfig(outside_weight=3.0, leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_t = plain.density(zt)[0]
     w = outside_weights(d_t, 3.0, 0.05)
     assert set(torch.unique(w).tolist()) == {1.0, 4.0}
@@ -391,8 +391,8 @@ def test_leak_term_sees_material_just_outside_the_target():
     material of Z_0 not inside the target, so losing, lifting or spreading material outside changes
     nothing (the "squared" form rewards spreading it); leak_weight = 0 leaves the paper's cost."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    leak = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    leak = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     both = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
     assert plain.leak is None and leak.density(zt).shape[-1] == plain.field.M + leak.leak.M
     assert both.density(zt).shape[-1] == plain.field.M + both.coarse.M + both.leak.M
@@ -455,7 +455,7 @@ def test_leak_term_sees_material_just_outside_the_target():
         assert float(leak.cost(g, d_tp, mass0)[0]) == pytest.approx(c0 - fine_drop, rel=1e-6)
         assert float(leak.cost(g, d_tp)[0]) < c0 - fine_drop  # without mass0, vanishing would pay
     assert float(leak.cost(moved(0.5), d_tp, mass0)[0]) < c0
-    off = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    off = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_tp = plain.density(zt)[0]
     assert float(off.cost(moved(0.55), d_tp)[0]) == float(density_cost(plain.field(moved(0.55)), d_tp)[0])
 
@@ -544,7 +544,7 @@ def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):
     more round on the cost plus the coarse term runs and its best is executed; the result reports that
     push's objective on the planner's own cost. A round that improves never falls back."""
     dyn, z0, zt, _ = toy_problem
-    base = dict(num_samples=4, num_iters=3, landing_weight=0.0)
+    base = dict(num_samples=4, num_iters=3, landing_weight=0.0, coarse_scale=0.0)  # the fallback's own coarse term
     plain = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
     fb = GradientMPC(dyn, PlanConfig(**base, fallback_coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
     assert fb.fallback is not None and fb.fallback.coarse is not None and fb.coarse is None
@@ -677,9 +677,10 @@ def test_grid_box_mean_matches_a_brute_force_average():
 
 def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     """Split-like target: two discs of 30 Gaussians. In a state with 45 / 15, moving 8 Gaussians of
-    the overfilled disc towards the other costs more under the "mass" form (they leave the target)
-    but less under the "capped" form (the overfilled disc's surplus earns no credit); the capped
-    term is zero for the target itself and still charges material left outside."""
+    the overfilled disc towards the other costs more under the "mass" form alone (they leave the
+    target) but less under the "capped" form (the overfilled disc's surplus earns no credit) and
+    under the default, mass form plus coarse term; the capped term is zero for the target itself
+    and still charges material left outside."""
     dt = torch.float64
     a, b, mid = (0.43, 0.0), (0.57, 0.0), (0.50, 0.0)
     zt = _union(pile(30, a, 0.03, 1, dt), pile(30, b, 0.03, 2, dt))
@@ -687,8 +688,9 @@ def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     moved = _union(pile(37, a, 0.03, 13, dt), pile(8, mid, 0.01, 15, dt), pile(15, b, 0.03, 14, dt))
     balanced = _union(pile(37, a, 0.03, 13, dt), pile(23, b, 0.03, 16, dt))
     costs = {}
-    for kind in ("mass", "capped"):
-        m = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, leak_kind=kind), BOUNDS, MAX_LEN, MIN_LEN)
+    for kind in ("mass", "capped", "mass+coarse"):
+        cfg = PlanConfig(leak_weight=1.0, leak_kind=kind.split("+")[0], coarse_scale=0.04 if "coarse" in kind else 0.0)
+        m = GradientMPC(ToyPushDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
         d_t = m.density(zt)[0]
         costs[kind] = [float(m.cost(s, d_t, m.leak_mass(over))[0]) for s in (zt, over, moved, balanced)]
         d_l = m.leak(zt)[0]
@@ -701,10 +703,14 @@ def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     assert mass[2] > mass[1]  # the mass form: a barrier between the regions
     assert capped[2] < 0.95 * capped[1]  # the capped form: downhill towards balance
     assert capped[3] < capped[2] < capped[1] and mass[3] < mass[1]
+    # the default (mass form plus the 4 cm coarse term, which sees the far disc's deficit): downhill too
+    both = costs["mass+coarse"]
+    assert both[3] < both[2] < 0.95 * both[1]
     # material left far outside is still charged by the capped term
     far = _union(pile(37, a, 0.03, 13, dt), pile(23, (0.57, 0.12), 0.01, 16, dt))
-    m = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, leak_kind="capped"), BOUNDS, MAX_LEN, MIN_LEN)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    m = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, leak_kind="capped", coarse_scale=0.0), BOUNDS,
+                    MAX_LEN, MIN_LEN)
+    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_t, d_p = m.density(zt)[0], plain.density(zt)[0]
     extra = lambda s: float(m.cost(s, d_t)[0] - plain.cost(s, d_p)[0])  # noqa: E731
     assert extra(far) > extra(balanced) + 0.1

@@ -55,12 +55,13 @@ class PlanConfig:
     outside_level: float = spec(0.05, gt=0.0, lt=1.0, help="fraction of the target's peak density below which a "
                                 "query point is outside the target")
 
-    # -- optional second, blurred density term: a signal for material far from the target
+    # -- second, blurred density term (on by default): a signal for material far from the target
     coarse_scale: float = spec(
-        0.0, ge=0.0, help="> 0: add a second density field with covariance floor s = coarse_scale (m) on a grid of "
-                          "pitch coarse_scale / 2; its cost, normalised by the target's energy at each scale, is "
-                          "added with coarse_weight. The fine cost alone is flat for material farther than ~3 "
-                          "density_min_scale from the target. 0 = off (the paper's single-scale cost)")
+        0.04, ge=0.0, help="> 0: add a second density field with covariance floor s = coarse_scale (m) on a grid of "
+                           "pitch coarse_scale / 2; its cost, normalised by the target's energy at each scale, is "
+                           "added with coarse_weight. The fine cost alone is flat for material farther than ~3 "
+                           "density_min_scale from the target, so a split disc far from the pile exerts no pull and "
+                           "the nearer one is overfilled. 0 = off (the paper's single-scale cost)")
     coarse_weight: float = spec(1.0, ge=0.0, help="weight of the coarse term relative to the fine one")
     coarse_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the coarse field")
 
