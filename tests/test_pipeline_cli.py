@@ -92,6 +92,8 @@ def test_episode_smoke(pipeline):
         assert k in s
     assert s["task"] == "split" and 1 <= s["steps"] <= 2 and len(s["plan_s"]) == s["steps"]
     assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])  # both off by default
+    assert s["regions"] == ["target_a", "target_b"] and len(s["region_fractions"]) == 2
+    assert all(len(e["region_fractions"]) == 2 for e in s["log"])  # how the split went, push by push
     # every particle left outside is listed (none when all are in), farthest from the target first
     assert len(s["outside"]) == round((1 - s["fraction_in_target"]) * 12)
     d = [o["distance"] for o in s["outside"]]

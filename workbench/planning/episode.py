@@ -214,6 +214,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "fraction_in_target": metrics["fraction_in_target"],
             "state_error": metrics["state_error"],
             "region_fractions": metrics["region_fractions"],
+            "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
             "outside": outside,
             "steps": len([s for s in steps_log if "error" not in s]),
             "wall_s": time.perf_counter() - wall0,

@@ -1,0 +1,71 @@
+"""Success per target pattern of *redistribute* result directories, on the seeds they share.
+
+    python benchmarks/bench_patterns.py results/main/mpc-redistribute results/main/mpc-nocoarse-redistribute
+
+``task.pattern = "random"`` draws one of the recipe's patterns per seed (ring, line, corner by
+default). Trials made since the episode summary records ``regions`` name it; for older trials the
+pattern is re-drawn exactly as :func:`workbench.sim.tasks.make_task` draws it (the same random
+stream: initial pile, then the target region), which needs the simulator but no rendering. Prints,
+per pattern, the number of seeds and each directory's successes and mean fraction in target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+from pathlib import Path
+
+import numpy as np
+
+from workbench.recipe import load_recipe
+from workbench.sim.scene import Scene
+from workbench.sim.tasks import task_regions
+
+
+def pattern_of_seed(scene: Scene, recipe, seed: int) -> str:
+    """The pattern ``make_task`` draws for ``seed`` (its random stream up to the target region)."""
+    rng = np.random.default_rng([seed, 7919])
+    x0, x1, y0, y1 = recipe.sim.workspace
+    m = min(recipe.task.start_margin, 0.5 * (x1 - x0), 0.5 * (y1 - y0))
+    scene.random_pile(rng, center_xy=np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)]))
+    pos, _ = scene.particle_states()
+    return task_regions(recipe.task, recipe.sim, rng, avoid_xy=pos[:, :2].mean(0))[0].name
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("results", type=Path, nargs="+", help="result directories of `workbench eval` (redistribute)")
+    args = ap.parse_args()
+    runs = {}
+    for d in args.results:
+        trials = [json.loads(line) for line in (d / "trials.jsonl").read_text().splitlines() if line.strip()]
+        runs[d] = {t["seed"]: t for t in trials if "error" not in t}
+    seeds = sorted(set.intersection(*(set(r) for r in runs.values())))
+    recipe = load_recipe(args.results[0] / "config.toml")
+    if recipe.task.name != "redistribute":
+        raise SystemExit(f"{args.results[0]} is a {recipe.task.name} result, not redistribute")
+    patterns = {}
+    missing = [s for s in seeds if not any(runs[d][s].get("regions") for d in runs)]
+    if missing:
+        with Scene(recipe.sim, recipe.cameras) as scene:
+            patterns = {s: pattern_of_seed(scene, recipe, s) for s in missing}
+    for s in seeds:
+        for d in runs:
+            if runs[d][s].get("regions"):
+                patterns[s] = runs[d][s]["regions"][0]
+    by = collections.defaultdict(list)
+    for s in seeds:
+        by[patterns[s]].append(s)
+    print(f"{len(seeds)} seeds shared by {len(runs)} result(s)")
+    for name, ss in sorted(by.items()):
+        cells = []
+        for d, r in runs.items():
+            ok = sum(r[s]["success"] for s in ss)
+            frac = sum(r[s]["fraction_in_target"] for s in ss) / len(ss)
+            cells.append(f"{d.name}: {ok}/{len(ss)} (in target {frac:.2f})")
+        print(f"{name:>8}  " + "  ".join(cells))
+
+
+if __name__ == "__main__":
+    main()
