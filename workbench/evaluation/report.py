@@ -132,11 +132,18 @@ STAT_KEYS = ("n", "trials", "complete", "errors", "successes", "success_rate", "
              "plan_s_median", "seeds")
 
 
+def _result_recipe(d: Path):
+    """The resolved recipe of result directory ``d`` (its ``config.toml``)."""
+    from workbench.recipe import recipe_from_toml_text
+
+    p = d / "config.toml"
+    return recipe_from_toml_text(p.read_text(), str(p))
+
+
 def restrict_to_seeds(s: dict, seeds: set[int]) -> dict | None:
     """The statistics of result ``s`` over only the trials of ``seeds``, recomputed from its
     ``trials.jsonl`` and ``config.toml``; None if those files or some of the seeds are missing."""
     from workbench.evaluation.eval import TRIALS_FILE, read_trials, summarize
-    from workbench.recipe import recipe_from_toml_text
 
     d = Path(s["_dir"])
     if not (d / TRIALS_FILE).is_file() or not (d / "config.toml").is_file():
@@ -145,7 +152,7 @@ def restrict_to_seeds(s: dict, seeds: set[int]) -> dict | None:
     sub = sorted((r for r in records if r["seed"] in seeds), key=lambda r: r["seed"])
     if {r["seed"] for r in sub} != set(seeds):
         return None
-    new = summarize(sub, recipe_from_toml_text((d / "config.toml").read_text(), str(d / "config.toml")), s.get("checkpoint"), len(sub))
+    new = summarize(sub, _result_recipe(d), s.get("checkpoint"), len(sub))
     return {**s, **{k: new[k] for k in STAT_KEYS if k in new}, "restricted_from": s.get("n")}
 
 
@@ -250,10 +257,9 @@ def failure_stats(s: dict) -> dict | None:
 def _split_floor(d: Path) -> float | None:
     """``task.split_min_fraction`` of the result directory ``d`` (None without a readable config)."""
     from workbench.errors import WorkbenchError
-    from workbench.recipe import recipe_from_toml_text
 
     try:
-        return recipe_from_toml_text((d / "config.toml").read_text(), str(d / "config.toml")).task.split_min_fraction
+        return _result_recipe(d).task.split_min_fraction
     except (OSError, WorkbenchError):
         return None
 

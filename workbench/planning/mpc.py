@@ -253,6 +253,7 @@ class GradientMPC:
                                                 c.query_margin, min_scale=c.coarse_scale,
                                                 cutoff_sigmas=c.coarse_cutoff_sigmas)
         self.leak = None
+        self._cap_key: tuple[torch.Tensor, torch.Tensor] | None = None  # (target leak density, its cap)
         if c.leak_weight > 0:
             self.leak = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
                                               min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
@@ -315,7 +316,7 @@ class GradientMPC:
         """The capped leak term's cap: the target's leak-field density smoothed over a
         ``leak_cap_width`` box (kept for the last target seen: it is the same through a plan)."""
         t = d_target_leak.detach()
-        key = getattr(self, "_cap_key", None)
+        key = self._cap_key
         if key is None or key[0].shape != t.shape or not torch.equal(key[0], t):
             self._cap_key = (t.clone(), grid_box_mean(t, self.leak, self.cfg.leak_cap_width))
         return self._cap_key[1]
