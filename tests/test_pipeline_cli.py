@@ -152,6 +152,11 @@ def test_bad_inputs(pipeline, tmp_path):
     p = run_cli("rollout", pipeline["root"] / "runA", "--data", pipeline["gs"], "--episode", 99, check=False)
     assert p.returncode == 2 and "episode 99" in p.stderr
     # a stage that loads the simulator still prints exactly one line (pybullet's banners are silenced)
-    p = run_cli("episode", "--task", "split", "--checkpoint", tmp_path / "nope.safetensors", *TINY, check=False)
+    # ... and a run that fails on bad input leaves the recording already at its path as it was
+    old = tmp_path / "ep.rrd"
+    old.write_bytes(b"an earlier recording")
+    p = run_cli("episode", "--task", "split", "--checkpoint", tmp_path / "nope.safetensors", *TINY,
+                "--record", old, check=False)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:"), p.stderr
+    assert old.read_bytes() == b"an earlier recording" and sorted(x.name for x in tmp_path.iterdir()) == ["ep.rrd"]

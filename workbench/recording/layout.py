@@ -3,7 +3,11 @@
 Stages never call ``rerun`` directly; they hand data to a :class:`Recorder`, which decides where
 it goes and how it is encoded (JPEG RGB, millimetre ``uint16`` depth, static things logged once).
 Recordings are written headless to ``.rrd`` files and always closed with a footer — also on
-Ctrl-C and on errors — because :class:`Recorder` is a context manager.
+Ctrl-C and on errors — because :class:`Recorder` is a context manager. A recording is written to
+``<name>.partial.rrd`` beside its path and moved onto the path when closed, so an existing
+recording at that path is only replaced by a complete one, by one interrupted after it began
+logging on a timeline, or by one whose run failed after that; a run that fails before (bad input:
+a missing checkpoint, an invalid task) leaves the old file as it was.
 
 Entity tree (everything 3D lives under ``world``, z up, metres)::
 
@@ -82,10 +86,12 @@ class Recorder:
         self.cameras = cameras or []
         self._static_done: set[str] = set()
         self.rec = None
+        self._timed = False  # anything logged on a timeline yet (the run has begun)
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._partial = self.path.with_name(self.path.stem + ".partial" + self.path.suffix)
             self.rec = rr.RecordingStream(APP_ID, recording_id=str(uuid.uuid4()))
-            self.rec.save(str(self.path), default_blueprint=blueprint(kind, self.cameras, **(extra_views or {})))
+            self.rec.save(str(self._partial), default_blueprint=blueprint(kind, self.cameras, **(extra_views or {})))
             self.rec.send_recording_name(name or kind)
             self.rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
@@ -94,23 +100,29 @@ class Recorder:
     def enabled(self) -> bool:
         return self.rec is not None
 
-    def close(self) -> None:
+    def close(self, keep: bool = True) -> None:
+        """Write the footer and move the recording onto its path (``keep``) or delete it."""
         if self.rec is not None:
             self.rec.flush()
             self.rec.disconnect()
             self.rec = None
+            if keep:
+                self._partial.replace(self.path)
+            else:
+                self._partial.unlink(missing_ok=True)
 
     def __enter__(self) -> "Recorder":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(keep=exc_type is None or self._timed)
 
     # ------------------------------------------------------------------ time
     def set_time(self, **kw) -> None:
         """``push=t``, ``iter=i``, ``step=k``, ``episode=e`` (sequences) or ``sim_time=s`` (seconds)."""
         if self.rec is None:
             return
+        self._timed = True
         for k, v in kw.items():
             if k == TL_SIM:
                 self.rec.set_time(k, duration=float(v))
