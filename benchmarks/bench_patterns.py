@@ -4,9 +4,9 @@
 
 ``task.pattern = "random"`` draws one of the recipe's patterns per seed (ring, line, corner by
 default). Trials made since the episode summary records ``regions`` name it; for older trials the
-pattern is re-drawn exactly as :func:`workbench.sim.tasks.make_task` draws it (the same random
-stream: initial pile, then the target region), which needs the simulator but no rendering. Prints,
-per pattern, the number of seeds and each directory's successes and mean fraction in target.
+pattern is re-drawn by :func:`workbench.sim.tasks.pile_and_regions`, the first part of
+``make_task`` (it needs the simulator but no rendering). Prints, per pattern, the number of seeds
+and each directory's successes and mean fraction in target.
 """
 
 from __future__ import annotations
@@ -16,21 +16,14 @@ import collections
 import json
 from pathlib import Path
 
-import numpy as np
-
 from workbench.recipe import load_recipe
 from workbench.sim.scene import Scene
-from workbench.sim.tasks import task_regions
+from workbench.sim.tasks import pile_and_regions
 
 
 def pattern_of_seed(scene: Scene, recipe, seed: int) -> str:
     """The pattern ``make_task`` draws for ``seed`` (its random stream up to the target region)."""
-    rng = np.random.default_rng([seed, 7919])
-    x0, x1, y0, y1 = recipe.sim.workspace
-    m = min(recipe.task.start_margin, 0.5 * (x1 - x0), 0.5 * (y1 - y0))
-    scene.random_pile(rng, center_xy=np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)]))
-    pos, _ = scene.particle_states()
-    return task_regions(recipe.task, recipe.sim, rng, avoid_xy=pos[:, :2].mean(0))[0].name
+    return pile_and_regions(scene, recipe.task, seed)[3][0].name
 
 
 def main() -> None:

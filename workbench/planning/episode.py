@@ -191,7 +191,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
                      "cost_after": cost_after, "predicted_cost": float(plan.cost) if plan is not None else None,
                      "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
-                     "region_fractions": metrics["region_fractions"], "physics_issues": res.issues, "splat_psnr": m_fit.get("psnr_mean")}
+                     "region_fractions": metrics["region_fractions"], "physics_issues": res.issues,
+                     "splat_psnr": m_fit.get("psnr_mean")}
             if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
                 entry["plan_rounds"] = int(plan.timings.get("rounds", 1))
                 entry["plan_fallback"] = bool(plan.timings.get("fallback", 0))

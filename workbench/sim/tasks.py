@@ -255,18 +255,26 @@ def arrange_in_regions(regions: list[Region], n: int, size: float, rng: np.rando
     return np.asarray(pts)
 
 
+def pile_and_regions(scene: Scene, cfg: TaskConfig, seed: int):
+    """The first part of :func:`make_task`: the seed's random stream, the initial pile (placed in
+    the scene) and the target region(s). Returns (rng, init_pos, init_quat, regions); the rng is
+    left where make_task goes on drawing the target arrangement."""
+    rng = np.random.default_rng([seed, 7919])
+    x0, x1, y0, y1 = scene.cfg.workspace
+    m = min(cfg.start_margin, 0.5 * (x1 - x0), 0.5 * (y1 - y0))
+    scene.random_pile(rng, center_xy=np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)]))
+    init_pos, init_quat = scene.particle_states()
+    regions = task_regions(cfg, scene.cfg, rng, avoid_xy=init_pos[:, :2].mean(0))
+    return rng, init_pos, init_quat, regions
+
+
 def make_task(scene: Scene, cfg: TaskConfig, seed: int) -> TaskInstance:
     """Build the initial pile and the target (regions, arrangement, O_target) for a seed.
 
     The scene is left in the initial state. Deterministic for a given (recipe, seed).
     """
-    rng = np.random.default_rng([seed, 7919])
     sim = scene.cfg
-    x0, x1, y0, y1 = sim.workspace
-    m = min(cfg.start_margin, 0.5 * (x1 - x0), 0.5 * (y1 - y0))
-    scene.random_pile(rng, center_xy=np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)]))
-    init_pos, init_quat = scene.particle_states()
-    regions = task_regions(cfg, sim, rng, avoid_xy=init_pos[:, :2].mean(0))
+    rng, init_pos, init_quat, regions = pile_and_regions(scene, cfg, seed)
     size = sim.particle_size * (sim.particle_aspect if sim.particle_shape == "capsule" else 1.0)
     identity = np.tile([1.0, 0.0, 0.0, 0.0], (len(init_pos), 1))
     best = None
