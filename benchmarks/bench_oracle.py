@@ -1,7 +1,7 @@
 """A greedy simulator oracle: how far can this pusher get on a target with the planner's candidates?
 
-    python benchmarks/bench_oracle.py --task redistribute --set task.pattern=ring --seeds 2 6 \
-        [--candidates 32] [--max-pushes 20] [--recipe recipes/episode.toml] [--set ...] [--workers 2]
+    python benchmarks/bench_oracle.py --task redistribute --seeds 2 6 [--candidates 32] [--max-pushes 20]
+        [--mix 0.5 0.3 0.2] [--recipe recipes/episode.toml] [--set task.pattern=ring ...] [--workers 2]
 
 For each seed (task seed ``eval.seed_offset + s``, as `workbench eval` numbers them), at every step
 it draws ``--candidates`` pushes from the MPC's own initial sampler (``GradientMPC._sample_step``
@@ -28,19 +28,20 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import torch
 
-from workbench.errors import PushError
+from workbench.errors import ConfigError, PushError
 from workbench.planning.mpc import GradientMPC, _split_counts
 from workbench.recipe import load_recipe
 from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task, task_metrics
 
 
-def run_seed(recipe_path: str | None, overrides: list[str], seed: int, k: int, max_pushes: int) -> dict:
+def run_seed(recipe_path: str | None, overrides: list[str], seed: int, k: int, max_pushes: int,
+             mix: tuple[float, float, float] | None = None) -> dict:
     r = load_recipe(recipe_path, overrides)
     sim = r.sim
     sampler = GradientMPC(None, r.plan, sim.workspace, sim.max_push_length, sim.min_push_length,
                           sim.pusher_length, sim.pusher_thickness)
-    counts = _split_counts(k, r.plan.init_mix)  # the transfer / through-Gaussian / through-centroid kinds
+    counts = _split_counts(k, mix or r.plan.init_mix)  # the transfer / through-Gaussian / through-centroid kinds
     kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)])
     gen = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
@@ -91,10 +92,16 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--max-pushes", type=int, default=20)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--mix", type=float, nargs=3, default=None, help="shares of the three candidate kinds "
+                    "(default: the recipe's plan.init_mix)")
     args = ap.parse_args()
     overrides = ([f"task.name={args.task}"] if args.task else []) + args.overrides
-    load_recipe(args.recipe, overrides)  # fail early on a bad recipe
-    jobs = [(args.recipe, overrides, s, args.candidates, args.max_pushes) for s in args.seeds]
+    try:
+        load_recipe(args.recipe, overrides)  # fail early on a bad recipe
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    jobs = [(args.recipe, overrides, s, args.candidates, args.max_pushes, args.mix and tuple(args.mix))
+            for s in args.seeds]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run_seed, *zip(*jobs)))
     for res in results:

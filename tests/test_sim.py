@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from workbench.recipe import load_recipe
-from workbench.sim.config import Shape
+from workbench.sim.config import Shape, TaskConfig
 from workbench.sim.scene import Scene
 from workbench.sim.tasks import Region, TaskInstance, chamfer_np, make_task, task_metrics
 
@@ -102,16 +102,32 @@ def test_region_shapes():
 
 
 def test_region_distance_matches_geometry():
-    """Distance to a region: 0 inside, the exact geometric distance outside (to ~grid resolution)."""
+    """Distance to a region: 0 inside, the exact geometric distance outside."""
     ring = Region([Shape(kind="ring", radius=0.05, inner_radius=0.03)], np.array([0.5, 0.0]))
     pts = np.array([[0.54, 0.0], [0.5, 0.0], [0.57, 0.0], [0.5, -0.08], [0.5 + 0.06 / np.sqrt(2), 0.06 / np.sqrt(2)]])
     want = [0.0, 0.03, 0.02, 0.03, 0.01]
-    assert ring.distance(pts) == pytest.approx(want, abs=5e-4)
+    assert ring.distance(pts) == pytest.approx(want, abs=1e-12)
     a = Region([Shape(kind="disc", radius=0.02)], np.array([0.4, 0.0]))
     b = Region([Shape(kind="rect", size=(0.02, 0.04))], np.array([0.6, 0.0]))
     task = _toy_task([a, b], np.zeros((1, 3)))
     # nearest region wins: 3 cm from the disc edge / 1 cm from the rect's left side
-    assert task.distance(np.array([[0.45, 0.0], [0.58, 0.0], [0.6, 0.0]])) == pytest.approx([0.03, 0.01, 0.0], abs=5e-4)
+    assert task.distance(np.array([[0.45, 0.0], [0.58, 0.0], [0.6, 0.0]])) == pytest.approx([0.03, 0.01, 0.0], abs=1e-12)
+
+
+def test_region_distance_matches_brute_force_for_every_pattern():
+    """The analytic distance to each default pattern (ring, rotated rect, polyline band) equals the
+    distance to the nearest inside sample of a fine grid, to the grid's resolution."""
+    rng = np.random.default_rng(3)
+    for pat in TaskConfig().patterns:
+        reg = Region(pat.shapes, np.array([0.5, 0.0]), pat.name)
+        x0, x1, y0, y1 = reg.bbox()
+        h = 0.0004
+        g = np.stack(np.meshgrid(np.arange(x0 - h, x1 + 2 * h, h), np.arange(y0 - h, y1 + 2 * h, h)), -1).reshape(-1, 2)
+        ins = g[reg.contains(g)]
+        pts = np.stack([rng.uniform(x0 - 0.03, x1 + 0.03, 200), rng.uniform(y0 - 0.03, y1 + 0.03, 200)], 1)
+        want = np.sqrt(((pts[:, None] - ins[None]) ** 2).sum(-1)).min(1)
+        want[reg.contains(pts)] = 0.0
+        assert reg.distance(pts) == pytest.approx(want, abs=1.5 * h), pat.name  # <= h*sqrt(2) off
 
 
 @pytest.mark.parametrize("task", ["collect", "split", "redistribute"])

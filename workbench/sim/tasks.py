@@ -70,25 +70,11 @@ class Region:
             return mid
         return ins[np.argmin(np.linalg.norm(ins - mid, axis=1))]
 
-    def distance(self, xy: np.ndarray, resolution: float = 0.0005) -> np.ndarray:
-        """Table-plane distance (m) from each point to the region: 0 inside, else to the nearest
-        inside sample of a ``resolution`` grid over the bbox (exact to ~resolution / 2)."""
-        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))[:, :2]
-        out = np.zeros(len(xy))
-        outside = ~self.contains(xy)
-        if not outside.any():
-            return out
-        x0, x1, y0, y1 = self.bbox()
-        gx = np.arange(x0 - resolution, x1 + 2 * resolution, resolution)
-        gy = np.arange(y0 - resolution, y1 + 2 * resolution, resolution)
-        g = np.stack(np.meshgrid(gx, gy), -1).reshape(-1, 2)
-        ins = g[self.contains(g)]
-        if len(ins) == 0:
-            out[outside] = np.inf
-            return out
-        for i in np.flatnonzero(outside):
-            out[i] = float(np.sqrt(((ins - xy[i]) ** 2).sum(1).min()))
-        return out
+    def distance(self, xy: np.ndarray) -> np.ndarray:
+        """Table-plane distance (m) from each point to the region: 0 inside, else the exact
+        distance to the nearest of its shapes (:func:`shape_distance`)."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))[:, :2] - self.anchor
+        return np.min([shape_distance(s, xy) for s in self.shapes], axis=0)
 
     def outline(self, n: int = 96) -> list[np.ndarray]:
         """Closed table-plane outlines (list of (k,2) arrays) for drawing."""
@@ -124,6 +110,27 @@ def shape_contains(s: Shape, xy: np.ndarray) -> np.ndarray:
         t = np.clip(((p - a) @ ab) / max(ab @ ab, 1e-12), 0, 1)
         d = np.minimum(d, np.linalg.norm(p - (a + t[:, None] * ab), axis=1))
     return d <= s.width / 2
+
+
+def shape_distance(s: Shape, xy: np.ndarray) -> np.ndarray:
+    """Exact distance (m) from points (N, 2) in the shape's parent frame to the shape; 0 inside."""
+    p = xy - np.asarray(s.center)
+    if s.kind in ("disc", "ring"):
+        r = np.linalg.norm(p, axis=1)
+        d = r - s.radius
+        if s.kind == "ring":
+            d = np.maximum(d, s.inner_radius - r)
+        return np.maximum(d, 0.0)
+    if s.kind == "rect":
+        q = np.abs(p @ _rot(math.radians(s.angle_deg))) - np.asarray(s.size) / 2
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    pts = np.asarray(s.points, dtype=np.float64)
+    d = np.full(len(p), np.inf)
+    for a, b in zip(pts[:-1], pts[1:]):
+        ab = b - a
+        t = np.clip(((p - a) @ ab) / max(ab @ ab, 1e-12), 0, 1)
+        d = np.minimum(d, np.linalg.norm(p - (a + t[:, None] * ab), axis=1))
+    return np.maximum(d - s.width / 2, 0.0)
 
 
 def shape_bbox(s: Shape) -> tuple[np.ndarray, np.ndarray]:
