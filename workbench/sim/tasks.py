@@ -102,14 +102,18 @@ def shape_contains(s: Shape, xy: np.ndarray) -> np.ndarray:
     if s.kind == "rect":
         q = p @ _rot(math.radians(s.angle_deg))  # rotate into the rect frame
         return (np.abs(q[:, 0]) <= s.size[0] / 2) & (np.abs(q[:, 1]) <= s.size[1] / 2)
-    # polyline band
-    pts = np.asarray(s.points, dtype=np.float64)
+    return _polyline_distance(s.points, p) <= s.width / 2  # polyline band
+
+
+def _polyline_distance(points, p: np.ndarray) -> np.ndarray:
+    """Distance from points p (N, 2) to the polyline through ``points`` (its centre line)."""
+    pts = np.asarray(points, dtype=np.float64)
     d = np.full(len(p), np.inf)
     for a, b in zip(pts[:-1], pts[1:]):
         ab = b - a
         t = np.clip(((p - a) @ ab) / max(ab @ ab, 1e-12), 0, 1)
         d = np.minimum(d, np.linalg.norm(p - (a + t[:, None] * ab), axis=1))
-    return d <= s.width / 2
+    return d
 
 
 def shape_distance(s: Shape, xy: np.ndarray) -> np.ndarray:
@@ -124,13 +128,7 @@ def shape_distance(s: Shape, xy: np.ndarray) -> np.ndarray:
     if s.kind == "rect":
         q = np.abs(p @ _rot(math.radians(s.angle_deg))) - np.asarray(s.size) / 2
         return np.linalg.norm(np.maximum(q, 0.0), axis=1)
-    pts = np.asarray(s.points, dtype=np.float64)
-    d = np.full(len(p), np.inf)
-    for a, b in zip(pts[:-1], pts[1:]):
-        ab = b - a
-        t = np.clip(((p - a) @ ab) / max(ab @ ab, 1e-12), 0, 1)
-        d = np.minimum(d, np.linalg.norm(p - (a + t[:, None] * ab), axis=1))
-    return np.maximum(d - s.width / 2, 0.0)
+    return np.maximum(_polyline_distance(s.points, p) - s.width / 2, 0.0)
 
 
 def shape_bbox(s: Shape) -> tuple[np.ndarray, np.ndarray]:
