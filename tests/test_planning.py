@@ -333,6 +333,35 @@ def test_mpc_avoids_putting_the_pusher_down_on_material():
     assert r.cost < 0.05 * r.cost_now
 
 
+def test_length_penalty_charges_only_the_excess_and_shortens_long_pushes():
+    """Two pushes that the toy model maps to the same state (the long one starts further behind the
+    pile): without the penalty they score the same; with it the long one pays exactly
+    length_penalty * c(Z_0) * excess, and the gradient shortens it (moves its start forward)."""
+    z0 = pile(60, centre=(0.47, 0.0), radius=0.015, seed=4, dtype=torch.float64)
+    dyn = ToyPushDynamics()
+    short = torch.tensor([[[0.445, 0.0, 0.515, 0.0]]], dtype=torch.float64)  # 7 cm: under length_free
+    long_ = torch.tensor([[[0.375, 0.0, 0.515, 0.0]]], dtype=torch.float64)  # 14 cm
+    with torch.no_grad():
+        zt = dyn(z0, short[:, 0])
+    base = dict(landing_weight=0.0, leak_weight=0.0, coarse_scale=0.0)
+    off = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
+    on = GradientMPC(dyn, PlanConfig(length_penalty=0.2, length_free=0.08, **base), BOUNDS, MAX_LEN, MIN_LEN)
+    excess = float(on.length_excess(long_[:, 0])[0])
+    assert excess == pytest.approx((0.14 - 0.08) / (MAX_LEN - 0.08), rel=1e-6)
+    assert float(on.length_excess(short[:, 0])[0]) == 0.0
+    d_t = off.density(zt)[0]
+    c_now = float(off.cost(z0, d_t)[0])
+    with torch.no_grad():
+        s_off = [float(off.score(z0.repeat(1), u, d_t, c_now)[0]) for u in (short, long_)]
+        s_on = [float(on.score(z0.repeat(1), u, d_t, c_now)[0]) for u in (short, long_)]
+    assert s_off[1] == pytest.approx(s_off[0], abs=1e-6 * c_now)  # the same predicted state
+    assert s_on[0] == pytest.approx(s_off[0], abs=1e-12)  # no charge within length_free
+    assert s_on[1] - s_off[1] == pytest.approx(0.2 * c_now * excess, rel=1e-6)
+    u = long_.clone().requires_grad_(True)
+    on.score(z0.repeat(1), u, d_t, c_now).sum().backward()
+    assert float(u.grad[0, 0, 0]) == pytest.approx(-0.2 * c_now / (MAX_LEN - 0.08), rel=1e-3)
+
+
 def test_coarse_term_sees_material_far_from_the_target():
     """With a 12 mm density floor the fine cost is flat for a pile 20 cm from its target; the
     coarse term (coarse_scale = 4 cm) gives a gradient that moves the pile towards the target, and

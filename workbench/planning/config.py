@@ -101,6 +101,15 @@ class PlanConfig:
                           "cost of not pushing worse; 0 = off (the simulator pins such cubes into the table)")
     landing_margin: float = spec(0.006, ge=0.0, help="a Gaussian this close (m) to the put-down blade is under it")
     landing_count: float = spec(3.0, gt=0.0, help="Gaussians under the blade at which the landing penalty is full")
+    # -- how far the model is trusted
+    length_penalty: float = spec(
+        0.0, ge=0.0, help="> 0: a push longer than length_free is charged this fraction of the cost of not pushing, "
+                          "rising linearly to the full fraction at the maximum push length (summed over the steps). "
+                          "The model over-promises long pushes through placed material (trained on 4-12 cm pushes; "
+                          "pushes of 9-15 cm after the third were predicted to lower the cost by 13 % and raised it "
+                          "in half the redistribute trials), so a shorter push with the same prediction is preferred. "
+                          "0 = off")
+    length_free: float = spec(0.08, ge=0.0, help="pushes up to this long (m) pay no length penalty")
 
     def check(self) -> str | None:
         if sum(self.init_mix) + self.init_rebalance <= 0:

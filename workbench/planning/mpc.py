@@ -18,7 +18,9 @@ down on cubes pins them into the table -- physics the dynamics never saw in trai
 never lands on material). The objective therefore adds ``landing_weight * c(Z_0, Z_target) *
 landing(u)`` (:meth:`GradientMPC.landing`: the soft, opacity-weighted count of Gaussians under the
 put-down blade, saturated at ``landing_count``), so a landing push scores no better than not pushing
-at all and the gradient moves its start off the material. ``PlanResult.cost`` includes this term.
+at all and the gradient moves its start off the material. ``PlanResult.cost`` includes this term,
+and the optional length penalty (``length_penalty * c(Z_0) * excess length``, see
+:meth:`GradientMPC.length_excess`), which prefers a shorter push where the model's promise is equal.
 
 The dynamics is any callable ``f(z: Gaussians with num_scenes = K, u: (K, 4)) -> Gaussians`` that is
 differentiable in ``u``; :class:`ToyPushDynamics` is an analytic stand-in for tests and smoke runs.
@@ -358,9 +360,12 @@ class GradientMPC:
             mass0 = self.leak_mass(z0.scene(0) if z0.batch is not None else z0)
         z = z0
         pen = 0.0
+        lpen = 0.0
         for t in range(u.shape[1]):
             if c.landing_weight > 0:
                 pen = pen + self.landing(z, u[:, t])
+            if c.length_penalty > 0:
+                lpen = lpen + self.length_excess(u[:, t])
             if t == 0 and edges0 is not None:
                 z = self.dynamics(z, u[:, t], edges=edges0)
             else:
@@ -368,7 +373,18 @@ class GradientMPC:
         cost = self.cost(z, d_target, mass0)
         if c.landing_weight > 0:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
+        if c.length_penalty > 0:
+            cost = cost + c.length_penalty * max(cost_now, 1e-12) * lpen
         return cost
+
+    def length_excess(self, u: torch.Tensor) -> torch.Tensor:
+        """(K,) how far pushes u (K, 4) exceed ``cfg.length_free``, as a fraction of the way from it to
+        the maximum push length: 0 up to length_free, 1 at the maximum; differentiable in u."""
+        free = min(self.cfg.length_free, self.max_push_length)
+        span = max(self.max_push_length - free, 1e-6)
+        d = u[..., 2:] - u[..., :2]
+        L = torch.sqrt((d * d).sum(-1) + 1e-12)
+        return (L - free).clamp_min(0.0) / span
 
     def rollout(self, z: Gaussians, u: torch.Tensor) -> list[Gaussians]:
         """[Z_0, ..., Z_T] for batched Z_0 (num_scenes = K) and u (K, T, 4): T batched calls of f."""
