@@ -24,7 +24,9 @@ class PlanConfig:
              "through a random Gaussian in a random direction, through the pile centroid)",
     )
     retry_rounds: int = spec(0, ge=0, le=8, help="when no candidate is predicted better than not pushing, "
-                             "optimise up to this many more rounds of K fresh samples and keep the best of all")
+                             "optimise up to this many more rounds of K fresh samples and keep the best of all "
+                             "(such pushes raised the observed cost in 65 % of redistribute cases; "
+                             "recipes/episode.toml sets 2); 0 = off")
     init_rebalance: float = spec(
         0.0, ge=0.0, help="relative share (on init_mix's scale) of initial pushes from where the current density "
                           "most exceeds the target's to the target Gaussian where it falls most short, however "
@@ -108,7 +110,8 @@ class PlanConfig:
                           "The model over-promises long pushes through placed material (trained on 4-12 cm pushes; "
                           "pushes of 9-15 cm after the third were predicted to lower the cost by 13 % and raised it "
                           "in half the redistribute trials), so a shorter push with the same prediction is preferred. "
-                          "0 = off")
+                          "0.15 raised the ring's fraction in target (0.84 vs 0.74, redistribute seeds 0-39) but "
+                          "starved split of its long transfers between the discs, so it is off. 0 = off")
     length_free: float = spec(0.08, ge=0.0, help="pushes up to this long (m) pay no length penalty")
 
     def check(self) -> str | None:
