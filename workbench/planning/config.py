@@ -25,8 +25,9 @@ class PlanConfig:
     )
     retry_rounds: int = spec(0, ge=0, le=8, help="when no candidate is predicted better than not pushing, "
                              "optimise up to this many more rounds of K fresh samples and keep the best of all "
-                             "(such pushes raised the observed cost in 65 % of redistribute cases; 2 rounds: redistribute "
-                             "28/40 vs 24/40, split 5/9 vs 8/9, so only recipes/redistribute-tuned.toml sets it); 0 = off")
+                             "(such pushes raised the observed cost in 65 % of redistribute cases; 2 rounds: "
+                             "redistribute 28/40 vs 24/40, split 5/9 vs 8/9, so only "
+                             "recipes/redistribute-tuned.toml sets it); 0 = off")
     init_rebalance: float = spec(
         0.0, ge=0.0, help="relative share (on init_mix's scale) of initial pushes from where the current density "
                           "most exceeds the target's to the target Gaussian where it falls most short, however "
