@@ -109,8 +109,9 @@ class PlanConfig:
         0.0, ge=0.0, help="> 0: a push longer than length_free is charged this fraction of the cost of not pushing, "
                           "rising linearly to the full fraction at the maximum push length (summed over the steps). "
                           "The model over-promises long pushes through placed material (trained on 4-12 cm pushes; "
-                          "pushes of 9-15 cm after the third were predicted to lower the cost by 13 % and raised it "
-                          "in half the redistribute trials), so a shorter push with the same prediction is preferred. "
+                          "on redistribute, pushes of 9-15 cm after the third were predicted to lower the cost by "
+                          "7-12 % of it more than they did, and on the ring they raised it in 46-68 % of cases), so "
+                          "a shorter push with the same prediction is preferred. "
                           "0.15 raised the ring's fraction in target (0.84 vs 0.74, redistribute seeds 0-39) but "
                           "starved split of its long transfers between the discs, so it is off. 0 = off")
     length_free: float = spec(0.08, ge=0.0, help="pushes up to this long (m) pay no length penalty")
