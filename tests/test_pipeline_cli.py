@@ -91,7 +91,9 @@ def test_episode_smoke(pipeline):
     for k in ("task", "seed", "success", "fraction_in_target", "state_error", "steps", "wall_s", "plan_s", "checkpoint"):
         assert k in s
     assert s["task"] == "split" and 1 <= s["steps"] <= 2 and len(s["plan_s"]) == s["steps"]
-    assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])  # both off by default
+    # split has two target regions, so the retry rounds are off; the coarse fallback is off by default
+    assert s["plan"]["retry_rounds"] == 0
+    assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])
     assert s["regions"] == ["target_a", "target_b"] and len(s["region_fractions"]) == 2
     assert all(len(e["region_fractions"]) == 2 for e in s["log"])  # how the split went, push by push
     # every particle left outside is listed (none when all are in), farthest from the target first

@@ -568,12 +568,28 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
     assert mixed.sample_initial(z0, zt)[1] == ["transfer"] * 6 + ["rebalance"] * 6
 
 
+def test_retry_rounds_only_for_targets_of_few_regions():
+    """plan_config_for: the retry rounds run on one-region targets (collect, redistribute) and are
+    dropped for split's two discs; retry_max_regions = 0 keeps them everywhere."""
+    from workbench.planning.episode import plan_config_for
+
+    cfg = PlanConfig()
+    assert cfg.retry_rounds == 2 and cfg.retry_max_regions == 1
+    assert plan_config_for(cfg, 1) is cfg
+    two = plan_config_for(cfg, 2)
+    assert two.retry_rounds == 0 and two.num_samples == cfg.num_samples and cfg.retry_rounds == 2
+    always = PlanConfig(retry_max_regions=0)
+    assert plan_config_for(always, 2).retry_rounds == 2
+    assert plan_config_for(PlanConfig(retry_rounds=0), 1).retry_rounds == 0
+
+
 def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):
     """fallback_coarse_scale: when no candidate beats not pushing (at z0 == target none can), one
     more round on the cost plus the coarse term runs and its best is executed; the result reports that
     push's objective on the planner's own cost. A round that improves never falls back."""
     dyn, z0, zt, _ = toy_problem
-    base = dict(num_samples=4, num_iters=3, landing_weight=0.0, coarse_scale=0.0)  # the fallback's own coarse term
+    base = dict(num_samples=4, num_iters=3, landing_weight=0.0, coarse_scale=0.0,  # the fallback's own coarse term
+                retry_rounds=0)
     plain = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
     fb = GradientMPC(dyn, PlanConfig(**base, fallback_coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
     assert fb.fallback is not None and fb.fallback.coarse is not None and fb.coarse is None

@@ -23,11 +23,16 @@ class PlanConfig:
         help="relative shares of initial pushes: (stray material -> unfilled target, "
              "through a random Gaussian in a random direction, through the pile centroid)",
     )
-    retry_rounds: int = spec(0, ge=0, le=8, help="when no candidate is predicted better than not pushing, "
+    retry_rounds: int = spec(2, ge=0, le=8, help="when no candidate is predicted better than not pushing, "
                              "optimise up to this many more rounds of K fresh samples and keep the best of all "
-                             "(such pushes raised the observed cost in 65 % of redistribute cases; 2 rounds: "
-                             "redistribute 28/40 vs 24/40, split 5/9 vs 8/9, so only "
-                             "recipes/redistribute-tuned.toml sets it); 0 = off")
+                             "(such 'least bad' pushes raised the observed cost in 65 % of redistribute and 72 % "
+                             "of collect cases). Only for targets of at most retry_max_regions regions. "
+                             "Redistribute seeds 0-39: 28/40 vs 24/40 without; 0 = off")
+    retry_max_regions: int = spec(
+        1, ge=0, help="retry rounds run only when the task's target has at most this many regions (0 = always). "
+                      "On split (two discs) a push predicted slightly worse than not pushing is usually a "
+                      "transfer between the discs that helps (67 % lowered the observed cost), and retries "
+                      "replaced it with local touch-ups: split seeds 0-8, 5/9 with retries vs 8/9 without")
     init_rebalance: float = spec(
         0.0, ge=0.0, help="relative share (on init_mix's scale) of initial pushes from where the current density "
                           "most exceeds the target's to the target Gaussian where it falls most short, however "
