@@ -759,3 +759,21 @@ def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     d_t, d_p = m.density(zt)[0], plain.density(zt)[0]
     extra = lambda s: float(m.cost(s, d_t)[0] - plain.cost(s, d_p)[0])  # noqa: E731
     assert extra(far) > extra(balanced) + 0.1
+
+
+def test_eval_signature_holds_the_plan_the_episodes_run():
+    """Results are compared like with like through the recipe signature: on split (two regions) the
+    retry rounds do not run, so a recipe with them and one without are the same experiment; on
+    collect they differ."""
+    from workbench.evaluation.eval import _signature
+    from workbench.recipe import load_recipe
+    from workbench.sim.tasks import num_target_regions
+
+    def sig(task, *ov):
+        return _signature(load_recipe(overrides=[f"task.name={task}", *ov]))["plan"]
+
+    assert num_target_regions(load_recipe(overrides=["task.name=split"]).task) == 2
+    assert sig("split") == sig("split", "plan.retry_rounds=0")
+    assert sig("split")["retry_rounds"] == 0
+    assert sig("collect") != sig("collect", "plan.retry_rounds=0")
+    assert sig("split", "plan.retry_max_regions=0")["retry_rounds"] == 2

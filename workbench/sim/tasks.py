@@ -229,6 +229,12 @@ def task_regions(cfg: TaskConfig, sim: SimConfig, rng: np.random.Generator, avoi
     return [Region(pat.shapes, center, name)]
 
 
+def num_target_regions(cfg: TaskConfig) -> int:
+    """How many regions :func:`task_regions` makes for ``cfg`` without drawing them: two discs for
+    split, one region for collect and for every redistribute pattern."""
+    return 2 if cfg.name == "split" else 1
+
+
 def arrange_in_regions(regions: list[Region], n: int, size: float, rng: np.random.Generator, z0: float
                        ) -> np.ndarray:
     """Non-overlapping particle centres spread over the regions (split evenly by area)."""
