@@ -28,7 +28,7 @@ import torch
 
 from workbench.dynamics.train import load_checkpoint
 from workbench.perception.fitting import fit_frame
-from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push, plan_config_for
+from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push
 from workbench.planning.mpc import GradientMPC
 from workbench.recipe import load_recipe
 from workbench.sim.scene import Scene
@@ -60,8 +60,8 @@ def continue_trial(recipe, model, end_state, seed: int, pushes: int, plan_seed: 
         zt = fit(task.target_obs)
         scene.set_particle_states(*end_state)
         z = fit(scene.render())
-        planner = GradientMPC(model, plan_config_for(recipe.plan, len(task.regions)), sim.workspace, sim.max_push_length, sim.min_push_length,
-                              sim.pusher_length, sim.pusher_thickness)
+        planner = GradientMPC(model, recipe.plan.for_regions(len(task.regions)), sim.workspace, sim.max_push_length,
+                              sim.min_push_length, sim.pusher_length, sim.pusher_thickness)
         gen = torch.Generator().manual_seed(plan_seed)
         m = task_metrics(scene.particle_states()[0], task, recipe.task)
         plan_s, n = [], 0

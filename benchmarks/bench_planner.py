@@ -23,7 +23,7 @@ import torch
 
 from workbench.dynamics.train import load_checkpoint
 from workbench.perception.fitting import fit_frame
-from workbench.planning.episode import DEFAULT_CHECKPOINT, plan_config_for
+from workbench.planning.episode import DEFAULT_CHECKPOINT
 from workbench.planning.mpc import GradientMPC
 from workbench.recipe import load_recipe
 from workbench.sim.scene import Scene
@@ -56,15 +56,15 @@ def main() -> None:
             z0, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, recipe.splat, recipe.sim.workspace,
                               background=(bg.rgb, bg.depth))
         states.append((seed, z0, zt))
-        n_regions = len(task.regions)
+        n_regions = len(task.regions)  # the same for every seed of a task
     planners = []
     for name, ov in variants:
         r = load_recipe(overrides=[f"task.name={args.task}", *ov])
-        planners.append((name, GradientMPC(model, plan_config_for(r.plan, n_regions), r.sim.workspace, r.sim.max_push_length,
+        planners.append((name, GradientMPC(model, r.plan.for_regions(n_regions), r.sim.workspace, r.sim.max_push_length,
                                            r.sim.min_push_length, r.sim.pusher_length, r.sim.pusher_thickness)))
     r = load_recipe(overrides=[f"task.name={args.task}"])
-    trainable = GradientMPC(lambda z, u: model(z, u), plan_config_for(r.plan, n_regions), r.sim.workspace, r.sim.max_push_length,
-                            r.sim.min_push_length, r.sim.pusher_length, r.sim.pusher_thickness)
+    trainable = GradientMPC(lambda z, u: model(z, u), r.plan.for_regions(n_regions), r.sim.workspace,
+                            r.sim.max_push_length, r.sim.min_push_length, r.sim.pusher_length, r.sim.pusher_thickness)
     planners.append(("default, trainable weights, graph per step", trainable))
     times = {name: [] for name, _ in planners}
     parts = {name: [] for name, _ in planners}

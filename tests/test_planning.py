@@ -569,18 +569,16 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
 
 
 def test_retry_rounds_only_for_targets_of_few_regions():
-    """plan_config_for: the retry rounds run on one-region targets (collect, redistribute) and are
+    """PlanConfig.for_regions: the retry rounds run on one-region targets (collect, redistribute) and are
     dropped for split's two discs; retry_max_regions = 0 keeps them everywhere."""
-    from workbench.planning.episode import plan_config_for
-
     cfg = PlanConfig()
     assert cfg.retry_rounds == 2 and cfg.retry_max_regions == 1
-    assert plan_config_for(cfg, 1) is cfg
-    two = plan_config_for(cfg, 2)
+    assert cfg.for_regions(1) is cfg
+    two = cfg.for_regions(2)
     assert two.retry_rounds == 0 and two.num_samples == cfg.num_samples and cfg.retry_rounds == 2
     always = PlanConfig(retry_max_regions=0)
-    assert plan_config_for(always, 2).retry_rounds == 2
-    assert plan_config_for(PlanConfig(retry_rounds=0), 1).retry_rounds == 0
+    assert always.for_regions(2).retry_rounds == 2
+    assert PlanConfig(retry_rounds=0).for_regions(1).retry_rounds == 0
 
 
 def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):

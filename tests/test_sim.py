@@ -164,3 +164,18 @@ def test_other_particle_shapes_survive_pushes(shape):
             assert not [i for i in res.issues if "table" in i], res.issues
         pos = sc.particle_states()[0]
         assert pos[:, 2].min() > 0.0 and pos[:, 2].max() < 0.05
+
+
+@pytest.mark.parametrize("name", ["collect", "split", "redistribute"])
+def test_num_target_regions_matches_the_drawn_regions(name):
+    """num_target_regions (used where no task is drawn, e.g. the evaluation's recipe signature) says
+    how many regions task_regions draws, for every task and every redistribute pattern."""
+    from workbench.sim.tasks import num_target_regions, task_regions
+
+    r = load_recipe(overrides=[f"task.name={name}"])
+    patterns = [p.name for p in r.task.patterns] if name == "redistribute" else [r.task.pattern]
+    for pat in patterns:
+        cfg = load_recipe(overrides=[f"task.name={name}", f"task.pattern={pat}"]).task
+        for seed in range(3):
+            regions = task_regions(cfg, r.sim, np.random.default_rng(seed))
+            assert len(regions) == num_target_regions(cfg)

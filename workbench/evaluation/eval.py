@@ -136,12 +136,11 @@ def _rewrite_trials(path: Path, records: list[dict]) -> None:
 
 def _signature(recipe) -> dict:
     """The parts of a recipe that change what a trial does (not where it is written or how fast)."""
-    from workbench.planning.episode import plan_config_for
     from workbench.sim.tasks import num_target_regions
 
     d = recipe_to_dict(recipe)
     # the [plan] the episodes run with: retry rounds that do not apply to this task's target are not part of it
-    d["plan"] = recipe_to_dict(plan_config_for(recipe.plan, num_target_regions(recipe.task)))
+    d["plan"] = recipe_to_dict(recipe.plan.for_regions(num_target_regions(recipe.task)))
     return {
         "sim": d["sim"],
         "cameras": d["cameras"],

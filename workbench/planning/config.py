@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
@@ -120,6 +121,13 @@ class PlanConfig:
                           "0.15 raised the ring's fraction in target (0.84 vs 0.74, redistribute seeds 0-39) but "
                           "starved split of its long transfers between the discs, so it is off. 0 = off")
     length_free: float = spec(0.08, ge=0.0, help="pushes up to this long (m) pay no length penalty")
+
+    def for_regions(self, num_regions: int) -> "PlanConfig":
+        """This section as the planner runs it on a target of ``num_regions`` regions: the retry rounds
+        are dropped when there are more than ``retry_max_regions`` (> 0) of them."""
+        if self.retry_rounds and 0 < self.retry_max_regions < num_regions:
+            return dataclasses.replace(self, retry_rounds=0)
+        return self
 
     def check(self) -> str | None:
         if sum(self.init_mix) + self.init_rebalance <= 0:

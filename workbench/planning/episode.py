@@ -10,7 +10,6 @@ fraction_in_target, state_error, steps, wall_s, plan_s`` (per step) and the chec
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import time
@@ -49,14 +48,6 @@ def clip_push(u: np.ndarray, sim) -> np.ndarray:
     if np.linalg.norm(end - s) < sim.min_push_length:  # hit a wall: push the other way
         end = np.clip(s - sim.min_push_length * 1.01 * e, lo, hi)
     return np.concatenate([s, end])
-
-
-def plan_config_for(pcfg, num_regions: int):
-    """The [plan] section as the planner runs it on a target of ``num_regions`` regions: retry rounds
-    are dropped when there are more than ``retry_max_regions`` (> 0) of them."""
-    if pcfg.retry_rounds and 0 < pcfg.retry_max_regions < num_regions:
-        return dataclasses.replace(pcfg, retry_rounds=0)
-    return pcfg
 
 
 def _outside_report(pos: np.ndarray, task, z) -> list[dict]:
@@ -119,7 +110,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background)
         timings["splat_s"].append(time.perf_counter() - t0)
 
-        pcfg = plan_config_for(pcfg, len(task.regions))
+        pcfg = pcfg.for_regions(len(task.regions))
         # one density field / query set for the planner and the logged costs
         planner = GradientMPC(model, pcfg, bounds, sim.max_push_length, sim.min_push_length,
                               sim.pusher_length, sim.pusher_thickness)
