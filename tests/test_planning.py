@@ -266,7 +266,8 @@ def test_mpc_recovers_a_known_push(toy_problem):
 
     # the hidden push starts inside the pile, which the toy model allows: no landing penalty here;
     # the paper's cost (no leak term), whose optimum is c = 0 -- with the leak term see below
-    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0, leak_weight=0.0, coarse_scale=0.0)
+    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0, leak_weight=0.0, coarse_scale=0.0,
+                     candidate_groups=1)
     mpc = GradientMPC(counted, cfg, BOUNDS, MAX_LEN, MIN_LEN)
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     K, N, T = 16, 20, 1
@@ -487,6 +488,59 @@ def test_leak_term_sees_material_just_outside_the_target():
     off = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_tp = plain.density(zt)[0]
     assert float(off.cost(moved(0.55), d_tp)[0]) == float(density_cost(plain.field(moved(0.55)), d_tp)[0])
+
+
+def test_candidate_groups_split_the_batch_and_keep_the_maths(toy_problem):
+    """K candidates in candidate_groups batches: one call of f per batch and step, on worker threads
+    when allowed; the threads do not change the plan by a bit, and one batch of K gives the same
+    plan up to float rounding (the candidates never interact)."""
+    import threading
+
+    dyn, z0, zt, _ = toy_problem
+    calls, lock = [], threading.Lock()
+
+    def counted(z, u):
+        with lock:
+            calls.append((z.num_scenes, threading.current_thread().name))
+        return dyn(z, u)
+
+    def plan(**kw):
+        calls.clear()
+        cfg = PlanConfig(num_samples=7, num_iters=4, landing_weight=0.0, **kw)
+        return GradientMPC(counted, cfg, BOUNDS, MAX_LEN, MIN_LEN).plan(z0, zt, torch.Generator().manual_seed(3))
+
+    side = plan(candidate_groups=2, group_threads=2)
+    sizes = sorted({n for n, _ in calls})
+    assert sizes == [1, 3, 4] and sum(n for n, _ in calls) == 7 * 5 + 1  # batches of 4 and 3, (N + 1) calls each
+    assert {name for n, name in calls if n > 1} and all(name.startswith("plan") for n, name in calls if n > 1)
+    serial = plan(candidate_groups=2, group_threads=1)
+    assert all(name == threading.current_thread().name for _, name in calls)
+    assert torch.equal(side.cost_history, serial.cost_history) and torch.equal(side.final_actions, serial.final_actions)
+    assert torch.equal(side.actions, serial.actions) and side.best_index == serial.best_index
+    one = plan(candidate_groups=1)
+    assert sorted({n for n, _ in calls}) == [1, 7]
+    assert side.cost_history.shape == one.cost_history.shape == (5, 7)
+    assert torch.allclose(side.cost_history, one.cost_history, rtol=1e-5, atol=1e-9)
+    assert torch.allclose(side.final_actions, one.final_actions, atol=1e-6)
+    many = plan(candidate_groups=64)  # more groups than candidates: one candidate per batch
+    assert many.cost_history.shape == (5, 7) and torch.allclose(many.final_actions, one.final_actions, atol=1e-6)
+
+
+def test_group_threads_follow_the_cpu_share():
+    from workbench.threads import available_cpus, cpu_share, set_cpu_share
+
+    mpc = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    try:
+        set_cpu_share(1)
+        assert cpu_share() == 1 and mpc.group_threads(2) == 1
+        set_cpu_share(None)
+        assert cpu_share() == available_cpus() and mpc.group_threads(2) == min(2, available_cpus())
+        assert mpc.group_threads(1) == 1
+        fixed = GradientMPC(ToyPushDynamics(), PlanConfig(group_threads=3), BOUNDS, MAX_LEN, MIN_LEN)
+        set_cpu_share(1)
+        assert fixed.group_threads(2) == 2 and fixed.group_threads(8) == 3  # an explicit count is taken as given
+    finally:
+        set_cpu_share(None)
 
 
 def test_planning_freezes_model_parameters_and_keeps_the_gradient():
@@ -775,3 +829,6 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("split")["retry_rounds"] == 0
     assert sig("collect") != sig("collect", "plan.retry_rounds=0")
     assert sig("split", "plan.retry_max_regions=0")["retry_rounds"] == 2
+    # the candidate batches are part of the experiment (float rounding), the threads that run them are not
+    assert sig("split") != sig("split", "plan.candidate_groups=1")
+    assert sig("split") == sig("split", "plan.group_threads=1") and "group_threads" not in sig("split")

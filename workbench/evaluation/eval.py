@@ -28,8 +28,10 @@ streams: an evaluation pile could only repeat a training pile if a collection ha
 recipe in ``recipes/`` comes anywhere near (collection seeds 0 and 1, at most a few hundred episodes).
 
 Trials run in this process (``workers = 1``) or in a spawn :class:`ProcessPoolExecutor` with one
-torch thread per worker. Results are identical either way: each trial builds a fresh simulator
-and depends only on the recipe, the checkpoint and its seed.
+torch thread per worker, each told its share of the CPUs (``cpus // workers``) so that the
+planner's candidate batches (``plan.candidate_groups``) run one after another instead of crowding
+the other workers. Results are identical either way: each trial builds a fresh simulator and
+depends only on the recipe, the checkpoint and its seed.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
+from workbench.threads import available_cpus
 
 TRIALS_FILE = "trials.jsonl"
 SUMMARY_FILE = "summary.json"
@@ -141,6 +144,7 @@ def _signature(recipe) -> dict:
     d = recipe_to_dict(recipe)
     # the [plan] the episodes run with: retry rounds that do not apply to this task's target are not part of it
     d["plan"] = recipe_to_dict(recipe.plan.for_regions(num_target_regions(recipe.task)))
+    d["plan"].pop("group_threads", None)  # where the candidate batches run never changes a result
     return {
         "sim": d["sim"],
         "cameras": d["cameras"],
@@ -194,10 +198,13 @@ def _check_resumable(out: Path, recipe, records: list[dict], ckpt_id) -> None:
 # ---------------------------------------------------------------------------- one trial
 
 
-def _init_worker() -> None:
+def _init_worker(cpu_share: int) -> None:
     import torch
 
+    from workbench.threads import set_cpu_share
+
     torch.set_num_threads(1)
+    set_cpu_share(cpu_share)  # the planner's candidate batches then share the CPUs with the other workers
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops the pool
 
 
@@ -378,8 +385,9 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
             for i, s in todo:
                 finished(run_trial(text, i, s, rec_path(i, s)))
         else:
-            ex = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=get_context("spawn"),
-                                     initializer=_init_worker)
+            nproc = min(workers, len(todo))
+            ex = ProcessPoolExecutor(max_workers=nproc, mp_context=get_context("spawn"), initializer=_init_worker,
+                                     initargs=(max(1, available_cpus() // nproc),))
             futs = [ex.submit(run_trial, text, i, s, rec_path(i, s)) for i, s in todo]
             try:
                 for f in as_completed(futs):

@@ -101,6 +101,16 @@ class PlanConfig:
     leak_level: float = spec(0.05, gt=0.0, lt=1.0, help="fraction of the target's sharp peak density below which "
                              "a leak-grid point is outside the target")
 
+    candidate_groups: int = spec(
+        2, ge=1, le=64, help="the K candidates are optimised as this many independent batches (K split evenly), "
+                             "run side by side on up to group_threads threads. Every candidate's maths is the same; "
+                             "the batch size changes float rounding only (~1e-8 m in the model's outputs). Idle "
+                             "2-core machine, split seed 0: 2 batches on 2 threads took 1.41 s against 2.14 s for "
+                             "one batch of 16 on one thread. 1 = one batch (the planner before 2026-12-16)")
+    group_threads: int = spec(
+        0, ge=0, le=64, help="threads that run the candidate batches: 0 = one per batch, at most the CPUs this "
+                             "process may keep busy (workbench eval gives each worker cpus // workers). The "
+                             "threads never change the result, only how fast it comes")
     threads: int = spec(1, ge=0, le=64, help="torch intra-op threads while planning (0 = leave as is). With the "
                         "passive OpenMP waiting that workbench sets, 1 thread is faster than 2 (2.2 s vs 2.7 s "
                         "per plan, idle 2-core machine) and does not stall next to other processes")

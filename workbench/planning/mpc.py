@@ -5,7 +5,10 @@ all K out together through the dynamics f (one *batched* call per horizon step: 
 are the K scenes of one batched :class:`Gaussians`), scores c(Z_T, Z_target) with the density-field
 cost of :mod:`workbench.planning.density` (by default plus the *leak term*: the material of Z_0
 not predicted inside the target's sharp support, see ``PlanConfig.leak_weight``), and takes N Adam
-steps on every sequence at once; the best (sequence, iterate) seen is returned.
+steps on every sequence at once; the best (sequence, iterate) seen is returned. The K candidates
+are split into ``candidate_groups`` such batches (2 by default), optimised side by side on threads
+where the process has the CPUs for it: the candidates never interact, so this only changes float
+rounding, and a 2-core machine plans in about two thirds of the time.
 
 Pushes are ``u = (x0, y0, x1, y1)`` in metres and are optimised directly in those units (so an
 Adam step moves an end point by about ``lr`` metres), with a projection onto the simulator's limits
@@ -31,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable
@@ -42,7 +46,7 @@ from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
 from workbench.planning.density import (Bounds, GridDensityField, density_cost, grid_box_mean, leak_cost,
                                        outside_weights)
-from workbench.threads import torch_threads
+from workbench.threads import cpu_share, torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
 
@@ -552,10 +556,32 @@ class GradientMPC:
         with torch.no_grad():
             return build(zK)
 
+    def group_threads(self, groups: int) -> int:
+        """Threads that run ``groups`` candidate batches: ``cfg.group_threads``, or (0) one per batch,
+        at most :func:`~workbench.threads.cpu_share`."""
+        n = self.cfg.group_threads or cpu_share()
+        return max(1, min(n, groups))
+
     def _optimise(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float):
-        """N projected Adam steps on K sequences u0 (K, T, 4) together. Returns the cost history
-        (N + 1, K), each candidate's best cost, the iterate it came from, its sequence, and the
-        last iterates."""
+        """N projected Adam steps on K sequences u0 (K, T, 4), as ``cfg.candidate_groups`` independent
+        batches (side by side on :meth:`group_threads` threads; every candidate's maths is the same,
+        and the result does not depend on the threads). Returns the cost history (N + 1, K), each
+        candidate's best cost, the iterate it came from, its sequence, and the last iterates."""
+        chunks = [ch for ch in torch.tensor_split(u0, min(self.cfg.candidate_groups, len(u0))) if len(ch)]
+        if len(chunks) <= 1:
+            return self._optimise_batch(z0, u0, d_target, cost_now)
+        n_threads = self.group_threads(len(chunks))
+        if n_threads == 1:
+            parts = [self._optimise_batch(z0, ch, d_target, cost_now) for ch in chunks]
+        else:
+            # torch releases the GIL inside its kernels and runs each thread's backward on that thread
+            with ThreadPoolExecutor(n_threads, thread_name_prefix="plan") as ex:
+                parts = list(ex.map(lambda ch: self._optimise_batch(z0, ch, d_target, cost_now), chunks))
+        hist, best_cost, best_iter, best_u, u = zip(*parts)
+        return torch.cat(hist, 1), torch.cat(best_cost), torch.cat(best_iter), torch.cat(best_u), torch.cat(u)
+
+    def _optimise_batch(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float):
+        """:meth:`_optimise` on one batch: N projected Adam steps on all of u0 (K', T, 4) together."""
         c = self.cfg
         K, N = u0.shape[0], c.num_iters
         u = u0.clone().requires_grad_(True)
