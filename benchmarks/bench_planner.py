@@ -6,12 +6,14 @@
 For each seed it builds the task in the simulator and fits the start and target frames exactly as
 ``workbench episode`` does, then times ``GradientMPC.plan`` with the shipped checkpoint under the
 default [plan] recipe and under each ``--set`` variant (every variant on the same states, the same
-process, interleaved), plus the default recipe run the way the planner ran before 2026-12-15: the
+process, interleaved; by default: the K candidates as one batch, the planner before 2026-12-16; the
+two batches run one after the other; a 4-sigma fine field), plus the default recipe run the way the
+planner ran before 2026-12-15 (but in the default's batches): the
 model's weights trainable (autograd then also builds the weight gradients) and the graph of Z_0
 rebuilt at every forward pass (a plain callable cannot take the prebuilt one). It prints the
 median plan time per setting, its split (initial samples / Adam steps / chosen rollout) and the
-ratio to the first setting. Run it on an idle machine: the planner uses ``plan.threads`` (1) torch
-thread.
+ratio to the first setting. Run it on an idle machine: the planner runs its ``plan.candidate_groups``
+(2) batches on as many threads, each with ``plan.threads`` (1) torch thread.
 """
 
 from __future__ import annotations
@@ -37,10 +39,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--set", dest="sets", action="append", default=None,
                     help="a planner variant: one or more comma-separated section.field=value overrides "
-                         "(default variants: plan.init_rebalance=0.25, plan.coarse_scale=0.04, plan.num_iters=15)")
+                         "(default variants: plan.candidate_groups=1, plan.group_threads=1, "
+                         "plan.density_cutoff_sigmas=4)")
     args = ap.parse_args()
-    sets = args.sets if args.sets is not None else ["plan.init_rebalance=0.25", "plan.coarse_scale=0.04",
-                                                    "plan.num_iters=15"]
+    sets = args.sets if args.sets is not None else ["plan.candidate_groups=1", "plan.group_threads=1",
+                                                    "plan.density_cutoff_sigmas=4"]
     variants = [("default", [])] + [(s, s.split(",")) for s in sets]
     model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
     model.eval()
@@ -78,7 +81,8 @@ def main() -> None:
                 parts[name].append(res.timings)
     c = planners[0][1].cfg
     print(f"task {args.task}, seeds {args.seeds}, {args.repeats} plans per seed and setting; "
-          f"K={c.num_samples} N={c.num_iters} T={c.horizon}, {c.threads} torch thread(s)")
+          f"K={c.num_samples} N={c.num_iters} T={c.horizon} in {c.candidate_groups} batch(es) on "
+          f"{planners[0][1].group_threads(c.candidate_groups)} thread(s), {c.threads} torch thread(s) each")
     base = statistics.median(times[planners[0][0]])
     for name, _ in planners:
         med = statistics.median(times[name])

@@ -69,7 +69,7 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
     assert r.plan.leak_weight > 0  # the current default: the leak term is on
     p = save_resolved(r, tmp_path)
     data = tomllib.loads(p.read_text())
-    assert data["schema"] == SCHEMA_VERSION >= 2
+    assert data["schema"] == SCHEMA_VERSION >= 3
     assert load_recipe(p) == r and recipe_from_toml_text(p.read_text()) == r
 
     # a schema-1 output (written before the leak term existed) ran without it
@@ -81,6 +81,15 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
     old.write_text(tomli_w.dumps(data))
     assert load_recipe(old).plan.leak_weight == 0.0
     assert recipe_from_toml_text(old.read_text()).plan.leak_weight == 0.0
+    # schema 1 and 2 outputs planned with the K candidates as one batch, and retries (if any) on every target
+    del data["plan"]["candidate_groups"], data["plan"]["retry_max_regions"]
+    for v in (1, 2):
+        data["schema"] = v
+        old.write_text(tomli_w.dumps(data))
+        got = load_recipe(old).plan
+        assert (got.candidate_groups, got.retry_max_regions) == (1, 0) and r.plan.candidate_groups == 2
+    data["schema"] = 1
+    old.write_text(tomli_w.dumps(data))
     # an explicit value in an old file is kept; a hand-written recipe (no schema) gets today's default
     data["plan"]["leak_weight"] = 0.5
     old.write_text(tomli_w.dumps(data))

@@ -36,7 +36,7 @@ from workbench.sim.config import CameraConfig, CollectConfig, SimConfig, TaskCon
 
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Layout version of the resolved configs that :func:`save_resolved` writes. Bump it whenever a new
 field's default is not what older outputs did, and add the step to :data:`MIGRATIONS`."""
 
@@ -46,7 +46,16 @@ def _v1_to_v2(data: dict) -> None:
     data.setdefault("plan", {}).setdefault("leak_weight", 0.0)
 
 
-MIGRATIONS = {1: _v1_to_v2}
+def _v2_to_v3(data: dict) -> None:
+    # schema 3 optimises the planner's K candidates as 2 batches (float rounding differs from one batch);
+    # every output before it ran them as one. Its retry rounds ran on every target unless the config says
+    # otherwise (retry_max_regions came with the rounds' default of 2, unstamped, on 2026-12-16)
+    plan = data.setdefault("plan", {})
+    plan.setdefault("candidate_groups", 1)
+    plan.setdefault("retry_max_regions", 0)
+
+
+MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3}
 """``MIGRATIONS[v]`` turns a resolved config of schema v into one of schema v + 1 (in place)."""
 
 

@@ -145,6 +145,7 @@ def _signature(recipe) -> dict:
     # the [plan] the episodes run with: retry rounds that do not apply to this task's target are not part of it
     d["plan"] = recipe_to_dict(recipe.plan.for_regions(num_target_regions(recipe.task)))
     d["plan"].pop("group_threads", None)  # where the candidate batches run never changes a result
+    d["plan"].pop("retry_max_regions", None)  # for_regions has applied it: retry_rounds holds its effect
     return {
         "sim": d["sim"],
         "cameras": d["cameras"],
