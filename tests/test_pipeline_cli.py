@@ -93,6 +93,10 @@ def test_episode_smoke(pipeline):
     assert s["task"] == "split" and 1 <= s["steps"] <= 2 and len(s["plan_s"]) == s["steps"]
     # split has two target regions, so the retry rounds are off; the coarse fallback is off by default
     assert s["plan"]["retry_rounds"] == 0
+    # the K candidates as two batches, on as many threads as this machine gives the process (at most 2)
+    from workbench.threads import available_cpus
+
+    assert s["plan"]["batches"] == 2 and s["plan"]["batch_threads"] == min(2, available_cpus())
     assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])
     assert s["regions"] == ["target_a", "target_b"] and len(s["region_fractions"]) == 2
     assert all(len(e["region_fractions"]) == 2 for e in s["log"])  # how the split went, push by push

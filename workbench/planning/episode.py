@@ -225,7 +225,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "sim_s": timings["sim_s"],
             "checkpoint": ckpt_id,
             "plan": {"K": pcfg.num_samples, "N": pcfg.num_iters, "T": pcfg.horizon, "lr": pcfg.lr,
-                     "retry_rounds": pcfg.retry_rounds},
+                     "retry_rounds": pcfg.retry_rounds, "batches": min(pcfg.candidate_groups, pcfg.num_samples),
+                     # threads that ran the batches (the plan_s above depend on it, the pushes do not)
+                     "batch_threads": planner.group_threads(min(pcfg.candidate_groups, pcfg.num_samples))},
             "log": steps_log,
         }
         if rec:
