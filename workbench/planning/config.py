@@ -105,8 +105,9 @@ class PlanConfig:
         2, ge=1, le=64, help="the K candidates are optimised as this many independent batches (K split evenly), "
                              "run side by side on up to group_threads threads. Every candidate's maths is the same; "
                              "the batch size changes float rounding only (~1e-8 m in the model's outputs). Idle "
-                             "2-core machine, split seed 0: 2 batches on 2 threads took 1.41 s against 2.14 s for "
-                             "one batch of 16 on one thread. 1 = one batch (the planner before 2026-12-16)")
+                             "2-core machine: demo median replanning 1.59 s with 2 batches on 2 threads against "
+                             "2.38 s for one batch of 16 (same hour, same pushes). 1 = one batch (the planner "
+                             "before 2026-12-16)")
     group_threads: int = spec(
         0, ge=0, le=64, help="threads that run the candidate batches: 0 = one per batch, at most the CPUs this "
                              "process may keep busy (workbench eval gives each worker cpus // workers). The "
