@@ -31,6 +31,7 @@ from workbench.data import rgbd
 from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
 from workbench.recipe import recipe_from_toml_text, recipe_to_toml, save_resolved
+from workbench.threads import available_cpus
 
 FORMAT = "gs-mpc-gs"
 
@@ -121,7 +122,7 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
         _postfix(bar, metas)
         write_manifest(out, src, ds.episodes)
 
-    threads = 0 if cfg.workers <= 1 else max(1, (os.cpu_count() or 1) // cfg.workers)
+    threads = 0 if cfg.workers <= 1 else max(1, available_cpus() // cfg.workers)
     try:
         run_jobs(splat_episode, [(text, str(src), n, threads) for n in todo], cfg.workers, done)
     finally:
