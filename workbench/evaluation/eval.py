@@ -54,7 +54,7 @@ from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
-from workbench.threads import available_cpus
+from workbench.threads import available_cpus, set_cpu_share
 
 TRIALS_FILE = "trials.jsonl"
 SUMMARY_FILE = "summary.json"
@@ -201,8 +201,6 @@ def _check_resumable(out: Path, recipe, records: list[dict], ckpt_id) -> None:
 
 def _init_worker(cpu_share: int) -> None:
     import torch
-
-    from workbench.threads import set_cpu_share
 
     torch.set_num_threads(1)
     set_cpu_share(cpu_share)  # the planner's candidate batches then share the CPUs with the other workers

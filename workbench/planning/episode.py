@@ -208,6 +208,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             far = ", ".join(f"{o['distance'] * 1000:.1f}" for o in outside[:8])
             print(f"outside the target: {len(outside)} particle(s), {far}{' ...' if len(outside) > 8 else ''} mm "
                   f"from it", flush=True)
+        batches = planner.num_batches(pcfg.num_samples)
         summary = {
             "task": tcfg.name,
             "seed": tcfg.seed,
@@ -225,9 +226,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "sim_s": timings["sim_s"],
             "checkpoint": ckpt_id,
             "plan": {"K": pcfg.num_samples, "N": pcfg.num_iters, "T": pcfg.horizon, "lr": pcfg.lr,
-                     "retry_rounds": pcfg.retry_rounds, "batches": min(pcfg.candidate_groups, pcfg.num_samples),
+                     "retry_rounds": pcfg.retry_rounds, "batches": batches,
                      # threads that ran the batches (the plan_s above depend on it, the pushes do not)
-                     "batch_threads": planner.group_threads(min(pcfg.candidate_groups, pcfg.num_samples))},
+                     "batch_threads": planner.group_threads(batches)},
             "log": steps_log,
         }
         if rec:

@@ -556,6 +556,10 @@ class GradientMPC:
         with torch.no_grad():
             return build(zK)
 
+    def num_batches(self, k: int) -> int:
+        """How many batches ``k`` candidates are optimised in: ``cfg.candidate_groups``, at most one per candidate."""
+        return max(1, min(self.cfg.candidate_groups, k))
+
     def group_threads(self, groups: int) -> int:
         """Threads that run ``groups`` candidate batches: ``cfg.group_threads``, or (0) one per batch,
         at most :func:`~workbench.threads.cpu_share`."""
@@ -567,7 +571,7 @@ class GradientMPC:
         batches (side by side on :meth:`group_threads` threads; every candidate's maths is the same,
         and the result does not depend on the threads). Returns the cost history (N + 1, K), each
         candidate's best cost, the iterate it came from, its sequence, and the last iterates."""
-        chunks = [ch for ch in torch.tensor_split(u0, min(self.cfg.candidate_groups, len(u0))) if len(ch)]
+        chunks = [ch for ch in torch.tensor_split(u0, self.num_batches(len(u0))) if len(ch)]
         if len(chunks) <= 1:
             return self._optimise_batch(z0, u0, d_target, cost_now)
         n_threads = self.group_threads(len(chunks))
