@@ -179,3 +179,52 @@ def test_num_target_regions_matches_the_drawn_regions(name):
         for seed in range(3):
             regions = task_regions(cfg, r.sim, np.random.default_rng(seed))
             assert len(regions) == num_target_regions(cfg)
+
+
+def test_oracle_score_is_zero_exactly_at_success():
+    from workbench.sim.tasks import oracle_score
+
+    a = Region([Shape(kind="disc", radius=0.02)], np.array([0.4, 0.0]))
+    b = Region([Shape(kind="disc", radius=0.02)], np.array([0.6, 0.0]))
+    cfg = load_recipe(overrides=["task.name=split"]).task
+    target = np.array([[0.4, 0.0, 0.005], [0.6, 0.0, 0.005]])
+    task = _toy_task([a, b], target)
+    assert oracle_score(target, task, cfg) == 0.0
+    # one particle 3 cm right of disc a (1 cm outside it): mean distance 0.005 + 0.01 * 1/2, and
+    # region b now holds none of the two (shortfall 0.3 of split_min_fraction)
+    p = np.array([[0.4, 0.0, 0.005], [0.43, 0.0, 0.005]])
+    assert oracle_score(p, task, cfg) == pytest.approx(0.005 + 0.005 + 0.1 * 0.3)
+    # closer is better
+    q = np.array([[0.4, 0.0, 0.005], [0.425, 0.0, 0.005]])
+    assert oracle_score(q, task, cfg) < oracle_score(p, task, cfg)
+
+
+def test_oracle_select_keeps_the_best_true_outcome_and_restores_exactly():
+    """oracle_select tries each push on a snapshot: the scene ends in the state the best push produces
+    when executed directly from the same start, and the other tries leave no trace."""
+    from workbench.planning.episode import oracle_select
+    from workbench.sim.tasks import oracle_score
+
+    r = load_recipe(overrides=["sim.num_particles=6", "task.name=collect"])
+    goal = Region([Shape(kind="disc", radius=0.03)], np.array([0.56, 0.0]))
+    with Scene(r.sim, r.cameras) as sc:
+        sc.spawn_particles(np.array([[0.48 + 0.012 * i, 0.0, 0.005] for i in range(6)]),
+                           np.tile([1.0, 0, 0, 0], (6, 1)), np.full((6, 3), 0.6))
+        sc.settle()
+        start_pos, start_quat = sc.particle_states()
+        task = TaskInstance("collect", 0, [goal], start_pos, start_quat, start_pos, start_quat, None)
+        away = np.array([0.60, 0.06, 0.48, 0.06])  # sweeps empty table: nothing moves
+        toward = np.array([0.44, 0.0, 0.52, 0.0])  # pushes the row into the disc
+        for order in ([away, toward], [toward, away]):  # the best try first or last
+            sc.set_particle_states(start_pos, start_quat)
+            k, res, scores = oracle_select(sc, np.stack(order), task, r.task)
+            pos, _ = sc.particle_states()
+            best = 0 if order[0] is toward else 1
+            assert k == best and scores[best] < scores[1 - best] and not res.issues
+            assert oracle_score(pos, task, r.task) == pytest.approx(scores[best])
+            assert scores[1 - best] == pytest.approx(oracle_score(start_pos, task, r.task), abs=1e-3)
+            # the same push executed directly from the same start gives the same end state
+            sc.set_particle_states(start_pos, start_quat)
+            sc.push(toward)
+            direct, _ = sc.particle_states()
+            assert np.abs(direct - pos).max() < 1e-3

@@ -58,7 +58,8 @@ from workbench.threads import available_cpus, set_cpu_share
 
 TRIALS_FILE = "trials.jsonl"
 SUMMARY_FILE = "summary.json"
-POLICIES = ("mpc", "random", "heuristic")
+POLICIES = ("mpc", "random", "heuristic", "oracle")
+PLANNING_POLICIES = ("mpc", "oracle")  # the ones that load a checkpoint and run [plan]
 
 
 # ---------------------------------------------------------------------------- paths and seeds
@@ -152,7 +153,7 @@ def _signature(recipe) -> dict:
         "task": {k: v for k, v in d["task"].items() if k != "seed"},
         "splat": _splat_signature(d),
         # the baselines do not plan: their trials do not depend on [plan]
-        "plan": d["plan"] if d["episode"]["policy"] == "mpc" else None,
+        "plan": d["plan"] if d["episode"]["policy"] in PLANNING_POLICIES else None,
         "episode": {k: v for k, v in d["episode"].items() if k != "summary"},
         "eval": {"seed_offset": d["eval"]["seed_offset"]},
     }
@@ -297,7 +298,7 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
 
 def _resolve_checkpoint(checkpoint, policy: str) -> tuple[str, str | None, dict]:
     """(path recorded in config.toml, checkpoint id, model config) — loaded once to fail early."""
-    if policy != "mpc":
+    if policy not in PLANNING_POLICIES:
         return "", None, {}
     from workbench.dynamics.train import load_checkpoint
     from workbench.planning.episode import DEFAULT_CHECKPOINT, checkpoint_id

@@ -153,7 +153,9 @@ class EpisodeConfig:
     max_pushes: int = spec(20, ge=1, help="stop after this many pushes (or on success); Ravens and Dyn-Res "
                            "allow 20. With 10: success 0.45 / 0.10 / 0.15 instead of 0.75 / 0.35 / 0.35 "
                            "(collect / split / redistribute, seeds 0-19, without the leak term)")
-    policy: Literal["mpc", "random", "heuristic"] = spec(
-        "mpc", help="mpc = gradient MPC with the GNN; random / heuristic = baselines without a model")
+    policy: Literal["mpc", "random", "heuristic", "oracle"] = spec(
+        "mpc", help="mpc = gradient MPC with the GNN; random / heuristic = baselines without a model; oracle = "
+                    "a diagnostic: the MPC's choice and its K final candidates are each tried in the simulator "
+                    "and the best true outcome is kept (reads the true state: an upper bound, not a method)")
     checkpoint: str = spec("", help="'' = the checkpoint shipped with the package")
     summary: str = spec("", help="write the summary JSON here")

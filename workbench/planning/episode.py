@@ -64,11 +64,43 @@ def _outside_report(pos: np.ndarray, task, z) -> list[dict]:
     return [{"particle": int(idx[i]), "distance": float(dist[i]), "nearest_gaussian": float(seen[i])} for i in order]
 
 
+def oracle_select(scene, candidates: np.ndarray, task, tcfg) -> tuple[int, "object", list[float]]:
+    """Try every candidate push on a snapshot of ``scene`` and keep the one whose true outcome has the
+    lowest :func:`~workbench.sim.tasks.oracle_score` (a push that raises a physics issue ranks after every
+    clean one). Leaves the scene in that outcome; returns (its index, its PushResult, every score)."""
+    from workbench.sim.tasks import oracle_score
+
+    t0 = scene.sim_time
+    base = scene.save_state()
+    best = None  # (score, index, result, state id)
+    scores: list[float] = []
+    try:
+        for k, u in enumerate(candidates):
+            scene.restore_state(base, t0)
+            res = scene.push(u)
+            pos, _ = scene.particle_states()
+            sc = oracle_score(pos, task, tcfg) + (1.0 if res.issues else 0.0)
+            scores.append(sc)
+            if best is None or sc < best[0]:
+                if best is not None:
+                    scene.drop_state(best[3])
+                best = (sc, k, res, scene.save_state())
+        scene.restore_state(best[3], t0 + best[2].sim_seconds)
+    finally:
+        scene.drop_state(base)
+        if best is not None:
+            scene.drop_state(best[3])
+    return best[1], best[2], scores
+
+
 def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, progress: bool = True,
                 policy: str = "mpc") -> dict:
     """Run one closed-loop episode for ``recipe.task`` (name, seed); returns the summary dict.
 
-    ``policy``: ``mpc`` (the method), ``random`` or ``heuristic`` (baselines, no model needed).
+    ``policy``: ``mpc`` (the method), ``random`` or ``heuristic`` (baselines, no model needed), or
+    ``oracle`` (a diagnostic, not a method: the MPC plans as usual, then its chosen push and its K final
+    candidates are each tried in the simulator itself and the one with the best true outcome is kept;
+    an upper bound of what the planner's proposals allow with perfect foresight of one push).
     """
     from workbench.dynamics.train import load_checkpoint
     from workbench.perception.fitting import fit_frame
@@ -84,7 +116,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     sim, tcfg, pcfg, ecfg = recipe.sim, recipe.task, recipe.plan, recipe.episode
     ckpt_id = None
     model = None
-    if policy == "mpc":
+    if policy in ("mpc", "oracle"):
         ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not ckpt.is_file():
             raise DataError(f"the checkpoint shipped with the package is missing: {ckpt}")
@@ -176,8 +208,16 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                     rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
                 rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
             t0 = time.perf_counter()
+            oracle = None
             try:
-                res = scene.push(u)
+                if policy == "oracle":  # the MPC's choice first, then its K final candidates
+                    cands = [u] + [clip_push(c, sim) for c in plan.final_actions[:, 0].detach().numpy()]
+                    k, res, scores = oracle_select(scene, np.asarray(cands), task, tcfg)
+                    u = cands[k]
+                    oracle = {"index": k, "score": scores[k], "mpc_score": scores[0],
+                              "mpc_rank": int(np.sum(np.asarray(scores) < scores[0]))}
+                else:
+                    res = scene.push(u)
             except PushError as e:  # the planner clips, so this means a bug: report it, do not crash
                 steps_log.append({"step": step, "push": u.tolist(), "error": str(e)})
                 break
@@ -197,6 +237,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
                 entry["plan_rounds"] = int(plan.timings.get("rounds", 1))
                 entry["plan_fallback"] = bool(plan.timings.get("fallback", 0))
+            if oracle is not None:  # which candidate the simulator preferred, and where the MPC's choice ranked
+                entry["oracle"] = oracle
             steps_log.append(entry)
             if rec:
                 rec.set_time(push=step)

@@ -164,6 +164,20 @@ class Scene:
             pos[i], quat[i] = p, xyzw_to_wxyz(np.asarray(q))
         return pos, quat
 
+    def save_state(self) -> int:
+        """Snapshot the whole physics state in memory (bodies, velocities, contacts); returns its id for
+        :meth:`restore_state`. Used by the oracle policy to try pushes and take one back."""
+        return int(self.client.saveState())
+
+    def restore_state(self, state_id: int, sim_time: float | None = None) -> None:
+        """Put the physics back to a :meth:`save_state` snapshot (``sim_time``: the clock to go with it)."""
+        self.client.restoreState(stateId=state_id)
+        if sim_time is not None:
+            self.sim_time = sim_time
+
+    def drop_state(self, state_id: int) -> None:
+        self.client.removeState(state_id)
+
     def max_particle_speed(self) -> float:
         c = self.client
         if not self.particles:

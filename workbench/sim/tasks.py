@@ -312,6 +312,22 @@ def chamfer_np(a: np.ndarray, b: np.ndarray) -> float:
     return float(d.min(1).mean() + d.min(0).mean())
 
 
+def oracle_score(positions: np.ndarray, task: TaskInstance, cfg: TaskConfig) -> float:
+    """How far a *true* state is from success, in metres (0 = every particle inside and, for split,
+    every region filled): the mean distance of the particle centres to the target, plus 1 cm times
+    the fraction of particles outside it, plus for split 10 cm per unit of each region's shortfall
+    below ``split_min_fraction``. The score of the oracle policy, which reads the simulator's state;
+    the planner never sees it."""
+    xy = np.asarray(positions, dtype=np.float64)[:, :2]
+    if len(xy) == 0:
+        return 0.0
+    dist = task.distance(xy)
+    score = float(dist.mean()) + 0.01 * float((dist > 0).mean())
+    if cfg.name == "split":
+        score += 0.1 * sum(max(0.0, cfg.split_min_fraction - float(r.contains(xy).mean())) for r in task.regions)
+    return score
+
+
 def task_metrics(positions: np.ndarray, task: TaskInstance, cfg: TaskConfig) -> dict:
     per_region = [r.contains(positions[:, :2]) for r in task.regions]
     inside = np.any(per_region, axis=0)
