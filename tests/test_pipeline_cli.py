@@ -148,6 +148,19 @@ def test_baseline_episode(pipeline, policy):
     assert s["policy"] == policy and s["checkpoint"] is None
 
 
+def test_oracle_episode(pipeline):
+    """The oracle diagnostic plans with the checkpoint, tries the MPC's choice and the K final candidates
+    in the simulator, and logs which one it kept and where the MPC's choice ranked."""
+    root = pipeline["root"]
+    out = root / "oracle.json"
+    run_cli("episode", "--task", "collect", "--seed", 1, "--policy", "oracle", "--checkpoint", root / "runA",
+            *TINY, *SPLAT_TINY, *PLAN_TINY, "--set", "episode.max_pushes=1", "--summary", out)
+    s = json.loads(out.read_text())
+    assert s["policy"] == "oracle" and s["checkpoint"].startswith("runA-") and s["steps"] == 1
+    o = s["log"][0]["oracle"]
+    assert 0 <= o["index"] <= 3 and 0 <= o["mpc_rank"] <= 3 and o["score"] <= o["mpc_score"]
+
+
 def test_bad_inputs(pipeline, tmp_path):
     p = run_cli("episode", "--task", "fold", check=False)
     assert p.returncode == 2 and "task.name" in p.stderr and "Traceback" not in p.stderr
