@@ -622,6 +622,35 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
     assert mixed.sample_initial(z0, zt)[1] == ["transfer"] * 6 + ["rebalance"] * 6
 
 
+def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian():
+    """init_nudge: one stray Gaussian 2 cm right of a target disc (every other Gaussian on the target):
+    every nudge push starts 1.2-2 cm behind the stray one on the far side, at most 3 cm off along the
+    blade, points at the nearest target Gaussian and ends ~9 mm short of it (the blade face and half a
+    cube ahead of the blade's centre line deliver the cube there); a zero share draws none."""
+    zt = pile(40, centre=(0.5, 0.0), radius=0.02, seed=1)
+    stray = torch.tensor([[0.54, 0.0, 0.005]])
+    z0 = Gaussians(**{k: torch.cat([getattr(zt, k), getattr(zt, k)[:1]]) for k in
+                      ("means", "quats", "scales", "opacities", "colors")})
+    z0.means = torch.cat([zt.means, stray])
+    cfg = PlanConfig(num_samples=8, init_mix=(0.0, 0.0, 0.0), init_nudge=1.0, init_jitter=0.0)
+    mpc = GradientMPC(ToyPushDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    u, kinds = mpc.sample_initial(z0, zt, torch.Generator().manual_seed(0))
+    assert kinds == ["nudge"] * 8 and pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
+    start, end = u[:, 0, :2].double(), u[:, 0, 2:].double()
+    a = stray[0, :2].double()
+    j = torch.cdist(stray[:, :2], zt.means[:, :2]).argmin()
+    b = zt.means[j, :2].double()
+    dn = (b - a) / (b - a).norm()
+    side = torch.stack([-dn[1], dn[0]])
+    back, off = ((a - start) @ dn), ((start - a) @ side)
+    assert ((back > 0.012 - 1e-6) & (back < 0.02 + 1e-6)).all() and (off.abs() <= 0.03 + 1e-6).all()
+    d = end - start
+    assert torch.allclose(d / d.norm(dim=1, keepdim=True), dn.expand(8, 2), atol=1e-5)
+    assert torch.allclose((end - a) @ dn, ((b - a).norm() - 0.009).expand(8), atol=1e-5)
+    none = GradientMPC(ToyPushDynamics(), PlanConfig(num_samples=8), BOUNDS, MAX_LEN, MIN_LEN)
+    assert "nudge" not in none.sample_initial(z0, zt)[1]
+
+
 def test_retry_rounds_only_for_targets_of_few_regions():
     """PlanConfig.for_regions: the retry rounds run on one-region targets (collect, redistribute) and are
     dropped for split's two discs; retry_max_regions = 0 keeps them everywhere."""

@@ -39,6 +39,11 @@ class PlanConfig:
                           "most exceeds the target's to the target Gaussian where it falls most short, however "
                           "far apart: moves material between target regions (split, redistribute), which "
                           "nearby-target 'stray' pushes never do")
+    init_nudge: float = spec(
+        0.0, ge=0.0, help="relative share (on init_mix's scale) of short 'nudge' pushes: the blade put down 1.2-2 cm "
+                          "behind a stray Gaussian (farther than 5 mm from every target Gaussian), at a random "
+                          "offset along its length, carrying it onto the nearest target Gaussian (the end game: "
+                          "the last cubes just outside a region)")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "
@@ -141,7 +146,7 @@ class PlanConfig:
         return self
 
     def check(self) -> str | None:
-        if sum(self.init_mix) + self.init_rebalance <= 0:
+        if sum(self.init_mix) + self.init_rebalance + self.init_nudge <= 0:
             return "init_mix needs a positive share"
         if not self.query_heights:
             return "query_heights needs at least one height"

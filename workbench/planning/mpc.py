@@ -51,7 +51,7 @@ from workbench.threads import cpu_share, torch_threads
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
 
 LIMIT_MARGIN = 1e-5  # metres: projected pushes stay this far inside the simulator's limits
-INIT_KINDS = ("transfer", "through_gaussian", "through_centroid", "rebalance")
+INIT_KINDS = ("transfer", "through_gaussian", "through_centroid", "rebalance", "nudge")
 
 
 # ---------------------------------------------------------------------------- limits
@@ -409,7 +409,7 @@ class GradientMPC:
         """
         c = self.cfg
         K, T = c.num_samples, c.horizon
-        counts = _split_counts(K, (*c.init_mix, c.init_rebalance))
+        counts = _split_counts(K, (*c.init_mix, c.init_rebalance, c.init_nudge))
         kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)]).to(z0.device)
         u = z0.means.new_zeros(K, T, 4)
         z = z0.repeat(K)
@@ -518,8 +518,27 @@ class GradientMPC:
             dr = torch.where(dist > 1e-6, dv / dist.clamp_min(1e-9), rand_dir)
             u_r = torch.cat([a - app * dr, b], 1)
 
+        # nudge: a short push that carries a stray Gaussian onto the nearest target Gaussian
+        u_n = u_c
+        if len(tgt) and bool((kinds == 4).any()):
+            d_all = torch.cdist(xy, tgt[None].expand(K, -1, -1))  # (K, N, Nt)
+            d_near, j_near = d_all.min(2)
+            a_i = pick((d_near - 0.005).clamp_min(0) * wm)
+            a = xy[rows, a_i]
+            b = tgt[j_near[rows, a_i]]
+            dv = b - a
+            dist = dv.norm(dim=1, keepdim=True)
+            dn = torch.where(dist > 1e-6, dv / dist.clamp_min(1e-9), rand_dir)
+            side = torch.stack([-dn[:, 1], dn[:, 0]], 1)
+            back = 0.012 + 0.008 * rnd(K)
+            off = (2 * rnd(K) - 1) * 0.3 * self.pusher_length
+            s = a - back[:, None] * dn + off[:, None] * side
+            # the blade's face and half a cube lie ~9 mm ahead of its centre line
+            L = (back + dist[:, 0] - 0.009).clamp_min(lmin)
+            u_n = torch.cat([s, s + L[:, None] * dn], 1)
+
         u = torch.where((kinds == 0)[:, None], u_t, torch.where((kinds == 1)[:, None], u_g,
-                        torch.where((kinds == 2)[:, None], u_c, u_r)))
+                        torch.where((kinds == 2)[:, None], u_c, torch.where((kinds == 3)[:, None], u_r, u_n))))
         if c.init_jitter > 0:
             u = u + c.init_jitter * nrm(K, 4)
         return u
