@@ -35,9 +35,10 @@ from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task, task_metrics
 
 
-def replay(recipe, trial: dict):
+def replay(recipe, trial: dict, after_push=None):
     """The scene and task after the trial's logged pushes. The episode's renders are repeated in its
-    order: without them the replay does not reproduce the logged end state."""
+    order: without them the replay does not reproduce the logged end state. ``after_push(scene, task)``
+    is called after every push (e.g. to trace the state)."""
     scene = Scene(recipe.sim, recipe.cameras)
     task = make_task(scene, recipe.task, trial["seed"])
     scene.render_background()
@@ -45,6 +46,8 @@ def replay(recipe, trial: dict):
     for e in trial["log"]:
         scene.push(np.asarray(e["push"], dtype=np.float64))
         scene.render()
+        if after_push is not None:
+            after_push(scene, task)
     return scene, task
 
 

@@ -1,0 +1,167 @@
+"""Why the ring fails: where its cubes end up, whether its end states can be finished, and what the model says.
+
+    python benchmarks/bench_ring.py results/main/mpc-redistribute [--seeds 1000014 1000008 ...]
+        [--finish-steps 6] [--rank] [--checkpoint CKPT]
+
+For every failed *ring* trial of a `workbench eval` result directory (or the given seeds), the
+logged pushes are replayed in the simulator (bit-identical to the log: bench_endgame's replay), and
+it prints
+
+* **trace** -- after every push, the cubes in the hole (inside the inner radius) and beyond the band;
+* **finish** -- a scripted finisher that reads the true state: each step, for every cube outside the
+  band, six short radial pushes (out of the hole, or in from beyond; the blade put down 1.2 or 2 cm
+  behind the cube, centred on it or 3 cm to either side, long enough to leave the cube 7 mm inside
+  the edge it crosses) are each tried in the simulator and the best true outcome
+  (:func:`workbench.sim.tasks.oracle_score`) is kept, up to ``--finish-steps`` steps. It knows the
+  ring's geometry, so it is an existence proof that the end state can be finished with this pusher,
+  not a policy;
+* with ``--rank``, at the end state: how the planner ranks the finisher's first-step candidates. The
+  model's predicted cost (without the landing penalty), the planner's own cost on a fit of each
+  candidate's true outcome, and the true score; Spearman rank correlations between them, and how many
+  candidates the landing penalty saturates. This says whether the cost or the model is what cannot
+  see the finishing pushes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_endgame import replay  # noqa: E402
+
+from workbench.dynamics.train import load_checkpoint  # noqa: E402
+from workbench.perception.fitting import fit_frame  # noqa: E402
+from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push, oracle_select  # noqa: E402
+from workbench.planning.mpc import GradientMPC  # noqa: E402
+from workbench.recipe import load_recipe  # noqa: E402
+from workbench.sim.tasks import oracle_score, task_metrics  # noqa: E402
+
+
+def ring_of(task):
+    (shape,) = task.regions[0].shapes
+    return task.regions[0].anchor + np.asarray(shape.center), shape.inner_radius, shape.radius
+
+
+def counts(pos, centre, r_in, r_out) -> tuple[int, int]:
+    rr = np.linalg.norm(pos[:, :2] - centre, axis=1)
+    return int((rr < r_in).sum()), int((rr > r_out).sum())
+
+
+def finisher_candidates(pos, centre, r_in, r_out, sim) -> np.ndarray:
+    rr = np.linalg.norm(pos[:, :2] - centre, axis=1)
+    cands = []
+    for i in np.flatnonzero((rr < r_in) | (rr > r_out)):
+        e = (pos[i, :2] - centre) / max(rr[i], 1e-9)
+        side = np.array([-e[1], e[0]])
+        sgn, goal = (1.0, r_in + 0.007) if rr[i] < r_in else (-1.0, r_out - 0.007)
+        for off in (0.0, 0.03, -0.03):
+            for back in (0.012, 0.02):
+                s = pos[i, :2] - sgn * back * e + off * side
+                # the blade's face and half a cube lie ~9 mm ahead of its centre line
+                length = max(abs(goal - rr[i]) + back - 0.009, sim.min_push_length)
+                cands.append(clip_push(np.concatenate([s, s + sgn * length * e]), sim))
+    return np.asarray(cands).reshape(-1, 4)
+
+
+def spearman(a, b) -> float:
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def rank_report(recipe, model, scene, task, cands) -> str:
+    """The finisher's candidates at the current state: model prediction vs planner cost of the fitted
+    true outcome vs the true score. Leaves the scene as it found it."""
+    sim = recipe.sim
+    bg = scene.render_background()
+    fit = lambda o, init=None: fit_frame(o.rgb, o.depth, scene.cameras, recipe.splat, sim.workspace,  # noqa: E731
+                                         background=(bg.rgb, bg.depth), init=init)[0]
+    zt, z = fit(task.target_obs), fit(scene.render())
+    pl = GradientMPC(model, recipe.plan.for_regions(1), sim.workspace, sim.max_push_length, sim.min_push_length,
+                     sim.pusher_length, sim.pusher_thickness)
+    u = torch.tensor(cands, dtype=torch.float32)[:, None]
+    with torch.no_grad():
+        d_t = pl.density(zt)[0]
+        now = float(pl.cost(z, d_t)[0])
+        land = pl.landing(z.repeat(len(u)), u[:, 0]).numpy()
+        pred = pl.score(z.repeat(len(u)), u, d_t, now).numpy() - pl.cfg.landing_weight * now * land
+    base, t0 = scene.save_state(), scene.sim_time
+    seen, true = [], []
+    for c in cands:
+        scene.restore_state(base, t0)
+        res = scene.push(c)
+        z_seen = fit(scene.render(), init=z)  # the fit needs autograd; the cost does not
+        with torch.no_grad():
+            seen.append(float(pl.cost(z_seen, d_t)[0]))
+        true.append(oracle_score(scene.particle_states()[0], task, recipe.task) + (1.0 if res.issues else 0.0))
+    scene.restore_state(base, t0)
+    scene.drop_state(base)
+    seen, true = np.asarray(seen), np.asarray(true)
+    return (f"rank: {len(cands)} candidates, cost now {now:.2f}; better than not pushing: predicted "
+            f"{int((pred < now).sum())}, observed {int((seen < now).sum())}; landing penalty saturated "
+            f"{int((land > 0.99).sum())}; {int(sum(t >= 1 for t in true))} raise a physics issue; Spearman "
+            f"(predicted, true) {spearman(pred, true):+.2f}, (observed cost, true) {spearman(seen, true):+.2f}, "
+            f"(predicted, observed cost) {spearman(pred, seen):+.2f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("results", type=Path)
+    ap.add_argument("--seeds", type=int, nargs="*", default=None, help="these trials (default: every failed ring)")
+    ap.add_argument("--finish-steps", type=int, default=6)
+    ap.add_argument("--rank", action="store_true", help="also rank the finisher's first candidates by the model")
+    ap.add_argument("--checkpoint", default=None, help="the model for --rank (default: the shipped one)")
+    args = ap.parse_args()
+    trials = [json.loads(x) for x in (args.results / "trials.jsonl").read_text().splitlines() if x.strip()]
+    if args.seeds:
+        picked = [t for t in trials if t["seed"] in set(args.seeds)]
+    else:
+        picked = [t for t in trials if t.get("regions") == ["ring"] and not t["success"] and "error" not in t]
+    model = None
+    if args.rank:
+        model, _ = load_checkpoint(Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT)
+        model.eval()
+    finished = 0
+    for t in picked:
+        r = load_recipe(args.results / "config.toml")
+        r.task.seed = t["seed"]
+        trace = []
+        scene, task = replay(r, t, lambda sc, tk: trace.append(counts(sc.particle_states()[0], *ring_of(tk))))
+        try:
+            centre, r_in, r_out = ring_of(task)
+            pos = scene.particle_states()[0]
+            m = task_metrics(pos, task, r.task)
+            same = abs(m["state_error"] - t["state_error"]) < 1e-9
+            print(f"seed {t['seed']}: replay {'matches the log' if same else 'DIFFERS from the log'}; end: in target "
+                  f"{m['fraction_in_target']:.2f}; hole / beyond after each push: "
+                  + " ".join(f"{h}/{b}" for h, b in trace), flush=True)
+            if args.rank:
+                print("  " + rank_report(r, model, scene, task, finisher_candidates(pos, centre, r_in, r_out, r.sim)),
+                      flush=True)
+            steps = []
+            for _ in range(args.finish_steps):
+                if m["success"]:
+                    break
+                cands = finisher_candidates(pos, centre, r_in, r_out, r.sim)
+                if not len(cands):
+                    break
+                oracle_select(scene, cands, task, r.task)
+                pos = scene.particle_states()[0]
+                m = task_metrics(pos, task, r.task)
+                steps.append(f"{m['fraction_in_target']:.2f} ({'/'.join(map(str, counts(pos, centre, r_in, r_out)))})")
+            finished += m["success"]
+            print(f"  finisher: {'SUCCESS' if m['success'] else 'not finished'} after {len(steps)} push(es): "
+                  f"{' -> '.join(steps)}", flush=True)
+        finally:
+            scene.close()
+    print(f"{finished}/{len(picked)} ring end states finished by the scripted finisher "
+          f"(up to {args.finish_steps} pushes)")
+
+
+if __name__ == "__main__":
+    main()
