@@ -81,7 +81,8 @@ def continue_trial(recipe, model, end_state, seed: int, pushes: int, plan_seed: 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("results", type=Path, help="a result directory of workbench eval (trials.jsonl, config.toml)")
+    ap.add_argument("results", type=Path, nargs="?", default=Path("results/main/mpc-split"),
+                    help="a result directory of workbench eval (trials.jsonl, config.toml); default: the split row")
     ap.add_argument("--pushes", type=int, default=5, help="extra pushes per trial at most")
     ap.add_argument("--max-distance", type=float, default=0.01,
                     help="near miss: every left-out particle within this distance (m) of the target")

@@ -28,7 +28,9 @@ def pattern_of_seed(scene: Scene, recipe, seed: int) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("results", type=Path, nargs="+", help="result directories of `workbench eval` (redistribute)")
+    ap.add_argument("results", type=Path, nargs="*",
+                    default=[Path("results/main/mpc-redistribute"), Path("results/main/heuristic-redistribute")],
+                    help="result directories of `workbench eval` (redistribute); default: the MPC and heuristic rows")
     args = ap.parse_args()
     runs = {}
     for d in args.results:

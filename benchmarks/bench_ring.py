@@ -111,7 +111,8 @@ def rank_report(recipe, model, scene, task, cands) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("results", type=Path)
+    ap.add_argument("results", type=Path, nargs="?", default=Path("results/main/mpc-redistribute"),
+                    help="a redistribute result directory of workbench eval (default: the main row)")
     ap.add_argument("--seeds", type=int, nargs="*", default=None, help="these trials (default: every failed ring)")
     ap.add_argument("--finish-steps", type=int, default=6)
     ap.add_argument("--rank", action="store_true", help="also rank the finisher's first candidates by the model")
