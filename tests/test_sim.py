@@ -228,3 +228,25 @@ def test_oracle_select_keeps_the_best_true_outcome_and_restores_exactly():
             sc.push(toward)
             direct, _ = sc.particle_states()
             assert np.abs(direct - pos).max() < 1e-3
+
+
+def test_collect_landing_fraction_lets_the_pusher_land_on_material():
+    """collect.landing_fraction: 0 (the default) never puts the pusher down on material and draws the
+    same pushes as before the option existed; 1 lets some pushes start on the pile."""
+    from workbench.sim.collect import footprint_hits, sample_push
+
+    sim = load_recipe().sim
+    rng = np.random.default_rng(0)
+    pile = np.concatenate([rng.uniform([0.45, -0.05], [0.55, 0.05], (60, 2)), np.full((60, 1), 0.005)], 1)
+
+    def draws(frac, n=40, seed=1):
+        g = np.random.default_rng(seed)
+        return [sample_push(g, pile, sim, 0.9, (0.0, 0.01), (0.02, 0.06), frac) for _ in range(n)]
+
+    def lands(u):
+        d = (u[2:] - u[:2]) / np.linalg.norm(u[2:] - u[:2])
+        return footprint_hits(u[:2], d, pile, sim)
+
+    never, legacy = draws(0.0), [sample_push(np.random.default_rng(1), pile, sim, 0.9, (0.0, 0.01), (0.02, 0.06))]
+    assert not any(lands(u) for u in never) and np.array_equal(never[0], legacy[0])
+    assert sum(lands(u) for u in draws(1.0)) >= 10

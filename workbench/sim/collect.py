@@ -24,8 +24,11 @@ from workbench.sim.config import SimConfig
 
 
 def sample_push(rng: np.random.Generator, positions: np.ndarray, sim: SimConfig, touch_fraction: float,
-                approach: tuple[float, float], length: tuple[float, float]) -> np.ndarray:
-    """A random push, mostly through the material, always inside the workspace and length limits."""
+                approach: tuple[float, float], length: tuple[float, float], landing_fraction: float = 0.0
+                ) -> np.ndarray:
+    """A random push, mostly through the material, always inside the workspace and length limits. With
+    probability ``landing_fraction`` the pusher may be put down on material."""
+    may_land = landing_fraction > 0 and rng.uniform() < landing_fraction
     x0, x1, y0, y1 = sim.workspace
     lo = np.array([x0, y0])
     hi = np.array([x1, y1])
@@ -42,7 +45,7 @@ def sample_push(rng: np.random.Generator, positions: np.ndarray, sim: SimConfig,
             start = rng.uniform(lo, hi)
         if np.any(start < lo) or np.any(start > hi):
             continue
-        if footprint_hits(start, d, positions, sim):
+        if not may_land and footprint_hits(start, d, positions, sim):
             continue  # a person would not put the pusher down on top of the material
         # shorten the push so that it ends inside the workspace
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -95,7 +98,7 @@ def collect_episode(recipe_toml: str, index: int) -> dict:
         pushes, results, issues = [], [], []
         for t in range(cfg.steps):
             u = sample_push(rng, frames["particle_pos"][-1], recipe.sim, cfg.touch_fraction, cfg.approach_distance,
-                            cfg.push_length)
+                            cfg.push_length, cfg.landing_fraction)
             res = scene.push(u)
             pushes.append(u)
             issues += [f"step {t}: {m}" for m in res.issues]

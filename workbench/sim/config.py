@@ -152,3 +152,6 @@ class CollectConfig:
     touch_fraction: float = spec(0.9, ge=0.0, le=1.0, help="fraction of pushes aimed through the pile")
     approach_distance: tuple[float, float] = spec((0.02, 0.05), ge=0.0, help="start this far before a particle")
     push_length: tuple[float, float] = spec((0.04, 0.12), gt=0.0, help="sampled push length range")
+    landing_fraction: float = spec(0.0, ge=0.0, le=1.0, help="fraction of pushes whose pusher may be put down on "
+                                   "material (0 = never, as a person would push; the planner's end-game pushes "
+                                   "in a ring's hole need it). 0 draws no extra random numbers")
