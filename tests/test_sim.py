@@ -69,12 +69,17 @@ def _toy_task(regions, target):
     return TaskInstance("split", 0, regions, target, None, target, None, None)
 
 
-def test_metrics_hand_made():
+def _two_disc_split():
+    """A split task by hand: discs of 2 cm at x = 0.4 and 0.6, one target particle at each centre."""
     a = Region([Shape(kind="disc", radius=0.02)], np.array([0.4, 0.0]))
     b = Region([Shape(kind="disc", radius=0.02)], np.array([0.6, 0.0]))
     cfg = load_recipe(overrides=["task.name=split"]).task
     target = np.array([[0.4, 0.0, 0.005], [0.6, 0.0, 0.005]])
-    task = _toy_task([a, b], target)
+    return _toy_task([a, b], target), cfg, target
+
+
+def test_metrics_hand_made():
+    task, cfg, target = _two_disc_split()
     # both in (one each): success, zero error
     m = task_metrics(target.copy(), task, cfg)
     assert m["success"] and m["fraction_in_target"] == 1.0 and m["state_error"] == pytest.approx(0.0)
@@ -184,11 +189,7 @@ def test_num_target_regions_matches_the_drawn_regions(name):
 def test_oracle_score_is_zero_exactly_at_success():
     from workbench.sim.tasks import oracle_score
 
-    a = Region([Shape(kind="disc", radius=0.02)], np.array([0.4, 0.0]))
-    b = Region([Shape(kind="disc", radius=0.02)], np.array([0.6, 0.0]))
-    cfg = load_recipe(overrides=["task.name=split"]).task
-    target = np.array([[0.4, 0.0, 0.005], [0.6, 0.0, 0.005]])
-    task = _toy_task([a, b], target)
+    task, cfg, target = _two_disc_split()
     assert oracle_score(target, task, cfg) == 0.0
     # one particle 3 cm right of disc a (1 cm outside it): mean distance 0.005 + 0.01 * 1/2, and
     # region b now holds none of the two (shortfall 0.3 of split_min_fraction)
