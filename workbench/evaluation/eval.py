@@ -53,13 +53,13 @@ from workbench.data.atomic import write_text_atomic
 from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
+from workbench.planning.config import PLANNING_POLICIES
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
 from workbench.threads import available_cpus, set_cpu_share
 
 TRIALS_FILE = "trials.jsonl"
 SUMMARY_FILE = "summary.json"
 POLICIES = ("mpc", "random", "heuristic", "oracle")
-PLANNING_POLICIES = ("mpc", "oracle")  # the ones that load a checkpoint and run [plan]
 
 
 # ---------------------------------------------------------------------------- paths and seeds

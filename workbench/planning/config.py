@@ -153,6 +153,9 @@ class PlanConfig:
         return None
 
 
+PLANNING_POLICIES = ("mpc", "oracle")  # the episode policies that load a checkpoint and run [plan]
+
+
 @dataclass
 class EpisodeConfig:
     max_pushes: int = spec(20, ge=1, help="stop after this many pushes (or on success); Ravens and Dyn-Res "

@@ -14,11 +14,16 @@ import hashlib
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from workbench.errors import DataError, PushError
+from workbench.planning.config import PLANNING_POLICIES
+
+if TYPE_CHECKING:
+    from workbench.sim.scene import PushResult
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 DEFAULT_CHECKPOINT = ASSETS / "default-model.safetensors"
@@ -64,11 +69,14 @@ def _outside_report(pos: np.ndarray, task, z) -> list[dict]:
     return [{"particle": int(idx[i]), "distance": float(dist[i]), "nearest_gaussian": float(seen[i])} for i in order]
 
 
-def oracle_select(scene, candidates: np.ndarray, task, tcfg) -> tuple[int, "object", list[float]]:
+def oracle_select(scene, candidates: np.ndarray, task, tcfg) -> tuple[int, PushResult, list[float]]:
     """Try every candidate push on a snapshot of ``scene`` and keep the one whose true outcome has the
     lowest :func:`~workbench.sim.tasks.oracle_score` (a push that raises a physics issue ranks after every
     clean one). Leaves the scene in that outcome; returns (its index, its PushResult, every score)."""
     from workbench.sim.tasks import oracle_score
+
+    if len(candidates) == 0:
+        raise ValueError("oracle_select needs at least one candidate push")
 
     t0 = scene.sim_time
     base = scene.save_state()
@@ -116,7 +124,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     sim, tcfg, pcfg, ecfg = recipe.sim, recipe.task, recipe.plan, recipe.episode
     ckpt_id = None
     model = None
-    if policy in ("mpc", "oracle"):
+    if policy in PLANNING_POLICIES:
         ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not ckpt.is_file():
             raise DataError(f"the checkpoint shipped with the package is missing: {ckpt}")
