@@ -98,7 +98,7 @@ def rank_report(recipe, model, scene, task, cands) -> str:
         z_seen = fit(scene.render(), init=z)  # the fit needs autograd; the cost does not
         with torch.no_grad():
             seen.append(float(pl.cost(z_seen, d_t)[0]))
-        true.append(oracle_score(scene.particle_states()[0], task, recipe.task) + (1.0 if res.issues else 0.0))
+        true.append(oracle_score(scene.particle_states()[0], task, recipe.task, res.issues))
     scene.restore_state(base, t0)
     scene.drop_state(base)
     seen, true = np.asarray(seen), np.asarray(true)

@@ -198,6 +198,8 @@ def test_oracle_score_is_zero_exactly_at_success():
     # closer is better
     q = np.array([[0.4, 0.0, 0.005], [0.425, 0.0, 0.005]])
     assert oracle_score(q, task, cfg) < oracle_score(p, task, cfg)
+    # a push that raised a physics issue ranks after every clean outcome
+    assert oracle_score(target, task, cfg, ["1 particle(s) fell through the table"]) == 1.0
 
 
 def test_oracle_select_keeps_the_best_true_outcome_and_restores_exactly():

@@ -87,7 +87,7 @@ def oracle_select(scene, candidates: np.ndarray, task, tcfg) -> tuple[int, PushR
             scene.restore_state(base, t0)
             res = scene.push(u)
             pos, _ = scene.particle_states()
-            sc = oracle_score(pos, task, tcfg) + (1.0 if res.issues else 0.0)
+            sc = oracle_score(pos, task, tcfg, res.issues)
             scores.append(sc)
             if best is None or sc < best[0]:
                 if best is not None:

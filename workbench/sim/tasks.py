@@ -312,17 +312,19 @@ def chamfer_np(a: np.ndarray, b: np.ndarray) -> float:
     return float(d.min(1).mean() + d.min(0).mean())
 
 
-def oracle_score(positions: np.ndarray, task: TaskInstance, cfg: TaskConfig) -> float:
+def oracle_score(positions: np.ndarray, task: TaskInstance, cfg: TaskConfig, physics_issues=()) -> float:
     """How far a *true* state is from success, in metres (0 = every particle inside and, for split,
     every region filled): the mean distance of the particle centres to the target, plus 1 cm times
     the fraction of particles outside it, plus for split 10 cm per unit of each region's shortfall
-    below ``split_min_fraction``. The score of the oracle policy, which reads the simulator's state;
-    the planner never sees it."""
+    below ``split_min_fraction``; plus 1 (m) when the push that led there raised ``physics_issues``,
+    so such an outcome ranks after every clean one. The score of the oracle policy, which reads the
+    simulator's state; the planner never sees it."""
     xy = np.asarray(positions, dtype=np.float64)[:, :2]
+    score = 1.0 if physics_issues else 0.0
     if len(xy) == 0:
-        return 0.0
+        return score
     dist = task.distance(xy)
-    score = float(dist.mean()) + 0.01 * float((dist > 0).mean())
+    score += float(dist.mean()) + 0.01 * float((dist > 0).mean())
     if cfg.name == "split":
         score += 0.1 * sum(max(0.0, cfg.split_min_fraction - float(r.contains(xy).mean())) for r in task.regions)
     return score
