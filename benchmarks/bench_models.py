@@ -1,0 +1,91 @@
+"""Several checkpoints on the same held-out episodes: open-loop Chamfer error per horizon.
+
+    python benchmarks/bench_models.py [--data data/model-128ep/gs]
+        [--checkpoints workbench/assets/default-model.safetensors results/models/model-128ep.safetensors]
+        [--horizons 1 3 5]
+
+Every checkpoint names the episodes it trained on (``data.train_episodes`` in its metadata). This
+scores each checkpoint on the episodes of ``--data`` that *none* of them trained on, so models
+trained on different amounts of data are compared on the same unseen pushes (``workbench
+compare`` does one episode with a recording; this is the table over many). Episode names are
+compared, so the D_GS directories should come from collections with the same ``collect.seed``
+(episode ``e`` of seed ``s`` is the same simulation in every collection; the fits may differ).
+Prints, per checkpoint, the mean position Chamfer to the observed Gaussians and to the particle
+centres at each horizon, next to the no-motion baseline, and the ratio to the first checkpoint.
+
+The default D_GS directory is made by ``recipes/model-128ep.toml`` (collect + splat, ~40 min on two
+cores); without it the benchmark says so and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from workbench.dynamics.dataset import GSDataset
+from workbench.dynamics.loss import position_chamfer_batched
+from workbench.dynamics.train import load_checkpoint, read_checkpoint_meta, evaluate
+from workbench.planning.episode import DEFAULT_CHECKPOINT
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, default=Path("data/model-128ep/gs"))
+    ap.add_argument("--checkpoints", nargs="+", type=Path,
+                    default=[Path(DEFAULT_CHECKPOINT), Path("results/models/model-128ep.safetensors")])
+    ap.add_argument("--horizons", nargs="+", type=int, default=[1, 3, 5])
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    if not (args.data / "manifest.json").exists():
+        print(f"bench_models: no D_GS directory at {args.data} (make it with: workbench collect --recipe "
+              "recipes/model-128ep.toml && workbench splat data/model-128ep/rgbd --recipe recipes/model-128ep.toml); "
+              "skipped")
+        return
+    torch.set_num_threads(args.threads)
+    ds = GSDataset(args.data)
+    trained: set[str] = set()
+    for c in args.checkpoints:
+        trained |= set(read_checkpoint_meta(c).get("data", {}).get("train_episodes", []))
+    episodes = [e for e in sorted(ds.episode_names) if e not in trained]
+    if not episodes:
+        sys.exit(f"bench_models: every episode of {args.data} was trained on by one of the checkpoints")
+    print(f"{len(episodes)} of {len(ds.episode_names)} episodes of {args.data} unseen by all "
+          f"{len(args.checkpoints)} checkpoints")
+    rows = []
+    for c in args.checkpoints:
+        model, meta = load_checkpoint(c)
+        rot = float(meta.get("train_config", {}).get("rot_weight", 0.01))
+        rows.append((c, len(read_checkpoint_meta(c).get("data", {}).get("train_episodes", [])),
+                     evaluate(model, ds, episodes, args.horizons, rot)))
+    first = rows[0][2]
+    for c, n_train, m in rows:
+        cells = []
+        for h in sorted(set(args.horizons)):
+            key = f"val/chamfer_h{h}"
+            if key not in m:
+                continue
+            cells.append(f"h{h} {m[key] * 1e3:.1f} mm (x{m[key] / first[key]:.2f}; particles "
+                         f"{m.get(f'val/particles_h{h}', float('nan')) * 1e3:.1f} mm)")
+        print(f"{c} ({n_train} training episodes): " + ", ".join(cells))
+    base = ", ".join(f"h{h} {first[f'val/baseline_h{h}'] * 1e3:.1f} mm" for h in sorted(set(args.horizons))
+                     if f"val/baseline_h{h}" in first)
+    print(f"no-motion baseline: {base}")
+    # the particle metric's floor: an observed fit itself against the particle centres of its frame
+    floor = []
+    for name in episodes:
+        ep = ds.episode(name)
+        if ep.particles is None:
+            continue
+        for t in range(1, ep.num_pushes + 1):
+            g, p = ep.frames[t].means, ep.particles[t].to(ep.frames[t].means.dtype)
+            floor.append(float(position_chamfer_batched(g, None, p, None, 1)[0]))
+    if floor:
+        print(f"observed fits against their particle centres (the floor of the particle metric): "
+              f"{sum(floor) / len(floor) * 1e3:.1f} mm over {len(floor)} frames")
+
+
+if __name__ == "__main__":
+    main()
