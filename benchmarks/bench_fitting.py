@@ -11,7 +11,7 @@ Gaussian. It also prints how many Gaussians gap filling added and carving remove
 Run: python benchmarks/bench_fitting.py [episodes] [steps]
 """
 
-import sys
+import argparse
 import time
 
 import numpy as np
@@ -44,7 +44,7 @@ def seen_particles(obs, cams, table_height: float) -> np.ndarray:
     return np.unique(np.concatenate(ids)).astype(int)
 
 
-def main(episodes: int = 4, steps: int = 4) -> None:
+def run(episodes: int = 4, steps: int = 4) -> None:
     r = load_recipe(overrides=["cameras.num_views=8"])
     rows = []
     with Scene(r.sim, r.cameras) as scene:
@@ -96,5 +96,13 @@ def main(episodes: int = 4, steps: int = 4) -> None:
     print(f"max distance seen particle -> nearest kept Gaussian: {np.max([x['p2g_max_mm'] for x in rows]):.1f} mm")
 
 
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("episodes", type=int, nargs="?", default=4, help="episodes of simulated frames (cold fit on the first, warm starts after) (default 4)")
+    ap.add_argument("steps", type=int, nargs="?", default=4, help="random pushes per episode (default 4)")
+    a = ap.parse_args()
+    run(a.episodes, a.steps)
+
+
 if __name__ == "__main__":
-    main(*(int(a) for a in sys.argv[1:]))
+    main()

@@ -3,6 +3,7 @@
 Run: python benchmarks/bench_sim.py   (prints one table measured in this run)
 """
 
+import argparse
 import time
 
 import numpy as np
@@ -12,7 +13,7 @@ from workbench.sim.collect import sample_push
 from workbench.sim.scene import Scene
 
 
-def main(pushes: int = 10) -> None:
+def run(pushes: int = 10) -> None:
     for res in [(128, 128), (320, 240), (640, 480)]:
         r = load_recipe(overrides=[f"cameras.width={res[0]}", f"cameras.height={res[1]}"])
         with Scene(r.sim, r.cameras) as s:
@@ -36,6 +37,13 @@ def main(pushes: int = 10) -> None:
                 print(f"pile spawn+settle: {pile_s:.2f} s wall; push: {np.mean(sim):.2f} s simulated, "
                       f"{np.mean(wall):.2f} s wall (ratio {np.mean(wall) / np.mean(sim):.2f}) over {pushes} pushes")
             print(f"render {res[0]}x{res[1]}: {render_ms:.1f} ms per view (TinyRenderer, 50 cubes)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("pushes", type=int, nargs="?", default=10, help="pushes timed (default 10)")
+    a = ap.parse_args()
+    run(a.pushes)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ of ``make_task`` and reports the Chamfer distance (the ``state_error`` metric) b
 Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset]
 """
 
-import sys
+import argparse
 
 import numpy as np
 
@@ -20,7 +20,7 @@ from workbench.recipe import load_recipe
 from workbench.sim.tasks import TASKS, arrange_in_regions, chamfer_np, task_regions
 
 
-def main(trials: int = 20, seed_offset: int = 1_000_000) -> None:
+def run(trials: int = 20, seed_offset: int = 1_000_000) -> None:
     print(f"state error between two valid target arrangements, {trials} region draws")
     for task in TASKS:
         r = load_recipe(overrides=[f"task.name={task}"])
@@ -42,5 +42,13 @@ def main(trials: int = 20, seed_offset: int = 1_000_000) -> None:
         print(f"  {task:13s} mean {e.mean() * 1000:.1f} mm  (min {e.min() * 1000:.1f}, max {e.max() * 1000:.1f})")
 
 
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("trials", type=int, nargs="?", default=20, help="region draws per task (default 20)")
+    ap.add_argument("seed_offset", type=int, nargs="?", default=1000000, help="first placement seed (default 1000000)")
+    a = ap.parse_args()
+    run(a.trials, a.seed_offset)
+
+
 if __name__ == "__main__":
-    main(*(int(a) for a in sys.argv[1:]))
+    main()

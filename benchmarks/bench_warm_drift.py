@@ -10,8 +10,8 @@ same state), and at the end the ratio of the last costs, uncapped / capped.
 Run: python benchmarks/bench_warm_drift.py [refits] [seed]
 """
 
+import argparse
 import dataclasses
-import sys
 import time
 
 import torch
@@ -23,7 +23,7 @@ from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task
 
 
-def main(refits: int = 12, seed: int = 1000001) -> None:
+def run(refits: int = 12, seed: int = 1000001) -> None:
     torch.set_num_threads(1)
     r = load_recipe(overrides=["task.name=collect", f"task.seed={seed}"])
     with Scene(r.sim, r.cameras) as scene:
@@ -57,5 +57,13 @@ def main(refits: int = 12, seed: int = 1000001) -> None:
               f"cost ratio uncapped / capped {c0 / max(c1, 1e-9):.1f}x")
 
 
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("refits", type=int, nargs="?", default=12, help="warm-started re-fits of the static frame (default 12)")
+    ap.add_argument("seed", type=int, nargs="?", default=1000001, help="collect task seed of the frame (default 1000001)")
+    a = ap.parse_args()
+    run(a.refits, a.seed)
+
+
 if __name__ == "__main__":
-    main(*(int(a) for a in sys.argv[1:3]))
+    main()
