@@ -11,7 +11,7 @@ continues each for up to ``--pushes`` more pushes under the directory's own reci
 ``--set`` variant (a fresh scene set to the end state and a fresh fit of it, the same planner seed
 per trial). It prints, per
 setting, how many trials reach success, the mean state error at the end and the median plan time,
-next to the first setting. The directory's own recipe is the control: it says what more pushes
+next to the first setting. A variant that sets ``episode.checkpoint`` plans with that model. The directory's own recipe is the control: it says what more pushes
 alone would do. Not a substitute for whole episodes: it measures the end game only.
 """
 
@@ -100,8 +100,12 @@ def main() -> None:
         picked = [t for t in failed if t["outside"] and max(o["distance"] for o in t["outside"]) <= args.max_distance]
     variants = [("recipe of the results", [])] + [(s, s.split(",")) for s in args.sets]
     recipes = [load_recipe(args.results / "config.toml", ov) for _, ov in variants]
-    model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
-    model.eval()
+    models: dict[Path, object] = {}  # each variant plans with its own episode.checkpoint ('' = shipped)
+    for r in recipes:
+        ckpt = Path(r.episode.checkpoint) if r.episode.checkpoint else DEFAULT_CHECKPOINT
+        if ckpt not in models:
+            models[ckpt] = load_checkpoint(ckpt)[0].eval()
+    model_of = [models[Path(r.episode.checkpoint) if r.episode.checkpoint else DEFAULT_CHECKPOINT] for r in recipes]
     print(f"{args.results}: {len(picked)} of {len(failed)} failed trials "
           f"({'given seeds' if args.seeds else f'all left-out particles within {args.max_distance * 1000:.0f} mm'}), "
           f"up to {args.pushes} more pushes each", flush=True)
@@ -118,7 +122,7 @@ def main() -> None:
             scene.close()
         same = abs(m["state_error"] - t["state_error"]) < 1e-9
         row = []
-        for (name, _), r in zip(variants, recipes):
+        for (name, _), r, model in zip(variants, recipes, model_of):
             res = continue_trial(r, model, end, t["seed"], args.pushes, t["seed"] + args.plan_seed_offset)
             out[name].append(res)
             row.append(f"{'ok' if res['success'] else '--'} {res['pushes']}")
