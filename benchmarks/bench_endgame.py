@@ -100,12 +100,9 @@ def main() -> None:
         picked = [t for t in failed if t["outside"] and max(o["distance"] for o in t["outside"]) <= args.max_distance]
     variants = [("recipe of the results", [])] + [(s, s.split(",")) for s in args.sets]
     recipes = [load_recipe(args.results / "config.toml", ov) for _, ov in variants]
-    models: dict[Path, object] = {}  # each variant plans with its own episode.checkpoint ('' = shipped)
-    for r in recipes:
-        ckpt = Path(r.episode.checkpoint) if r.episode.checkpoint else DEFAULT_CHECKPOINT
-        if ckpt not in models:
-            models[ckpt] = load_checkpoint(ckpt)[0].eval()
-    model_of = [models[Path(r.episode.checkpoint) if r.episode.checkpoint else DEFAULT_CHECKPOINT] for r in recipes]
+    ckpts = [Path(r.episode.checkpoint) if r.episode.checkpoint else DEFAULT_CHECKPOINT for r in recipes]
+    models = {c: load_checkpoint(c)[0].eval() for c in set(ckpts)}  # each variant plans with its own model
+    model_of = [models[c] for c in ckpts]
     print(f"{args.results}: {len(picked)} of {len(failed)} failed trials "
           f"({'given seeds' if args.seeds else f'all left-out particles within {args.max_distance * 1000:.0f} mm'}), "
           f"up to {args.pushes} more pushes each", flush=True)

@@ -46,20 +46,19 @@ def main() -> None:
         return
     torch.set_num_threads(args.threads)
     ds = GSDataset(args.data)
-    trained: set[str] = set()
-    for c in args.checkpoints:
-        trained |= set(read_checkpoint_meta(c).get("data", {}).get("train_episodes", []))
+    metas = [read_checkpoint_meta(c) for c in args.checkpoints]
+    train_eps = [set(m.get("data", {}).get("train_episodes", [])) for m in metas]
+    trained = set().union(*train_eps)
     episodes = [e for e in sorted(ds.episode_names) if e not in trained]
     if not episodes:
         sys.exit(f"bench_models: every episode of {args.data} was trained on by one of the checkpoints")
     print(f"{len(episodes)} of {len(ds.episode_names)} episodes of {args.data} unseen by all "
           f"{len(args.checkpoints)} checkpoints")
     rows = []
-    for c in args.checkpoints:
-        model, meta = load_checkpoint(c)
+    for c, meta, eps in zip(args.checkpoints, metas, train_eps):
+        model, _ = load_checkpoint(c)
         rot = float(meta.get("train_config", {}).get("rot_weight", 0.01))
-        rows.append((c, len(read_checkpoint_meta(c).get("data", {}).get("train_episodes", [])),
-                     evaluate(model, ds, episodes, args.horizons, rot)))
+        rows.append((c, len(eps), evaluate(model, ds, episodes, args.horizons, rot)))
     first = rows[0][2]
     for c, n_train, m in rows:
         cells = []
