@@ -9,9 +9,9 @@ picks the failed trials of a result directory whose every left-out particle lies
 the check against the logged metrics is printed) to their end state, and from that same state
 continues each for up to ``--pushes`` more pushes under the directory's own recipe and under each
 ``--set`` variant (a fresh scene set to the end state and a fresh fit of it, the same planner seed
-per trial). It prints, per
+per trial); a variant that sets ``episode.checkpoint`` plans with that model. It prints, per
 setting, how many trials reach success, the mean state error at the end and the median plan time,
-next to the first setting. A variant that sets ``episode.checkpoint`` plans with that model. The directory's own recipe is the control: it says what more pushes
+next to the first setting. The directory's own recipe is the control: it says what more pushes
 alone would do. Not a substitute for whole episodes: it measures the end game only.
 """
 

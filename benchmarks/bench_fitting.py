@@ -44,7 +44,7 @@ def seen_particles(obs, cams, table_height: float) -> np.ndarray:
     return np.unique(np.concatenate(ids)).astype(int)
 
 
-def run(episodes: int = 4, steps: int = 4) -> None:
+def run(episodes: int, steps: int) -> None:
     r = load_recipe(overrides=["cameras.num_views=8"])
     rows = []
     with Scene(r.sim, r.cameras) as scene:

@@ -35,7 +35,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path("data/model-128ep/gs"))
     ap.add_argument("--checkpoints", nargs="+", type=Path,
-                    default=[Path(DEFAULT_CHECKPOINT), Path("results/models/model-128ep.safetensors")])
+                    default=[DEFAULT_CHECKPOINT, Path("results/models/model-128ep.safetensors")])
     ap.add_argument("--horizons", nargs="+", type=int, default=[1, 3, 5])
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()

@@ -13,7 +13,7 @@ from workbench.sim.collect import sample_push
 from workbench.sim.scene import Scene
 
 
-def run(pushes: int = 10) -> None:
+def run(pushes: int) -> None:
     for res in [(128, 128), (320, 240), (640, 480)]:
         r = load_recipe(overrides=[f"cameras.width={res[0]}", f"cameras.height={res[1]}"])
         with Scene(r.sim, r.cameras) as s:

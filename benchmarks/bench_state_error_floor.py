@@ -20,7 +20,7 @@ from workbench.recipe import load_recipe
 from workbench.sim.tasks import TASKS, arrange_in_regions, chamfer_np, task_regions
 
 
-def run(trials: int = 20, seed_offset: int = 1_000_000) -> None:
+def run(trials: int, seed_offset: int) -> None:
     print(f"state error between two valid target arrangements, {trials} region draws")
     for task in TASKS:
         r = load_recipe(overrides=[f"task.name={task}"])

@@ -23,7 +23,7 @@ from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task
 
 
-def run(refits: int = 12, seed: int = 1000001) -> None:
+def run(refits: int, seed: int) -> None:
     torch.set_num_threads(1)
     r = load_recipe(overrides=["task.name=collect", f"task.seed={seed}"])
     with Scene(r.sim, r.cameras) as scene:
