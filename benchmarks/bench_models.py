@@ -2,7 +2,7 @@
 
     python benchmarks/bench_models.py [--data data/model-128ep/gs]
         [--checkpoints workbench/assets/default-model.safetensors results/models/model-128ep.safetensors]
-        [--horizons 1 3 5]
+        [--horizons 1 3 5] [--unseen]
 
 Every checkpoint names the episodes it trained on (``data.train_episodes`` in its metadata). This
 scores each checkpoint on the episodes of ``--data`` that *none* of them trained on, so models
@@ -12,6 +12,9 @@ compared, so the D_GS directories should come from collections with the same ``c
 (episode ``e`` of seed ``s`` is the same simulation in every collection; the fits may differ).
 Prints, per checkpoint, the mean position Chamfer to the observed Gaussians and to the particle
 centres at each horizon, next to the no-motion baseline, and the ratio to the first checkpoint.
+Where the fits have ``particle_quats.npy``, also the *carried* error: the mean distance of every
+predicted Gaussian to where its own particle took it (no matching, so a cube-sized move that a
+Chamfer metric can absorb still counts).
 
 The default D_GS directory is made by ``recipes/model-128ep.toml`` (collect + splat, ~40 min on two
 cores); without it the benchmark says so and exits.
@@ -38,6 +41,9 @@ def main() -> None:
                     default=[DEFAULT_CHECKPOINT, Path("results/models/model-128ep.safetensors")])
     ap.add_argument("--horizons", nargs="+", type=int, default=[1, 3, 5])
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--unseen", action="store_true",
+                    help="every episode of --data is unseen (a collection with another collect.seed, whose "
+                         "episode names repeat the training collection's): skip the name check")
     args = ap.parse_args()
     if not (args.data / "manifest.json").exists():
         print(f"bench_models: no D_GS directory at {args.data} (make it with: workbench collect --recipe "
@@ -49,7 +55,7 @@ def main() -> None:
     metas = [read_checkpoint_meta(c) for c in args.checkpoints]
     train_eps = [set(m.get("data", {}).get("train_episodes", [])) for m in metas]
     trained = set().union(*train_eps)
-    episodes = [e for e in sorted(ds.episode_names) if e not in trained]
+    episodes = [e for e in sorted(ds.episode_names) if args.unseen or e not in trained]
     if not episodes:
         sys.exit(f"bench_models: every episode of {args.data} was trained on by one of the checkpoints")
     print(f"{len(episodes)} of {len(ds.episode_names)} episodes of {args.data} unseen by all "
@@ -66,12 +72,16 @@ def main() -> None:
             key = f"val/chamfer_h{h}"
             if key not in m:
                 continue
+            carried = m.get(f"val/carried_h{h}")
+            per_gaussian = f"; carried {carried * 1e3:.1f} mm" if carried is not None else ""
             cells.append(f"h{h} {m[key] * 1e3:.1f} mm (x{m[key] / first[key]:.2f}; particles "
-                         f"{m.get(f'val/particles_h{h}', float('nan')) * 1e3:.1f} mm)")
+                         f"{m.get(f'val/particles_h{h}', float('nan')) * 1e3:.1f} mm{per_gaussian})")
         print(f"{c} ({n_train} training episodes): " + ", ".join(cells))
     base = ", ".join(f"h{h} {first[f'val/baseline_h{h}'] * 1e3:.1f} mm" for h in sorted(set(args.horizons))
                      if f"val/baseline_h{h}" in first)
-    print(f"no-motion baseline: {base}")
+    carried_base = ", ".join(f"h{h} {first[f'val/carried_baseline_h{h}'] * 1e3:.1f} mm"
+                             for h in sorted(set(args.horizons)) if f"val/carried_baseline_h{h}" in first)
+    print(f"no-motion baseline: {base}" + (f" (carried {carried_base})" if carried_base else ""))
     # the particle metric's floor: an observed fit itself against the particle centres of its frame
     floor = []
     for name in episodes:

@@ -194,10 +194,11 @@ def test_gradient_reaches_every_candidate_push():
 
 
 def make_synthetic_dgs(root: Path, episodes: int = 30, pushes: int = 4, cubes: int = 20, per_cube: int = 4,
-                       seed: int = 0, carry: bool = False) -> Path:
+                       seed: int = 0, carry: bool = False, quats: bool = True) -> Path:
     """A tiny D_GS: cubes of 4 Gaussians in a pile; a push translates every cube whose centre lies
     in the swept rectangle (10 cm pusher) by the push vector (``carry``: to the pusher's final
-    face instead, as a real pusher would)."""
+    face instead, as a real pusher would). ``quats`` also writes the particles' (identity)
+    orientations, which ``train.target = "particles"`` needs."""
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     names = []
@@ -237,6 +238,8 @@ def make_synthetic_dgs(root: Path, episodes: int = 30, pushes: int = 4, cubes: i
             save(t + 1)
         (d / "episode.json").write_text(json.dumps({"pushes": us, "num_frames": pushes + 1}))
         np.save(d / "particles.npy", np.stack(parts).astype(np.float32))
+        if quats:  # the synthetic cubes only translate
+            np.save(d / "particle_quats.npy", np.tile(np.float32([1, 0, 0, 0]), (pushes + 1, cubes, 1)))
     (root / "manifest.json").write_text(json.dumps({"episodes": names, "source": "synthetic"}))
     return root
 
@@ -264,6 +267,74 @@ def test_training_beats_no_motion_baseline(synthetic, tmp_path, one_thread):
     assert meta["code"]["dynamics_source_sha256"]
     assert (tmp_path / "run" / "checkpoints" / "best.safetensors").exists()
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["final"]["epoch"] == 12
+
+
+def _random_rotation_quat(gen: torch.Generator, n: int) -> torch.Tensor:
+    q = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def test_carried_targets_follow_each_particle_rigidly():
+    from workbench.dynamics.dataset import carried_targets
+    from workbench.perception.gaussians import quat_multiply, quat_to_matrix
+
+    gen = torch.Generator().manual_seed(3)
+    centres = torch.tensor([[0.50, 0.00, 0.005], [0.53, 0.01, 0.005], [0.47, -0.02, 0.005]], dtype=torch.float64)
+    q_t = _random_rotation_quat(gen, 3)
+    # two Gaussians per particle, within 4 mm of its centre, and one stray 5 cm away from all
+    offs = (torch.rand(6, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.008
+    owner = torch.tensor([0, 0, 1, 1, 2, 2])
+    means = torch.cat([centres[owner] + offs, torch.tensor([[0.50, 0.08, 0.0]], dtype=torch.float64)])
+    gq = _random_rotation_quat(gen, 7)
+    z = Gaussians(means, gq, torch.full((7, 3), 0.003, dtype=torch.float64), torch.ones(7, dtype=torch.float64),
+                  torch.zeros(7, 3, dtype=torch.float64))
+    # frame k: each particle moved and turned by its own rigid motion
+    dq = _random_rotation_quat(gen, 3)
+    q_k = quat_multiply(dq, q_t)
+    c_k = centres + torch.tensor([[0.02, 0.0, 0.0], [0.0, -0.01, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    out = carried_targets(z, centres, q_t, c_k, q_k, max_dist=0.012)
+    assert out.valid.tolist() == [True] * 6 + [False]
+    expect = c_k[owner] + (quat_to_matrix(dq)[owner] @ offs[..., None])[..., 0]
+    assert torch.allclose(out.means[:6], expect, atol=1e-12)
+    # a Gaussian's own rotation turns with its particle (q and -q are the same rotation)
+    expect_q = quat_multiply(dq[owner], gq[:6])
+    assert torch.allclose((out.quats[:6] * expect_q).sum(-1).abs(), torch.ones(6, dtype=torch.float64), atol=1e-12)
+    # a particle that does not move carries its Gaussians nowhere
+    same = carried_targets(z, centres, q_t, centres, q_t, max_dist=0.012)
+    assert torch.allclose(same.means, means, atol=1e-12)
+
+
+def test_carried_loss_is_zero_at_the_target_and_ignores_invalid_rows():
+    from workbench.dynamics.loss import carried_loss_per_scene
+
+    gen = torch.Generator().manual_seed(4)
+    z = Gaussians.collate([random_scene(5, gen), random_scene(4, gen)])
+    valid = torch.ones(9, dtype=torch.bool)
+    zero = carried_loss_per_scene(z, z.means, z.quats, valid, rot_weight=0.1)
+    assert torch.allclose(zero, torch.zeros(2), atol=1e-6)
+    means = z.means.clone()
+    means[0, 0] += 0.01                      # scene 0, valid: 1 cm error over 5 rows
+    means[6, 1] += 1.0                       # scene 1, marked invalid below: ignored
+    valid[6] = False
+    loss = carried_loss_per_scene(z, means, z.quats, valid, rot_weight=0.1)
+    assert torch.allclose(loss, torch.tensor([0.002, 0.0]), atol=1e-6)
+    # -q is the same rotation as q
+    assert torch.allclose(carried_loss_per_scene(z, z.means, -z.quats, valid, 0.1), torch.zeros(2), atol=1e-6)
+
+
+def test_training_on_particle_carried_targets(synthetic, tmp_path, one_thread):
+    from workbench.dynamics.train import load_checkpoint, train
+
+    cfg = TrainConfig(epochs=12, lr=3e-3, batch_size=16, progress=False, eval_horizons=[1], target="particles")
+    res = train(synthetic, tmp_path / "run", ModelConfig(), cfg)
+    assert res["val/carried_h1"] < 0.5 * res["val/carried_baseline_h1"], res
+    assert res["val/chamfer_h1"] < 0.7 * res["val/baseline_h1"], res
+    _, meta = load_checkpoint(tmp_path / "run" / "checkpoints" / "best.safetensors")
+    assert meta["train_config"]["target"] == "particles"
+    # without the particles' orientations the carried targets cannot be made: a clear error
+    bare = make_synthetic_dgs(tmp_path / "bare", episodes=4, quats=False)
+    with pytest.raises(DataError, match="particle_quats.npy"):
+        train(bare, tmp_path / "run2", ModelConfig(), cfg)
 
 
 def test_resume_and_checkpoint_compatibility(synthetic, tmp_path, one_thread):

@@ -5,7 +5,11 @@ Layout on disk::
     GS_DIR/manifest.json                 {"episodes": ["episode_00000", ...], ...}
     GS_DIR/episode_XXXXX/episode.json    {"pushes": [[x0, y0, x1, y1], ...] (T), "num_frames": T + 1, ...}
     GS_DIR/episode_XXXXX/z_000.safetensors ... z_T.safetensors   (Gaussians.save)
-    GS_DIR/episode_XXXXX/particles.npy   (T + 1, P, 3) ground-truth particle centres (metrics only)
+    GS_DIR/episode_XXXXX/particles.npy   (T + 1, P, 3) ground-truth particle centres
+    GS_DIR/episode_XXXXX/particle_quats.npy  (T + 1, P, 4) their orientations (w, x, y, z); optional
+
+The particles serve metrics and, with ``train.target = "particles"``, the carried targets of
+:func:`carried_targets`: every Gaussian of Z_t moved rigidly with the particle it lies on.
 
 Every problem with the files raises :class:`~workbench.errors.DataError` naming the file.
 Frame files may be named ``z_000`` or ``z_0000`` etc.; any zero padding is accepted.
@@ -32,6 +36,7 @@ class Episode:
     frames: list[Gaussians]          # T + 1 states Z_0 .. Z_T
     pushes: torch.Tensor             # (T, 4)
     particles: torch.Tensor | None   # (T + 1, P, 3) or None when particles.npy is absent
+    particle_quats: torch.Tensor | None = None  # (T + 1, P, 4) wxyz or None when absent
 
     @property
     def num_pushes(self) -> int:
@@ -147,21 +152,70 @@ class GSDataset:
             if arr.ndim != 3 or arr.shape[0] != num_frames or arr.shape[2] != 3:
                 raise DataError(f"{pp}: shape {arr.shape}, expected ({num_frames}, P, 3)")
             particles = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))
-        ep = Episode(name=name, frames=frames, pushes=pushes_t, particles=particles)
+        particle_quats = None
+        pq = ep_dir / "particle_quats.npy"
+        if pq.exists() and particles is not None:
+            try:
+                arr = np.load(pq, allow_pickle=False)
+            except (OSError, ValueError) as e:
+                raise DataError(f"{pq}: unreadable ({e})") from None
+            if arr.shape != (*particles.shape[:2], 4):
+                raise DataError(f"{pq}: shape {arr.shape}, expected {(*particles.shape[:2], 4)}")
+            particle_quats = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))
+        ep = Episode(name=name, frames=frames, pushes=pushes_t, particles=particles, particle_quats=particle_quats)
         self._cache[name] = ep
         return ep
 
 
 @dataclass
+class Carried:
+    """Z_t's Gaussians carried by their particles to a later frame, row for row with Z_t."""
+
+    means: torch.Tensor   # (N, 3)
+    quats: torch.Tensor   # (N, 4) wxyz
+    valid: torch.Tensor   # (N,) bool: the Gaussian lies on a particle
+
+    def to(self, device) -> "Carried":
+        return Carried(self.means.to(device), self.quats.to(device), self.valid.to(device))
+
+
+def _quat_conj(q: torch.Tensor) -> torch.Tensor:
+    return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
+
+
+def carried_targets(z: Gaussians, pos_t: torch.Tensor, quat_t: torch.Tensor, pos_k: torch.Tensor,
+                    quat_k: torch.Tensor, max_dist: float) -> Carried:
+    """Where the Gaussians of one scene ``z`` (observed at frame t) are at frame k if each moves
+    rigidly with the particle whose centre is nearest to it: g' = c_k + R_k R_t^T (g - c_t) and
+    r' = (q_k q_t^-1) r. Gaussians farther than ``max_dist`` from every particle centre (stray
+    fits off the material) are marked invalid. Particle poses are (P, 3) and (P, 4) wxyz."""
+    from workbench.perception.gaussians import quat_multiply, quat_to_matrix
+
+    g = z.means
+    d = torch.cdist(g, pos_t)
+    dist, j = d.min(dim=1)
+    q_rel = quat_multiply(quat_k[j], _quat_conj(quat_t[j]))
+    q_rel = q_rel / q_rel.norm(dim=-1, keepdim=True)
+    rot = quat_to_matrix(q_rel)
+    means = pos_k[j] + (rot @ (g - pos_t[j])[..., None])[..., 0]
+    quats = quat_multiply(q_rel, z.quats)
+    quats = quats / quats.norm(dim=-1, keepdim=True)
+    return Carried(means, quats, dist <= max_dist)
+
+
+@dataclass
 class Batch:
-    """A batch of multi-step samples: start states, R pushes per scene and the R observed states."""
+    """A batch of multi-step samples: start states, R pushes per scene and the R observed states
+    (and, when asked for, Z_t carried by the particles to each of those R frames)."""
 
     z0: Gaussians                 # batched, B scenes
     pushes: torch.Tensor          # (B, R, 4)
     targets: list[Gaussians]      # R batched states Z_{t+1} .. Z_{t+R}
+    carried: list[Carried] | None = None  # R entries, rows aligned with z0
 
     def to(self, device) -> "Batch":
-        return Batch(self.z0.to(device), self.pushes.to(device), [t.to(device) for t in self.targets])
+        carried = None if self.carried is None else [c.to(device) for c in self.carried]
+        return Batch(self.z0.to(device), self.pushes.to(device), [t.to(device) for t in self.targets], carried)
 
 
 def samples(ds: GSDataset, episodes: list[str], steps: int) -> list[tuple[str, int]]:
@@ -173,9 +227,23 @@ def samples(ds: GSDataset, episodes: list[str], steps: int) -> list[tuple[str, i
     return out
 
 
-def collate(ds: GSDataset, items: list[tuple[str, int]], steps: int) -> Batch:
+def collate(ds: GSDataset, items: list[tuple[str, int]], steps: int, carry_dist: float | None = None) -> Batch:
+    """The batch of ``items``; with ``carry_dist`` also the particle-carried targets (every
+    episode must then have particles.npy and particle_quats.npy)."""
     eps = [ds.episode(name) for name, _ in items]
     z0 = Gaussians.collate([ep.frames[t] for ep, (_, t) in zip(eps, items)])
     pushes = torch.stack([ep.pushes[t:t + steps] for ep, (_, t) in zip(eps, items)])
     targets = [Gaussians.collate([ep.frames[t + k + 1] for ep, (_, t) in zip(eps, items)]) for k in range(steps)]
-    return Batch(z0, pushes, targets)
+    carried = None
+    if carry_dist is not None:
+        for ep in eps:
+            if ep.particles is None or ep.particle_quats is None:
+                raise DataError(f"{ds.root / ep.name}: particle-carried targets need particles.npy and "
+                                f"particle_quats.npy (re-run `workbench splat` on the D_RGBD data)")
+        carried = []
+        for k in range(steps):
+            parts = [carried_targets(ep.frames[t], ep.particles[t], ep.particle_quats[t], ep.particles[t + k + 1],
+                                     ep.particle_quats[t + k + 1], carry_dist) for ep, (_, t) in zip(eps, items)]
+            carried.append(Carried(torch.cat([c.means for c in parts]), torch.cat([c.quats for c in parts]),
+                                   torch.cat([c.valid for c in parts])))
+    return Batch(z0, pushes, targets, carried)

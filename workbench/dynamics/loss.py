@@ -113,3 +113,20 @@ def position_chamfer_batched(a: torch.Tensor, a_batch: torch.Tensor | None, b: t
 def position_chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean nearest-neighbour distance from a (N, 3) to b (M, 3) plus from b to a, in metres."""
     return position_chamfer_batched(a, None, b, None, 1)[0]
+
+
+def carried_loss_per_scene(pred: Gaussians, means: torch.Tensor, quats: torch.Tensor, valid: torch.Tensor,
+                           rot_weight: float) -> torch.Tensor:
+    """(num_scenes,) mean over the valid Gaussians of each scene of L_gaussian between every
+    predicted Gaussian and its own target (rows aligned: no matching): ||g - g*|| + lambda (1 - |r . r*|).
+    The targets are Z_t carried by the particles (``dataset.carried_targets``); a scene without a
+    valid Gaussian contributes 0."""
+    c = (pred.means - means).norm(dim=-1)
+    if rot_weight > 0:
+        c = c + rot_weight * (1.0 - (pred.quats * quats).sum(-1).abs())
+    b = pred.num_scenes
+    idx = pred.batch if pred.batch is not None else torch.zeros(len(c), dtype=torch.long, device=c.device)
+    w = valid.to(c.dtype)
+    total = c.new_zeros(b).index_add(0, idx, c * w)
+    count = c.new_zeros(b).index_add(0, idx, w)
+    return total / count.clamp_min(1.0)

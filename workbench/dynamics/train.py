@@ -21,7 +21,13 @@ validation episode for up to max(eval_horizons) steps; for each horizon h (sampl
 * ``val/baseline_h{h}``           the same for the no-motion baseline Z_{t+h} := Z_t
 * ``val/particles_h{h}``          Chamfer of predicted Gaussian means vs ground-truth particles
 * ``val/particles_baseline_h{h}`` the same for Z_t's means
-* ``val/loss``                    the training loss (Gaussian Chamfer with rotations) at h = 1
+* ``val/carried_h{h}``             mean distance of every predicted Gaussian to its own particle-carried
+  target (``dataset.carried_targets``; episodes with particle_quats.npy only)
+* ``val/carried_baseline_h{h}``    the same for Z_t itself (no motion)
+* ``val/loss``                    the Gaussian Chamfer loss with rotations at h = 1
+
+The best checkpoint is the epoch with the lowest ``val/chamfer_h1`` (``train.target = "fit"``) or
+``val/carried_h1`` (``"particles"``).
 """
 
 from __future__ import annotations
@@ -41,8 +47,9 @@ from tqdm import tqdm
 from workbench.config import from_dict, validate
 from workbench.data.atomic import write_json_atomic
 from workbench.dynamics.config import ModelConfig, TrainConfig
-from workbench.dynamics.dataset import GSDataset, collate, samples
-from workbench.dynamics.loss import gaussian_chamfer, gaussian_chamfer_per_scene, position_chamfer_batched
+from workbench.dynamics.dataset import GSDataset, carried_targets, collate, samples
+from workbench.dynamics.loss import (carried_loss_per_scene, gaussian_chamfer, gaussian_chamfer_per_scene,
+                                     position_chamfer_batched)
 from workbench.dynamics.model import GaussianDynamics
 from workbench.errors import ConfigError, DataError
 from workbench.perception.gaussians import Gaussians
@@ -210,7 +217,8 @@ def load_checkpoint(path: str | Path, expected: ModelConfig | None = None,
 
 @torch.no_grad()
 def evaluate(model: GaussianDynamics, ds: GSDataset, episodes: list[str], horizons: list[int],
-             rot_weight: float, batch_size: int = 64, device: str | torch.device = "cpu") -> dict:
+             rot_weight: float, batch_size: int = 64, device: str | torch.device = "cpu",
+             carry_dist: float = 0.012) -> dict:
     """Validation metrics (see the module docstring) averaged over all valid samples."""
     if not episodes:
         return {}
@@ -266,6 +274,19 @@ def evaluate(model: GaussianDynamics, ds: GSDataset, episodes: list[str], horizo
                     position_chamfer_batched(sub_pred.means, sub_pred.batch, pb, pbatch, len(sel)), ones)
                 add(f"val/particles_baseline_h{h}",
                     position_chamfer_batched(sub_z0.means, sub_z0.batch, pb, pbatch, len(sel)), ones)
+                sel_q = [k for k in sel if eps[k].particle_quats is not None]
+                if sel_q:
+                    per, still = [], []
+                    for k in sel_q:
+                        ep, t = eps[k], items[k][1]
+                        c = carried_targets(ep.frames[t], ep.particles[t], ep.particle_quats[t], ep.particles[t + h],
+                                            ep.particle_quats[t + h], carry_dist)
+                        p_k = pred.scene(k).to("cpu")
+                        per.append(carried_loss_per_scene(p_k, c.means, c.quats, c.valid, 0.0))
+                        still.append(carried_loss_per_scene(ep.frames[t], c.means, c.quats, c.valid, 0.0))
+                    all_q = torch.ones(len(sel_q), dtype=torch.bool)
+                    add(f"val/carried_h{h}", torch.cat(per), all_q)
+                    add(f"val/carried_baseline_h{h}", torch.cat(still), all_q)
     model.train(was_training)
     return {k: sums[k] / counts[k] for k in sorted(sums)}
 
@@ -355,6 +376,8 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
 
     final = dict(history[-1]) if history else {}
     r = train_cfg.rollout_steps
+    carry = train_cfg.carry_dist if train_cfg.target == "particles" else None
+    score_key = "val/carried_h1" if carry is not None else "val/chamfer_h1"
     for epoch in range(start_epoch, train_cfg.epochs):
         model.train()
         gen = torch.Generator().manual_seed(train_cfg.seed * 1_000_003 + epoch)
@@ -365,9 +388,13 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
         loss_sum, loss_n = 0.0, 0
         for bi in bar:
             items = [train_items[k] for k in order[bi * train_cfg.batch_size:(bi + 1) * train_cfg.batch_size]]
-            batch = collate(ds, items, r).to(device)
+            batch = collate(ds, items, r, carry).to(device)
             preds = model.rollout(batch.z0, batch.pushes)
-            loss = sum(gaussian_chamfer(p, t, train_cfg.rot_weight) for p, t in zip(preds, batch.targets)) / r
+            if carry is None:
+                loss = sum(gaussian_chamfer(p, t, train_cfg.rot_weight) for p, t in zip(preds, batch.targets)) / r
+            else:
+                loss = sum(carried_loss_per_scene(p, c.means, c.quats, c.valid, train_cfg.rot_weight).mean()
+                           for p, c in zip(preds, batch.carried)) / r
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if train_cfg.grad_clip > 0:
@@ -385,16 +412,16 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
         bar.close()
 
         val = evaluate(model, ds, val_eps, train_cfg.eval_horizons, train_cfg.rot_weight,
-                       train_cfg.eval_batch_size, device)
+                       train_cfg.eval_batch_size, device, train_cfg.carry_dist)
         metrics = {"epoch": epoch + 1, "step": step, "train/epoch_loss": loss_sum / max(1, loss_n), **val}
         emit(metrics)
         if train_cfg.progress:
-            shown = ", ".join(f"{k}={v:.5f}" for k, v in metrics.items() if k.startswith(("train/", "val/chamfer",
-                                                                                           "val/baseline")))
+            keys = ("train/", "val/chamfer", "val/carried", "val/baseline")
+            shown = ", ".join(f"{k}={v:.5f}" for k, v in metrics.items() if k.startswith(keys))
             tqdm.write(f"epoch {epoch + 1}: {shown}")
         history.append(metrics)
         final = metrics
-        score = metrics.get("val/chamfer_h1", metrics["train/epoch_loss"])
+        score = metrics.get(score_key, metrics["train/epoch_loss"])
         meta = {"epoch": epoch + 1, "step": step, "metrics": metrics, "data": data, "code": code,
                 "train_config": dataclasses.asdict(train_cfg)}
         improved = score < best
@@ -409,6 +436,6 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
     if not final:  # resumed a finished run without stored metrics
         final = {"epoch": start_epoch, "step": step,
                  **evaluate(model, ds, val_eps, train_cfg.eval_horizons, train_cfg.rot_weight,
-                            train_cfg.eval_batch_size, device)}
+                            train_cfg.eval_batch_size, device, train_cfg.carry_dist)}
         _atomic_write_json(out / "metrics.json", {"final": final, "history": history})
     return final

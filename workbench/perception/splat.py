@@ -10,7 +10,8 @@ Z_t (tracking), which converges in far fewer iterations. On-disk format::
       episode_00000/
         episode.json       {"episode", "pushes" (T,4), "num_frames": T+1, "metrics": [per frame]}
         z_000.safetensors  Z_0 (Gaussians.save) ... z_T.safetensors
-        particles.npy      (T+1, P, 3) ground-truth particle centres (evaluation only)
+        particles.npy      (T+1, P, 3) ground-truth particle centres (metrics; ``train.target = "particles"``)
+        particle_quats.npy (T+1, P, 4) their orientations, unit quaternions (w, x, y, z)
 
 Per-frame metrics: ``psnr`` (list, dB per view), ``psnr_mean``, ``depth_l1`` (m, on pixels with
 valid depth), ``num_gaussians`` (kept), ``iters``, ``seconds``, ``warm`` (bool), ``loss`` (the
@@ -73,6 +74,7 @@ def splat_episode(recipe_toml: str, src: str, name: str, threads: int | None = N
         z.save(tmp / f"z_{t:03d}.safetensors", metadata={"episode": name, "frame": str(t)})
         prev = z
     np.save(tmp / "particles.npy", ep.particle_pos.astype(np.float32))
+    np.save(tmp / "particle_quats.npy", ep.particle_quat.astype(np.float32))
     meta = {"episode": ep.index, "name": name, "pushes": ep.pushes.tolist(), "num_frames": ep.steps + 1,
             "metrics": frame_metrics}
     rgbd.write_json_atomic(tmp / "episode.json", meta)
