@@ -19,7 +19,9 @@ it prints
   model's predicted cost (without the landing penalty), the planner's own cost on a fit of each
   candidate's true outcome, and the true score; Spearman rank correlations between them, and how many
   candidates the landing penalty saturates. This says whether the cost or the model is what cannot
-  see the finishing pushes.
+  see the finishing pushes. Also the planner's cost of the fit of now *carried* by each candidate's
+  true particle motion (``dataset.carried_targets``): what a perfect model of ``train.target =
+  "particles"`` would predict, free of the fresh fit's noise.
 """
 
 from __future__ import annotations
@@ -35,8 +37,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_endgame import replay  # noqa: E402
 
+from workbench.dynamics.dataset import carried_targets  # noqa: E402
 from workbench.dynamics.train import load_checkpoint  # noqa: E402
 from workbench.perception.fitting import fit_frame  # noqa: E402
+from workbench.perception.gaussians import Gaussians  # noqa: E402
 from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push, oracle_select  # noqa: E402
 from workbench.planning.mpc import GradientMPC  # noqa: E402
 from workbench.recipe import load_recipe  # noqa: E402
@@ -91,22 +95,30 @@ def rank_report(recipe, model, scene, task, cands) -> str:
         land = pl.landing(z.repeat(len(u)), u[:, 0]).numpy()
         pred = pl.score(z.repeat(len(u)), u, d_t, now).numpy() - pl.cfg.landing_weight * now * land
     base, t0 = scene.save_state(), scene.sim_time
-    seen, true = [], []
+    pos0, quat0 = (torch.as_tensor(a, dtype=z.dtype) for a in scene.particle_states())
+    seen, carried, true = [], [], []
     for c in cands:
         scene.restore_state(base, t0)
         res = scene.push(c)
         z_seen = fit(scene.render(), init=z)  # the fit needs autograd; the cost does not
+        pos1, quat1 = scene.particle_states()
         with torch.no_grad():
             seen.append(float(pl.cost(z_seen, d_t)[0]))
-        true.append(oracle_score(scene.particle_states()[0], task, recipe.task, res.issues))
+            # a perfect particle-carried model: the fit of now moved by the particles' true motion
+            moved = carried_targets(z, pos0, quat0, torch.as_tensor(pos1, dtype=z.dtype),
+                                    torch.as_tensor(quat1, dtype=z.dtype), recipe.train.carry_dist)
+            z_moved = Gaussians(moved.means, moved.quats, z.scales, z.opacities, z.colors)
+            carried.append(float(pl.cost(z_moved, d_t)[0]))
+        true.append(oracle_score(pos1, task, recipe.task, res.issues))
     scene.restore_state(base, t0)
     scene.drop_state(base)
-    seen, true = np.asarray(seen), np.asarray(true)
+    seen, carried, true = np.asarray(seen), np.asarray(carried), np.asarray(true)
     return (f"rank: {len(cands)} candidates, cost now {now:.2f}; better than not pushing: predicted "
             f"{int((pred < now).sum())}, observed {int((seen < now).sum())}; landing penalty saturated "
             f"{int((land > 0.99).sum())}; {int(sum(t >= 1 for t in true))} raise a physics issue; Spearman "
             f"(predicted, true) {spearman(pred, true):+.2f}, (observed cost, true) {spearman(seen, true):+.2f}, "
-            f"(predicted, observed cost) {spearman(pred, seen):+.2f}")
+            f"(predicted, observed cost) {spearman(pred, seen):+.2f}, (carried cost, true) "
+            f"{spearman(carried, true):+.2f}, (predicted, carried cost) {spearman(pred, carried):+.2f}")
 
 
 def main() -> None:

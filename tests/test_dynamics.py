@@ -322,15 +322,16 @@ def test_carried_loss_is_zero_at_the_target_and_ignores_invalid_rows():
     assert torch.allclose(carried_loss_per_scene(z, z.means, -z.quats, valid, 0.1), torch.zeros(2), atol=1e-6)
 
 
-def test_training_on_particle_carried_targets(synthetic, tmp_path, one_thread):
+@pytest.mark.parametrize("target", ["particles", "both"])
+def test_training_on_particle_carried_targets(synthetic, tmp_path, one_thread, target):
     from workbench.dynamics.train import load_checkpoint, train
 
-    cfg = TrainConfig(epochs=12, lr=3e-3, batch_size=16, progress=False, eval_horizons=[1], target="particles")
+    cfg = TrainConfig(epochs=12, lr=3e-3, batch_size=16, progress=False, eval_horizons=[1], target=target)
     res = train(synthetic, tmp_path / "run", ModelConfig(), cfg)
     assert res["val/carried_h1"] < 0.5 * res["val/carried_baseline_h1"], res
     assert res["val/chamfer_h1"] < 0.7 * res["val/baseline_h1"], res
     _, meta = load_checkpoint(tmp_path / "run" / "checkpoints" / "best.safetensors")
-    assert meta["train_config"]["target"] == "particles"
+    assert meta["train_config"]["target"] == target
     # without the particles' orientations the carried targets cannot be made: a clear error
     bare = make_synthetic_dgs(tmp_path / "bare", episodes=4, quats=False)
     with pytest.raises(DataError, match="particle_quats.npy"):
@@ -394,3 +395,11 @@ def test_dataset_errors(synthetic, tmp_path):
     (root / "episode_00000" / "episode.json").write_text(json.dumps({"pushes": [[0.4, 0, 0.5, 0]], "num_frames": 2}))
     with pytest.raises(DataError, match="missing frame"):
         GSDataset(root).episode("episode_00000")
+    # particle orientations of the wrong shape are refused with the file's name
+    import shutil
+    bad = tmp_path / "badquats"
+    shutil.copytree(synthetic, bad)
+    name = GSDataset(bad).episode_names[0]
+    np.save(bad / name / "particle_quats.npy", np.zeros((2, 3, 4), np.float32))
+    with pytest.raises(DataError, match="particle_quats.npy: shape"):
+        GSDataset(bad).episode(name)

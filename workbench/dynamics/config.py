@@ -37,10 +37,11 @@ class TrainConfig:
     batch_size: int = spec(16, ge=1)
     lr: float = spec(1e-3, gt=0.0)
     rot_weight: float = spec(0.01, ge=0.0, help="lambda in the Gaussian Chamfer loss")
-    target: str = spec("fit", choices=["fit", "particles"],
+    target: str = spec("fit", choices=["fit", "particles", "both"],
                        help="what f is trained to predict: 'fit' = the paper's Chamfer loss to the next fitted "
                             "Z_t+1; 'particles' = simulation only, every Gaussian of Z_t carried rigidly by the "
-                            "particle it lies on (a per-Gaussian loss, no matching, no fit noise in the target)")
+                            "particle it lies on (a per-Gaussian loss, no matching, no fit noise in the target); "
+                            "'both' = the sum of the two losses")
     carry_dist: float = spec(0.012, gt=0.0,
                              help="with target = 'particles': Gaussians farther than this from every particle "
                                   "centre are left out of the loss (m)")

@@ -26,8 +26,8 @@ validation episode for up to max(eval_horizons) steps; for each horizon h (sampl
 * ``val/carried_baseline_h{h}``    the same for Z_t itself (no motion)
 * ``val/loss``                    the Gaussian Chamfer loss with rotations at h = 1
 
-The best checkpoint is the epoch with the lowest ``val/chamfer_h1`` (``train.target = "fit"``) or
-``val/carried_h1`` (``"particles"``).
+The best checkpoint is the epoch with the lowest ``val/chamfer_h1`` (``train.target = "fit"``),
+``val/carried_h1`` (``"particles"``) or their sum (``"both"``).
 """
 
 from __future__ import annotations
@@ -376,8 +376,9 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
 
     final = dict(history[-1]) if history else {}
     r = train_cfg.rollout_steps
-    carry = train_cfg.carry_dist if train_cfg.target == "particles" else None
-    score_key = "val/carried_h1" if carry is not None else "val/chamfer_h1"
+    carry = train_cfg.carry_dist if train_cfg.target in ("particles", "both") else None
+    score_keys = {"fit": ["val/chamfer_h1"], "particles": ["val/carried_h1"],
+                  "both": ["val/chamfer_h1", "val/carried_h1"]}[train_cfg.target]
     for epoch in range(start_epoch, train_cfg.epochs):
         model.train()
         gen = torch.Generator().manual_seed(train_cfg.seed * 1_000_003 + epoch)
@@ -390,11 +391,12 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
             items = [train_items[k] for k in order[bi * train_cfg.batch_size:(bi + 1) * train_cfg.batch_size]]
             batch = collate(ds, items, r, carry).to(device)
             preds = model.rollout(batch.z0, batch.pushes)
-            if carry is None:
+            loss = 0.0
+            if train_cfg.target in ("fit", "both"):
                 loss = sum(gaussian_chamfer(p, t, train_cfg.rot_weight) for p, t in zip(preds, batch.targets)) / r
-            else:
-                loss = sum(carried_loss_per_scene(p, c.means, c.quats, c.valid, train_cfg.rot_weight).mean()
-                           for p, c in zip(preds, batch.carried)) / r
+            if carry is not None:
+                loss = loss + sum(carried_loss_per_scene(p, c.means, c.quats, c.valid, train_cfg.rot_weight).mean()
+                                  for p, c in zip(preds, batch.carried)) / r
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if train_cfg.grad_clip > 0:
@@ -421,7 +423,8 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
             tqdm.write(f"epoch {epoch + 1}: {shown}")
         history.append(metrics)
         final = metrics
-        score = metrics.get(score_key, metrics["train/epoch_loss"])
+        score = (sum(metrics[k] for k in score_keys) if all(k in metrics for k in score_keys)
+                 else metrics["train/epoch_loss"])
         meta = {"epoch": epoch + 1, "step": step, "metrics": metrics, "data": data, "code": code,
                 "train_config": dataclasses.asdict(train_cfg)}
         improved = score < best
