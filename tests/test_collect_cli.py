@@ -129,3 +129,46 @@ def test_ten_push_recording_is_small(cli, tmp_path):
     assert size < 5e6, size
     s = read_rrd(rrd)
     assert s.rows["/world/cameras/cam3/rgb"] == 11 and s.rows["/world/push"] == 10
+
+
+_SLOW_JOBS = '''
+import signal, sys, time
+from workbench.data.parallel import run_jobs
+
+def job(i):
+    time.sleep(60)
+    return i
+
+def _term(s, f):
+    raise KeyboardInterrupt
+
+if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _term)  # as the CLI's stage wrapper does
+    print("started", flush=True)
+    try:
+        run_jobs(job, [(i,) for i in range(4)], 2, print)
+    except KeyboardInterrupt:
+        print("interrupted", flush=True)
+'''
+
+
+def test_interrupting_only_the_parent_stops_the_worker_pool(tmp_path):
+    """SIGTERM to the parent alone (kill PID, a scheduler) must not leave it waiting for its
+    workers' running jobs (here 60 s each)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "slow_jobs.py"
+    script.write_text(_SLOW_JOBS)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        time.sleep(2.0)  # the workers are spawned and inside job()
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+        assert "interrupted" in out and time.monotonic() - t0 < 15
+    finally:
+        proc.kill()
