@@ -8,7 +8,7 @@ Layout on disk::
     GS_DIR/episode_XXXXX/particles.npy   (T + 1, P, 3) ground-truth particle centres
     GS_DIR/episode_XXXXX/particle_quats.npy  (T + 1, P, 4) their orientations (w, x, y, z); optional
 
-The particles serve metrics and, with ``train.target = "particles"``, the carried targets of
+The particles serve metrics and, with ``train.target = "particles"`` or ``"both"``, the carried targets of
 :func:`carried_targets`: every Gaussian of Z_t moved rigidly with the particle it lies on.
 
 Every problem with the files raises :class:`~workbench.errors.DataError` naming the file.
