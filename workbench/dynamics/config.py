@@ -43,8 +43,8 @@ class TrainConfig:
                             "particle it lies on (a per-Gaussian loss, no matching, no fit noise in the target); "
                             "'both' = the sum of the two losses")
     carry_dist: float = spec(0.012, gt=0.0,
-                             help="with target = 'particles' or 'both': Gaussians farther than this from every particle "
-                                  "centre are left out of the loss (m)")
+                             help="with target = 'particles' or 'both': Gaussians farther than this from "
+                                  "every particle centre are left out of the carried loss (m)")
     val_fraction: float = spec(0.2, ge=0.0, lt=1.0)
     seed: int = spec(0, ge=0)
     rollout_steps: int = spec(1, ge=1, help="open-loop steps per training sample (multi-step loss)")
