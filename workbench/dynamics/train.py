@@ -218,7 +218,7 @@ def load_checkpoint(path: str | Path, expected: ModelConfig | None = None,
 @torch.no_grad()
 def evaluate(model: GaussianDynamics, ds: GSDataset, episodes: list[str], horizons: list[int],
              rot_weight: float, batch_size: int = 64, device: str | torch.device = "cpu",
-             carry_dist: float = 0.012) -> dict:
+             carry_dist: float = TrainConfig.carry_dist) -> dict:
     """Validation metrics (see the module docstring) averaged over all valid samples."""
     if not episodes:
         return {}
