@@ -403,3 +403,38 @@ def test_dataset_errors(synthetic, tmp_path):
     np.save(bad / name / "particle_quats.npy", np.zeros((2, 3, 4), np.float32))
     with pytest.raises(DataError, match="particle_quats.npy: shape"):
         GSDataset(bad).episode(name)
+
+
+def test_several_dgs_directories_read_as_one_dataset(synthetic, tmp_path, one_thread):
+    from workbench.dynamics.train import load_checkpoint, train
+
+    other = make_synthetic_dgs(tmp_path / "short" / "gs", episodes=5, pushes=3, seed=1)
+    one = GSDataset(synthetic)
+    both = GSDataset([synthetic, other])
+    assert len(both.episode_names) == len(one.episode_names) + 5
+    a, b = synthetic.as_posix(), other.as_posix()
+    assert both.episode_names[0] == f"{a}/episode_00000" and both.episode_names[-1] == f"{b}/episode_00004"
+    # the episode is read from its own directory: the second one's have 3 pushes, the first's 4
+    assert both.episode(f"{b}/episode_00000").num_pushes == 3 and both.episode(f"{a}/episode_00000").num_pushes == 4
+    assert both.episode_dir(f"{b}/episode_00002") == other / "episode_00002"
+    # the validation fraction is held out of each directory, and a directory alone splits as before
+    train_eps, val_eps = both.split(0.2, seed=0)
+    assert sum(e.startswith(b + "/") for e in val_eps) == 1 and sum(e.startswith(a + "/") for e in val_eps) == 6
+    assert [f"{a}/{e}" for e in one.split(0.2, seed=0)[1]] == [e for e in val_eps if e.startswith(a + "/")]
+    assert not set(train_eps) & set(val_eps) and len(train_eps) + len(val_eps) == 35
+    # provenance names every directory; the combined hash differs from each and depends on the order
+    prov = both.provenance()
+    assert [s["num_episodes"] for s in prov["sources"]] == [30, 5]
+    assert prov["manifest_sha256"] not in {s["manifest_sha256"] for s in prov["sources"]}
+    assert GSDataset([other, synthetic]).manifest_sha256() != prov["manifest_sha256"]
+    assert one.provenance()["manifest_sha256"] == prov["sources"][0]["manifest_sha256"]
+    with pytest.raises(DataError, match="given twice"):
+        GSDataset([synthetic, synthetic.parent / ".." / synthetic.parent.name / "gs"])
+    with pytest.raises(DataError, match="no episode"):
+        both.episode("episode_00000")
+    # train.extra_data adds the second directory to the command's one
+    cfg = TrainConfig(epochs=1, batch_size=32, progress=False, eval_horizons=[1], extra_data=[str(other)])
+    train(synthetic, tmp_path / "run", ModelConfig(hidden=16, message_hidden=8, message_passing_steps=1), cfg)
+    _, meta = load_checkpoint(tmp_path / "run")
+    assert meta["data"]["num_episodes"] == 35 and len(meta["data"]["gs_dirs"]) == 2
+    assert any(e.startswith(b + "/") for e in meta["data"]["train_episodes"])

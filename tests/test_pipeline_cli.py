@@ -168,6 +168,11 @@ def test_bad_inputs(pipeline, tmp_path):
     assert p.returncode == 2 and "not found" in p.stderr
     p = run_cli("compare", pipeline["root"] / "runA", tmp_path, "--data", pipeline["gs"], check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
+    p = run_cli("train", pipeline["gs"], pipeline["gs"], "--out", tmp_path / "run2", check=False)
+    assert p.returncode == 2 and "given twice" in p.stderr and "Traceback" not in p.stderr
+    p = run_cli("train", pipeline["gs"], "--out", tmp_path / "run3", "--set", f"train.extra_data=['{tmp_path}/x']",
+                check=False)
+    assert p.returncode == 2 and "D_GS directory not found" in p.stderr and not (tmp_path / "run3").exists()
     p = run_cli("rollout", pipeline["root"] / "runA", "--data", pipeline["gs"], "--episode", 99, check=False)
     assert p.returncode == 2 and "episode 99" in p.stderr
     # a stage that loads the simulator still prints exactly one line (pybullet's banners are silenced)

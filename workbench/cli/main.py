@@ -79,7 +79,8 @@ def splat(
 @app.command()
 @stage
 def train(
-    gs_dir: Path = typer.Argument(..., help="a D_GS directory written by `workbench splat`"),
+    gs_dirs: list[Path] = typer.Argument(..., help="one or more D_GS directories written by `workbench splat`, "
+                                             "read as one dataset (train.extra_data adds more)"),
     out: Path = typer.Option(None, help="train.out (the run directory)"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
@@ -92,8 +93,9 @@ def train(
     from workbench.recipe import save_resolved
     from workbench.recording.layout import Recorder
 
-    if not Path(gs_dir).is_dir():
-        raise_missing(gs_dir)
+    for gs_dir in gs_dirs:
+        if not Path(gs_dir).is_dir():
+            raise_missing(gs_dir)
     r = resolve(recipe, sets, "train", train=dict(out=str(out) if out else None, epochs=epochs, resume=resume),
                 record=dict(path=str(record) if record else None))
     with Recorder(r.record.path or None, "train", r.record, name=f"train {r.train.out}") as rec:
@@ -103,7 +105,7 @@ def train(
                 if isinstance(v, (int, float)) and k not in ("epoch", "step"):
                     rec.log_scalar(k if "/" in k else f"train/{k}", v)
 
-        final = run(gs_dir, r.train.out, r.model, r.train, on_metrics=on_metrics, resume=r.train.resume)
+        final = run(gs_dirs, r.train.out, r.model, r.train, on_metrics=on_metrics, resume=r.train.resume)
     save_resolved(r, r.train.out)
     echo_kv(f"trained {r.train.out}", {k: v for k, v in final.items() if isinstance(v, (int, float))})
 

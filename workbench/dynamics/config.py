@@ -45,6 +45,10 @@ class TrainConfig:
     carry_dist: float = spec(0.012, gt=0.0,
                              help="with target = 'particles' or 'both': Gaussians farther than this from "
                                   "every particle centre are left out of the carried loss (m)")
+    extra_data: list[str] = spec(
+        default_factory=list, help="more D_GS directories whose episodes join those of the command's D_GS "
+                                   "directory (e.g. a collection of short pushes next to material); "
+                                   "val_fraction is held out of each")
     val_fraction: float = spec(0.2, ge=0.0, lt=1.0)
     seed: int = spec(0, ge=0)
     rollout_steps: int = spec(1, ge=1, help="open-loop steps per training sample (multi-step loss)")

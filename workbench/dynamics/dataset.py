@@ -11,6 +11,10 @@ Layout on disk::
 The particles serve metrics and, with ``train.target = "particles"`` or ``"both"``, the carried targets of
 :func:`carried_targets`: every Gaussian of Z_t moved rigidly with the particle it lies on.
 
+Several D_GS directories can be read as one dataset (``GSDataset([dir_a, dir_b])``, e.g. random
+pushes and short pushes next to material): their episodes are then named by their directory
+(``dir_a/episode_00000``), and :meth:`GSDataset.split` holds out the same fraction of each.
+
 Every problem with the files raises :class:`~workbench.errors.DataError` naming the file.
 Frame files may be named ``z_000`` or ``z_0000`` etc.; any zero padding is accepted.
 """
@@ -20,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import random
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,55 +69,106 @@ def _frame_path(ep_dir: Path, t: int) -> Path:
     raise DataError(f"{ep_dir}: missing frame z_{t:03d}.safetensors")
 
 
-class GSDataset:
-    """Lazy, caching reader of a D_GS directory."""
+def _read_manifest(root: Path) -> tuple[Path, dict, list[str]]:
+    if not root.is_dir():
+        raise DataError(f"{root}: D_GS directory not found")
+    path = root / "manifest.json"
+    manifest = _read_json(path)
+    eps = manifest.get("episodes")
+    if not isinstance(eps, list) or not all(isinstance(e, str) for e in eps):
+        raise DataError(f"{path}: 'episodes' must be a list of episode directory names")
+    if not eps:
+        raise DataError(f"{path}: no episodes")
+    if len(set(eps)) != len(eps):
+        raise DataError(f"{path}: duplicate episode names")
+    return path, manifest, list(eps)
 
-    def __init__(self, gs_dir: str | Path):
-        self.root = Path(gs_dir)
-        if not self.root.is_dir():
-            raise DataError(f"{self.root}: D_GS directory not found")
-        self.manifest_path = self.root / "manifest.json"
-        self.manifest = _read_json(self.manifest_path)
-        eps = self.manifest.get("episodes")
-        if not isinstance(eps, list) or not all(isinstance(e, str) for e in eps):
-            raise DataError(f"{self.manifest_path}: 'episodes' must be a list of episode directory names")
-        if not eps:
-            raise DataError(f"{self.manifest_path}: no episodes")
-        if len(set(eps)) != len(eps):
-            raise DataError(f"{self.manifest_path}: duplicate episode names")
-        self.episode_names: list[str] = list(eps)
+
+class GSDataset:
+    """Lazy, caching reader of one D_GS directory, or of several read as one dataset.
+
+    With one directory the episode names are the manifest's (``episode_00000``); with several they
+    are prefixed by the directory as given (``data/a/gs/episode_00000``), so every name says where
+    its files are."""
+
+    def __init__(self, gs_dir: str | Path | Sequence[str | Path]):
+        dirs = [gs_dir] if isinstance(gs_dir, (str, Path)) else list(gs_dir)
+        if not dirs:
+            raise DataError("no D_GS directory given")
+        self.roots = [Path(d) for d in dirs]
+        resolved = [r.resolve() for r in self.roots]
+        for i, r in enumerate(resolved):
+            if r in resolved[:i]:
+                raise DataError(f"{self.roots[i]}: D_GS directory given twice")
+        self.root = self.roots[0]
+        self._sources = []  # (root, manifest path, manifest, names in this dataset)
+        self._dirs: dict[str, Path] = {}
+        multi = len(self.roots) > 1
+        for root in self.roots:
+            path, manifest, eps = _read_manifest(root)
+            names = [f"{root.as_posix()}/{e}" if multi else e for e in eps]
+            self._dirs.update({n: root / e for n, e in zip(names, eps)})
+            self._sources.append((root, path, manifest, names))
+        self.manifest_path = self._sources[0][1]
+        self.manifest = self._sources[0][2]
+        self.episode_names: list[str] = [n for src in self._sources for n in src[3]]
         self._cache: dict[str, Episode] = {}
 
+    def episode_dir(self, name: str) -> Path:
+        """The directory of episode ``name``."""
+        try:
+            return self._dirs[name]
+        except KeyError:
+            raise DataError(f"{self.root}: no episode {name!r} in this D_GS data") from None
+
     def manifest_sha256(self) -> str:
-        return hashlib.sha256(self.manifest_path.read_bytes()).hexdigest()
+        """The manifest's SHA-256; for several directories, the SHA-256 of their manifests' hashes
+        in order (so adding, removing or reordering a directory changes it)."""
+        hashes = [hashlib.sha256(path.read_bytes()).hexdigest() for _, path, _, _ in self._sources]
+        if len(hashes) == 1:
+            return hashes[0]
+        return hashlib.sha256("\n".join(hashes).encode()).hexdigest()
 
     def provenance(self) -> dict:
-        extra = {k: v for k, v in self.manifest.items() if k != "episodes"}
+        def one(root: Path, path: Path, manifest: dict, names: list[str]) -> dict:
+            return {
+                "gs_dir": str(root.resolve()),
+                "manifest_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                "num_episodes": len(names),
+                "manifest": {k: v for k, v in manifest.items() if k != "episodes"},
+            }
+
+        if len(self._sources) == 1:
+            return one(*self._sources[0])
         return {
-            "gs_dir": str(self.root.resolve()),
+            "gs_dirs": [str(r.resolve()) for r in self.roots],
             "manifest_sha256": self.manifest_sha256(),
             "num_episodes": len(self.episode_names),
-            "manifest": extra,
+            "sources": [one(*src) for src in self._sources],
         }
 
     def split(self, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
-        """Seeded train/validation split by episode. With val_fraction > 0 and at least two
-        episodes, at least one episode is held out."""
-        names = sorted(self.episode_names)
-        random.Random(seed).shuffle(names)
-        n_val = int(round(val_fraction * len(names)))
-        if val_fraction > 0 and len(names) >= 2:
-            n_val = min(max(n_val, 1), len(names) - 1)
-        else:
-            n_val = 0
-        val = sorted(names[:n_val])
-        train = sorted(names[n_val:])
-        return train, val
+        """Seeded train/validation split by episode, made in each directory on its own (the same
+        fraction held out of each collection). With val_fraction > 0 and at least two episodes
+        in a directory, at least one of its episodes is held out."""
+        train: list[str] = []
+        val: list[str] = []
+        for *_, names in self._sources:
+            names = sorted(names)
+            random.Random(seed).shuffle(names)
+            n_val = int(round(val_fraction * len(names)))
+            if val_fraction > 0 and len(names) >= 2:
+                n_val = min(max(n_val, 1), len(names) - 1)
+            else:
+                n_val = 0
+            val += names[:n_val]
+            train += names[n_val:]
+        return sorted(train), sorted(val)
 
     def episode(self, name: str) -> Episode:
         if name in self._cache:
             return self._cache[name]
-        ep_dir = self.root / name
+        ep_dir = self.episode_dir(name)
         if not ep_dir.is_dir():
             raise DataError(f"{ep_dir}: episode directory listed in the manifest is missing")
         meta = _read_json(ep_dir / "episode.json")
@@ -238,7 +294,7 @@ def collate(ds: GSDataset, items: list[tuple[str, int]], steps: int, carry_dist:
     if carry_dist is not None:
         for ep in eps:
             if ep.particles is None or ep.particle_quats is None:
-                raise DataError(f"{ds.root / ep.name}: particle-carried targets need particles.npy and "
+                raise DataError(f"{ds.episode_dir(ep.name)}: particle-carried targets need particles.npy and "
                                 f"particle_quats.npy (re-run `workbench splat` on the D_RGBD data)")
         carried = []
         for k in range(steps):

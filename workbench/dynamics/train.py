@@ -38,7 +38,7 @@ import importlib.metadata
 import json
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -312,9 +312,10 @@ def _check_resume(meta: dict, model_cfg: ModelConfig, data: dict, path: Path) ->
         raise DataError(f"{path}: cannot resume, the train/validation split differs (val_fraction or seed changed)")
 
 
-def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train_cfg: TrainConfig,
-          on_metrics: MetricsCallback | None = None, resume: bool = False) -> dict:
-    """Train f on D_GS in ``gs_dir``, writing the run to ``out_dir`` (``train_cfg.out`` is not used
+def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_cfg: ModelConfig,
+          train_cfg: TrainConfig, on_metrics: MetricsCallback | None = None, resume: bool = False) -> dict:
+    """Train f on D_GS in ``gs_dir`` (one directory or several, read as one dataset; the
+    directories of ``train_cfg.extra_data`` are added after them), writing the run to ``out_dir`` (``train_cfg.out`` is not used
     here; the caller resolves it). ``resume`` (or ``train_cfg.resume``) continues from
     ``out_dir/checkpoints/last``; without it an existing checkpoint there is an error.
     ``on_metrics(step, metrics)`` receives training losses every ``log_every`` steps and the
@@ -327,11 +328,12 @@ def train(gs_dir: str | Path, out_dir: str | Path, model_cfg: ModelConfig, train
     last_path = ckpt_dir / "last.safetensors"
     device = torch.device(train_cfg.device)
 
-    ds = GSDataset(gs_dir)
+    dirs = [gs_dir] if isinstance(gs_dir, (str, Path)) else list(gs_dir)
+    ds = GSDataset([*dirs, *train_cfg.extra_data])
     train_eps, val_eps = ds.split(train_cfg.val_fraction, train_cfg.seed)
     train_items = samples(ds, train_eps, train_cfg.rollout_steps)
     if not train_items:
-        raise DataError(f"{gs_dir}: no training samples of {train_cfg.rollout_steps} steps "
+        raise DataError(f"{ds.root}: no training samples of {train_cfg.rollout_steps} steps "
                         f"({len(train_eps)} training episodes)")
     data = dict(ds.provenance(), train_episodes=train_eps, val_episodes=val_eps)
     code = code_version()
