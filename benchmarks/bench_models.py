@@ -8,7 +8,8 @@ Every checkpoint names the episodes it trained on (``data.train_episodes`` in it
 scores each checkpoint on the episodes of ``--data`` that *none* of them trained on, so models
 trained on different amounts of data are compared on the same unseen pushes (``workbench
 compare`` does one episode with a recording; this is the table over many). Episode names are
-compared, so the D_GS directories should come from collections with the same ``collect.seed``
+compared (a model trained on several directories counts only its episodes of ``--data``), so the
+D_GS directories should come from collections with the same ``collect.seed``
 (episode ``e`` of seed ``s`` is the same simulation in every collection; the fits may differ).
 Prints, per checkpoint, the mean position Chamfer to the observed Gaussians and to the particle
 centres at each horizon, next to the no-motion baseline, and the ratio to the first checkpoint.
@@ -34,6 +35,32 @@ from workbench.dynamics.train import load_checkpoint, read_checkpoint_meta, eval
 from workbench.planning.episode import DEFAULT_CHECKPOINT
 
 
+def collect_seed(gs_dir: Path):
+    """The ``collect.seed`` of the D_RGBD collection a D_GS directory was fitted from (None if unknown)."""
+    import json
+
+    try:
+        src = json.loads((gs_dir / "manifest.json").read_text()).get("source")
+        return json.loads((Path(src) / "manifest.json").read_text()).get("seed") if src else None
+    except (OSError, ValueError):
+        return None
+
+
+def trained_names(meta: dict, data: Path) -> list[str]:
+    """The episode names of ``data`` a checkpoint trained on. A model trained on several D_GS
+    directories names its episodes ``DIR/episode_x``: those count by their bare name where DIR is
+    ``data`` or was collected with the same seed (the same simulations), others not at all."""
+    out = []
+    root, seed = data.resolve(), collect_seed(data)
+    for e in meta.get("data", {}).get("train_episodes", []):
+        d, sep, name = e.rpartition("/")
+        if not sep:
+            out.append(e)
+        elif Path(d).resolve() == root or (seed is not None and collect_seed(Path(d)) == seed):
+            out.append(name)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path("data/model-128ep/gs"))
@@ -44,6 +71,9 @@ def main() -> None:
     ap.add_argument("--unseen", action="store_true",
                     help="every episode of --data is unseen (a collection with another collect.seed, whose "
                          "episode names repeat the training collection's): skip the name check")
+    ap.add_argument("--episodes", nargs="+", default=None,
+                    help="score exactly these episodes of --data (e.g. a checkpoint's validation episodes); "
+                         "skips the name check")
     args = ap.parse_args()
     if not (args.data / "manifest.json").exists():
         print(f"bench_models: no D_GS directory at {args.data} (make it with: workbench collect --recipe "
@@ -53,9 +83,15 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     ds = GSDataset(args.data)
     metas = [read_checkpoint_meta(c) for c in args.checkpoints]
-    train_eps = [set(m.get("data", {}).get("train_episodes", [])) for m in metas]
+    train_eps = [set(trained_names(m, args.data)) for m in metas]
     trained = set().union(*train_eps)
-    episodes = [e for e in sorted(ds.episode_names) if args.unseen or e not in trained]
+    if args.episodes:
+        unknown = sorted(set(args.episodes) - set(ds.episode_names))
+        if unknown:
+            sys.exit(f"bench_models: {args.data} has no episode {unknown[0]}")
+        episodes = sorted(set(args.episodes))
+    else:
+        episodes = [e for e in sorted(ds.episode_names) if args.unseen or e not in trained]
     if not episodes:
         sys.exit(f"bench_models: every episode of {args.data} was trained on by one of the checkpoints")
     print(f"{len(episodes)} of {len(ds.episode_names)} episodes of {args.data} unseen by all "
