@@ -124,7 +124,10 @@ class PlanConfig:
     landing_weight: float = spec(
         1.0, ge=0.0, help="a push whose pusher would be put down on material is scored as this many times the "
                           "cost of not pushing worse; 0 = off (the simulator pins such cubes into the table)")
-    landing_margin: float = spec(0.006, ge=0.0, help="a Gaussian this close (m) to the put-down blade is under it")
+    landing_margin: float = spec(0.006, ge=0.0, help="a Gaussian this close (m) to the put-down blade is under it. "
+                                 "Against true footprints (benchmarks/bench_landing.py): 6 mm saturates every "
+                                 "landing and 15 % of the pushes put down clear (most within 5 mm of a cube); "
+                                 "2 mm saturates 97 % of the landings and none of the clear ones")
     landing_count: float = spec(3.0, gt=0.0, help="Gaussians under the blade at which the landing penalty is full")
     # -- how far the model is trusted
     length_penalty: float = spec(
