@@ -37,3 +37,30 @@ def test_benchmark_imports_and_answers_help(path, monkeypatch, capsys):
         module.main()
     assert exc.value.code == 0
     assert "usage:" in capsys.readouterr().out
+
+
+def test_bench_landing_footprint_gap_is_the_true_rectangle_gap():
+    """The ground truth of bench_landing: the gap between two rectangles (blade, cube footprint)."""
+    import math
+
+    import numpy as np
+
+    m = _load(BENCH_DIR / "bench_landing.py")
+    ex = np.array([1.0, 0.0])
+    blade, cube = np.array([0.004, 0.05]), np.array([0.005, 0.005])
+    # side by side along x: centres 12 mm apart, half widths 4 + 5 mm -> 3 mm clear
+    assert math.isclose(m.rect_gap(np.zeros(2), ex, blade, np.array([0.012, 0.0]), ex, cube), 0.003, abs_tol=1e-12)
+    # 7 mm apart: 2 mm overlap (negative gap); beyond the blade's end (y = 5 cm + 5 mm + 1 mm): 1 mm clear
+    assert m.rect_gap(np.zeros(2), ex, blade, np.array([0.007, 0.0]), ex, cube) < 0
+    assert math.isclose(m.rect_gap(np.zeros(2), ex, blade, np.array([0.0, 0.056]), ex, cube), 0.001, abs_tol=1e-12)
+    # a cube turned 45 degrees reaches 5 * sqrt(2) mm: 12 mm away it is 12 - 4 - 7.07 = 0.93 mm clear
+    r = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4)])
+    assert math.isclose(m.rect_gap(np.zeros(2), ex, blade, np.array([0.012, 0.0]), r, cube),
+                        0.012 - 0.004 - 0.005 * math.sqrt(2), abs_tol=1e-9)
+    # the yaw of a quaternion about z, and the smallest gap over a scene's cubes
+    q = np.array([[math.cos(0.3), 0.0, 0.0, math.sin(0.3)]])
+    assert math.isclose(float(m.yaw_of(q)[0]), 0.6, abs_tol=1e-9)
+    sim = type("Sim", (), {"pusher_thickness": 0.008, "pusher_length": 0.1, "particle_size": 0.01})()
+    pos = np.array([[0.5, 0.0, 0.005], [0.52, 0.0, 0.005]])
+    u = np.array([0.488, 0.0, 0.53, 0.0])  # blade centred 12 mm behind the first cube, pushing +x
+    assert math.isclose(m.blade_gap(u, pos, np.zeros(2), sim), 0.003, abs_tol=1e-9)
