@@ -100,7 +100,7 @@ def main() -> None:
     for c, meta, eps in zip(args.checkpoints, metas, train_eps):
         model, _ = load_checkpoint(c)
         rot = float(meta.get("train_config", {}).get("rot_weight", 0.01))
-        rows.append((c, len(eps), evaluate(model, ds, episodes, args.horizons, rot)))
+        rows.append((c, len(meta.get("data", {}).get("train_episodes", [])), evaluate(model, ds, episodes, args.horizons, rot)))
     first = rows[0][2]
     for c, n_train, m in rows:
         cells = []
