@@ -27,9 +27,8 @@ import numpy as np
 import torch
 
 from workbench.perception.fitting import fit_frame
-from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push
+from workbench.planning.episode import clip_push
 from workbench.planning.mpc import GradientMPC
-from workbench.dynamics.train import load_checkpoint
 from workbench.recipe import load_recipe
 from workbench.sim.collect import sample_push
 from workbench.sim.scene import Scene
@@ -37,6 +36,11 @@ from workbench.sim.scene import Scene
 
 BUCKETS = [(-math.inf, 0.0, "on a cube"), (0.0, 0.002, "clear by 0-2 mm"), (0.002, 0.005, "clear by 2-5 mm"),
            (0.005, 0.01, "clear by 5-10 mm"), (0.01, math.inf, "clear by > 10 mm")]
+
+
+def bucket_masks(gaps: np.ndarray) -> list[np.ndarray]:
+    """One boolean mask of ``gaps`` per entry of BUCKETS (lo < gap <= hi)."""
+    return [(gaps > lo) & (gaps <= hi) for lo, hi, _ in BUCKETS]
 
 
 def yaw_of(q: np.ndarray) -> np.ndarray:
@@ -80,8 +84,8 @@ def main() -> None:
     torch.set_num_threads(1)
     recipe = load_recipe()
     sim = recipe.sim
-    model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
-    planners = {m: GradientMPC(model, dataclasses.replace(recipe.plan, landing_margin=m), sim.workspace,
+    # the landing test reads only the fit and the push: no dynamics model
+    planners = {m: GradientMPC(None, dataclasses.replace(recipe.plan, landing_margin=m), sim.workspace,
                                sim.max_push_length, sim.min_push_length, sim.pusher_length, sim.pusher_thickness)
                 for m in args.margins}
     rng = np.random.default_rng(args.seed)
@@ -110,8 +114,8 @@ def main() -> None:
             cands = np.asarray(cands)
             g_all = np.asarray([blade_gap(u, pos, yaw, sim) for u in cands])
             # as many of each gap bucket as there are (up to an even share): most raw draws land on the pile
-            keep = np.concatenate([rng.permutation(np.flatnonzero((g_all > lo) & (g_all <= hi)))[
-                :args.candidates // len(BUCKETS)] for lo, hi, _ in BUCKETS])
+            keep = np.concatenate([rng.permutation(np.flatnonzero(b))[:args.candidates // len(BUCKETS)]
+                                   for b in bucket_masks(g_all)])
             cands = cands[keep]
             gaps += g_all[keep].tolist()
             u = torch.tensor(cands, dtype=torch.float32)
@@ -122,19 +126,18 @@ def main() -> None:
                   f"of {len(cands)} candidates land on a cube", flush=True)
     gaps = np.asarray(gaps)
     land = gaps <= 0
-    buckets = BUCKETS
     print(f"\n{len(gaps)} candidates over {args.scenes} scenes; {int(land.sum())} put the blade down on a cube "
           f"(true footprints); recipe margin {recipe.plan.landing_margin * 1000:.0f} mm, full penalty at "
           f"{recipe.plan.landing_count:g} Gaussians")
     head = "| margin | saturated when on a cube | saturated when clear | " + " | ".join(
-        f"mean penalty, {b[2]} (n)" for b in buckets) + " |"
+        f"mean penalty, {b[2]} (n)" for b in BUCKETS) + " |"
     print(head)
-    print("|" + " --- |" * (3 + len(buckets)))
+    print("|" + " --- |" * (3 + len(BUCKETS)))
+    masks = bucket_masks(gaps)
     for m in args.margins:
         p = np.asarray(pens[m])
         sat = p > 0.99
-        cells = [f"{p[(gaps > lo) & (gaps <= hi)].mean():.2f} ({int(((gaps > lo) & (gaps <= hi)).sum())})"
-                 if ((gaps > lo) & (gaps <= hi)).any() else "-" for lo, hi, _ in buckets]
+        cells = [f"{p[b].mean():.2f} ({int(b.sum())})" if b.any() else "-" for b in masks]
         print(f"| {m * 1000:.0f} mm | {sat[land].mean():.2f} | {sat[~land].mean():.2f} | " + " | ".join(cells) + " |")
 
 

@@ -24,6 +24,7 @@ cores); without it the benchmark says so and exits.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -37,8 +38,6 @@ from workbench.planning.episode import DEFAULT_CHECKPOINT
 
 def collect_seed(gs_dir: Path):
     """The ``collect.seed`` of the D_RGBD collection a D_GS directory was fitted from (None if unknown)."""
-    import json
-
     try:
         src = json.loads((gs_dir / "manifest.json").read_text()).get("source")
         return json.loads((Path(src) / "manifest.json").read_text()).get("seed") if src else None
@@ -83,8 +82,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     ds = GSDataset(args.data)
     metas = [read_checkpoint_meta(c) for c in args.checkpoints]
-    train_eps = [set(trained_names(m, args.data)) for m in metas]
-    trained = set().union(*train_eps)
+    trained = set().union(*(trained_names(m, args.data) for m in metas))
     if args.episodes:
         unknown = sorted(set(args.episodes) - set(ds.episode_names))
         if unknown:
@@ -97,7 +95,7 @@ def main() -> None:
     print(f"{len(episodes)} of {len(ds.episode_names)} episodes of {args.data} unseen by all "
           f"{len(args.checkpoints)} checkpoints")
     rows = []
-    for c, meta, eps in zip(args.checkpoints, metas, train_eps):
+    for c, meta in zip(args.checkpoints, metas):
         model, _ = load_checkpoint(c)
         rot = float(meta.get("train_config", {}).get("rot_weight", 0.01))
         rows.append((c, len(meta.get("data", {}).get("train_episodes", [])), evaluate(model, ds, episodes, args.horizons, rot)))

@@ -69,6 +69,11 @@ def _frame_path(ep_dir: Path, t: int) -> Path:
     raise DataError(f"{ep_dir}: missing frame z_{t:03d}.safetensors")
 
 
+def as_dirs(gs_dir: str | Path | Sequence[str | Path]) -> list[Path]:
+    """One D_GS directory or several, as a list of paths."""
+    return [Path(gs_dir)] if isinstance(gs_dir, (str, Path)) else [Path(d) for d in gs_dir]
+
+
 def _read_manifest(root: Path) -> tuple[Path, dict, list[str]]:
     if not root.is_dir():
         raise DataError(f"{root}: D_GS directory not found")
@@ -92,10 +97,9 @@ class GSDataset:
     its files are."""
 
     def __init__(self, gs_dir: str | Path | Sequence[str | Path]):
-        dirs = [gs_dir] if isinstance(gs_dir, (str, Path)) else list(gs_dir)
-        if not dirs:
+        self.roots = as_dirs(gs_dir)
+        if not self.roots:
             raise DataError("no D_GS directory given")
-        self.roots = [Path(d) for d in dirs]
         resolved = [r.resolve() for r in self.roots]
         for i, r in enumerate(resolved):
             if r in resolved[:i]:
@@ -109,8 +113,6 @@ class GSDataset:
             names = [f"{root.as_posix()}/{e}" if multi else e for e in eps]
             self._dirs.update({n: root / e for n, e in zip(names, eps)})
             self._sources.append((root, path, manifest, names))
-        self.manifest_path = self._sources[0][1]
-        self.manifest = self._sources[0][2]
         self.episode_names: list[str] = [n for src in self._sources for n in src[3]]
         self._cache: dict[str, Episode] = {}
 
@@ -121,30 +123,33 @@ class GSDataset:
         except KeyError:
             raise DataError(f"{self.root}: no episode {name!r} in this D_GS data") from None
 
+    def _manifest_hashes(self) -> list[str]:
+        return [hashlib.sha256(path.read_bytes()).hexdigest() for _, path, _, _ in self._sources]
+
+    @staticmethod
+    def _combined(hashes: list[str]) -> str:
+        return hashes[0] if len(hashes) == 1 else hashlib.sha256("\n".join(hashes).encode()).hexdigest()
+
     def manifest_sha256(self) -> str:
         """The manifest's SHA-256; for several directories, the SHA-256 of their manifests' hashes
         in order (so adding, removing or reordering a directory changes it)."""
-        hashes = [hashlib.sha256(path.read_bytes()).hexdigest() for _, path, _, _ in self._sources]
-        if len(hashes) == 1:
-            return hashes[0]
-        return hashlib.sha256("\n".join(hashes).encode()).hexdigest()
+        return self._combined(self._manifest_hashes())
 
     def provenance(self) -> dict:
-        def one(root: Path, path: Path, manifest: dict, names: list[str]) -> dict:
-            return {
-                "gs_dir": str(root.resolve()),
-                "manifest_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-                "num_episodes": len(names),
-                "manifest": {k: v for k, v in manifest.items() if k != "episodes"},
-            }
-
-        if len(self._sources) == 1:
-            return one(*self._sources[0])
+        hashes = self._manifest_hashes()
+        parts = [{
+            "gs_dir": str(root.resolve()),
+            "manifest_sha256": h,
+            "num_episodes": len(names),
+            "manifest": {k: v for k, v in manifest.items() if k != "episodes"},
+        } for (root, _, manifest, names), h in zip(self._sources, hashes)]
+        if len(parts) == 1:
+            return parts[0]
         return {
-            "gs_dirs": [str(r.resolve()) for r in self.roots],
-            "manifest_sha256": self.manifest_sha256(),
+            "gs_dirs": [p["gs_dir"] for p in parts],
+            "manifest_sha256": self._combined(hashes),
             "num_episodes": len(self.episode_names),
-            "sources": [one(*src) for src in self._sources],
+            "sources": parts,
         }
 
     def split(self, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:

@@ -47,7 +47,7 @@ from tqdm import tqdm
 from workbench.config import from_dict, validate
 from workbench.data.atomic import write_json_atomic
 from workbench.dynamics.config import ModelConfig, TrainConfig
-from workbench.dynamics.dataset import GSDataset, carried_targets, collate, samples
+from workbench.dynamics.dataset import GSDataset, as_dirs, carried_targets, collate, samples
 from workbench.dynamics.loss import (carried_loss_per_scene, gaussian_chamfer, gaussian_chamfer_per_scene,
                                      position_chamfer_batched)
 from workbench.dynamics.model import GaussianDynamics
@@ -328,8 +328,7 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
     last_path = ckpt_dir / "last.safetensors"
     device = torch.device(train_cfg.device)
 
-    dirs = [gs_dir] if isinstance(gs_dir, (str, Path)) else list(gs_dir)
-    ds = GSDataset([*dirs, *train_cfg.extra_data])
+    ds = GSDataset([*as_dirs(gs_dir), *train_cfg.extra_data])
     train_eps, val_eps = ds.split(train_cfg.val_fraction, train_cfg.seed)
     train_items = samples(ds, train_eps, train_cfg.rollout_steps)
     if not train_items:
