@@ -162,6 +162,24 @@ def test_eval_resume_after_truncated_line(evals, tmp_path):
     assert s["setting"]["plan_sha"] is None and len(s["setting"]["splat_sha"]) == 10
 
 
+def test_eval_explicit_seeds(evals, tmp_path):
+    """eval.seeds names the trials' task seeds: a resume keeps the ones done and runs the rest."""
+    d = tmp_path / "picked"
+    shutil.copytree(evals["heur"], d)
+    before = {x["seed"]: x for x in _lines(d)}
+    run_cli("eval", "--task", "collect", "--policy", "heuristic", *EVAL_TINY, "--out", d, "--resume",
+            "--set", f"eval.seeds=[{OFFSET + 5}, {OFFSET + 1}]")
+    lines = _lines(d)
+    assert [x["seed"] for x in lines] == [OFFSET, OFFSET + 1, OFFSET + 5]  # appended, the old ones kept
+    assert lines[1] == before[OFFSET + 1]
+    s = json.loads((d / "summary.json").read_text())
+    assert s["seeds"] == [OFFSET + 5, OFFSET + 1] and s["n"] == 2 and s["trials"] == 2 and s["complete"]
+    assert load_recipe(d / "config.toml").eval.seeds == (OFFSET + 5, OFFSET + 1)
+    p = run_cli("eval", "--task", "collect", "--policy", "heuristic", *EVAL_TINY, "--out", tmp_path / "dup",
+                "--set", "eval.seeds=[3, 3]", check=False)
+    assert p.returncode == 2 and "more than once" in p.stderr and "Traceback" not in p.stderr
+
+
 def test_eval_refuses_to_mix(evals):
     d = evals["heur"]
     p = run_cli("eval", "--task", "collect", "--trials", 2, "--policy", "heuristic", *EVAL_TINY, "--out", d,

@@ -220,7 +220,8 @@ def episode(
 @stage
 def eval_cmd(
     task: str = typer.Option(None, help="task.name: collect | split | redistribute"),
-    trials: int = typer.Option(None, help="eval.trials (trial i uses task seed eval.seed_offset + i)"),
+    trials: int = typer.Option(None, help="eval.trials (trial i uses task seed eval.seed_offset + i; "
+                                            "--set 'eval.seeds=[...]' names the seeds instead)"),
     checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
     policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | oracle"),
     recipe: Path = RecipeOpt,

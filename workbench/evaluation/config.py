@@ -1,6 +1,8 @@
 """Recipe section ``[eval]``: evaluation trials (``workbench eval``) and how they are summarised.
 
-Trial ``i`` runs the task with seed ``seed_offset + i``. ``label`` names the method in the report's
+Trial ``i`` runs the task with seed ``seed_offset + i``, or with ``seeds[i]`` where ``seeds`` names the
+task seeds explicitly (then ``trials`` and ``seed_offset`` are not used: e.g. only the ring
+instances of a *redistribute* row, ``--set 'eval.seeds=[1000002, 1000006]'``). ``label`` names the method in the report's
 tables (default: the policy and checkpoint id); ``sweep_name`` / ``sweep_value`` mark a result as
 one point of an ablation sweep (``views``, ``particles``, ``mp_steps``, ... plotted against the
 value; ``shape`` gives the generalisation table).
@@ -24,6 +26,8 @@ class EvalConfig:
     workers: int = spec(1, ge=1, le=64, help="trials run in parallel (spawned processes, 1 torch thread each)")
     resume: bool = spec(False, help="continue out/trials.jsonl: skip the seeds already done")
     seed_offset: int = spec(1_000_000, ge=0, help="trial i uses seed seed_offset + i (disjoint from training)")
+    seeds: tuple[int, ...] = spec((), help="explicit task seeds, one trial each (() = seed_offset + i for "
+                                  "i < trials; when given, trials and seed_offset are not used)")
     record_dir: str = spec("", help="write one .rrd per trial here ('' = no recordings)")
     label: str = spec("", help="method name in the report ('' = policy + checkpoint id)")
     sweep_name: str = spec("", help="ablation this result belongs to: views, particles, mp_steps, shape, ...")
@@ -33,6 +37,11 @@ class EvalConfig:
     confidence: float = spec(0.95, gt=0.0, lt=1.0, help="level of the Wilson and bootstrap intervals")
 
     def check(self) -> str | None:
+        if any(x < 0 for x in self.seeds):
+            return f"seeds must be >= 0, got {list(self.seeds)}"
+        if len(set(self.seeds)) != len(self.seeds):
+            dup = sorted({x for x in self.seeds if list(self.seeds).count(x) > 1})
+            return f"seeds lists {dup} more than once"
         if self.sweep_name and not re.fullmatch(r"[A-Za-z0-9_-]+", self.sweep_name):
             return f"sweep_name {self.sweep_name!r} may only hold letters, digits, '_' and '-'"
         for name in re.findall(r"\{([^{}]*)\}", self.out):

@@ -1,7 +1,8 @@
 """Evaluation trials: ``workbench eval`` runs N closed-loop episodes and summarises them.
 
 Trial ``i`` runs :func:`~workbench.planning.episode.run_episode` on the task with seed
-``eval.seed_offset + i`` (``task.seed`` of the recipe is ignored). Outputs in ``out_dir``:
+``eval.seed_offset + i``, or ``eval.seeds[i]`` where the recipe lists the seeds (``task.seed`` of the
+recipe is ignored). Outputs in ``out_dir``:
 
 ``config.toml``
     the resolved recipe (with ``episode.checkpoint`` / ``episode.policy`` as run).
@@ -65,8 +66,11 @@ POLICIES = ("mpc", "random", "heuristic", "oracle")
 # ---------------------------------------------------------------------------- paths and seeds
 
 
-def trial_seeds(seed_offset: int, trials: int) -> list[int]:
-    """The task seeds of an evaluation: trial i uses ``seed_offset + i``."""
+def trial_seeds(seed_offset: int, trials: int, seeds=()) -> list[int]:
+    """The task seeds of an evaluation: trial i uses ``seeds[i]`` where seeds are given, else
+    ``seed_offset + i``."""
+    if seeds:
+        return [int(s) for s in seeds]
     return [seed_offset + i for i in range(trials)]
 
 
@@ -327,6 +331,8 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
         raise ConfigError(f"policy {policy!r} is not one of {', '.join(POLICIES)}")
     ev = recipe.eval
     trials = ev.trials if trials is None else int(trials)
+    if ev.seeds:
+        trials = len(ev.seeds)  # an explicit seed list sets the number of trials
     workers = ev.workers if workers is None else int(workers)
     resume = ev.resume if resume is None else bool(resume)
     record_dir = (ev.record_dir or None) if record_dir is None else (str(record_dir) or None)
@@ -353,7 +359,7 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
         _rewrite_trials(trials_path, records)
     save_resolved(recipe, out)
 
-    seeds = trial_seeds(recipe.eval.seed_offset, trials)
+    seeds = trial_seeds(recipe.eval.seed_offset, trials, recipe.eval.seeds)
     wanted = set(seeds)
     done = {r["seed"]: r for r in records if r["seed"] in wanted}
     todo = [(i, s) for i, s in enumerate(seeds) if s not in done]
