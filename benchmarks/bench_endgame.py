@@ -63,8 +63,7 @@ def continue_trial(recipe, model, end_state, seed: int, pushes: int, plan_seed: 
         zt = fit(task.target_obs)
         scene.set_particle_states(*end_state)
         z = fit(scene.render())
-        planner = GradientMPC(model, recipe.plan.for_regions(len(task.regions)), sim.workspace, sim.max_push_length,
-                              sim.min_push_length, sim.pusher_length, sim.pusher_thickness)
+        planner = GradientMPC.for_sim(model, recipe.plan.for_regions(len(task.regions)), sim)
         gen = torch.Generator().manual_seed(plan_seed)
         m = task_metrics(scene.particle_states()[0], task, recipe.task)
         plan_s, n = [], 0

@@ -85,8 +85,7 @@ def main() -> None:
     recipe = load_recipe()
     sim = recipe.sim
     # the landing test reads only the fit and the push: no dynamics model
-    planners = {m: GradientMPC(None, dataclasses.replace(recipe.plan, landing_margin=m), sim.workspace,
-                               sim.max_push_length, sim.min_push_length, sim.pusher_length, sim.pusher_thickness)
+    planners = {m: GradientMPC.for_sim(None, dataclasses.replace(recipe.plan, landing_margin=m), sim)
                 for m in args.margins}
     rng = np.random.default_rng(args.seed)
     gaps, pens = [], {m: [] for m in args.margins}

@@ -39,8 +39,7 @@ def run_seed(recipe_path: str | None, overrides: list[str], seed: int, k: int, m
              mix: tuple[float, float, float] | None = None) -> dict:
     r = load_recipe(recipe_path, overrides)
     sim = r.sim
-    sampler = GradientMPC(None, r.plan, sim.workspace, sim.max_push_length, sim.min_push_length,
-                          sim.pusher_length, sim.pusher_thickness)
+    sampler = GradientMPC.for_sim(None, r.plan, sim)
     counts = _split_counts(k, mix or r.plan.init_mix)  # the transfer / through-Gaussian / through-centroid kinds
     kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)])
     gen = torch.Generator().manual_seed(seed)

@@ -63,11 +63,9 @@ def main() -> None:
     planners = []
     for name, ov in variants:
         r = load_recipe(overrides=[f"task.name={args.task}", *ov])
-        planners.append((name, GradientMPC(model, r.plan.for_regions(n_regions), r.sim.workspace, r.sim.max_push_length,
-                                           r.sim.min_push_length, r.sim.pusher_length, r.sim.pusher_thickness)))
+        planners.append((name, GradientMPC.for_sim(model, r.plan.for_regions(n_regions), r.sim)))
     r = load_recipe(overrides=[f"task.name={args.task}"])
-    trainable = GradientMPC(lambda z, u: model(z, u), r.plan.for_regions(n_regions), r.sim.workspace,
-                            r.sim.max_push_length, r.sim.min_push_length, r.sim.pusher_length, r.sim.pusher_thickness)
+    trainable = GradientMPC.for_sim(lambda z, u: model(z, u), r.plan.for_regions(n_regions), r.sim)
     planners.append(("default, trainable weights, graph per step", trainable))
     times = {name: [] for name, _ in planners}
     parts = {name: [] for name, _ in planners}

@@ -86,8 +86,7 @@ def rank_report(recipe, model, scene, task, cands) -> str:
     fit = lambda o, init=None: fit_frame(o.rgb, o.depth, scene.cameras, recipe.splat, sim.workspace,  # noqa: E731
                                          background=(bg.rgb, bg.depth), init=init)[0]
     zt, z = fit(task.target_obs), fit(scene.render())
-    pl = GradientMPC(model, recipe.plan.for_regions(1), sim.workspace, sim.max_push_length, sim.min_push_length,
-                     sim.pusher_length, sim.pusher_thickness)
+    pl = GradientMPC.for_sim(model, recipe.plan.for_regions(1), sim)
     u = torch.tensor(cands, dtype=torch.float32)[:, None]
     with torch.no_grad():
         d_t = pl.density(zt)[0]

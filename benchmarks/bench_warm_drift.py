@@ -30,8 +30,7 @@ def run(refits: int, seed: int) -> None:
         task = make_task(scene, r.task, seed)
         bg = scene.render_background()
         obs, cams, ws = task.target_obs, scene.cameras, r.sim.workspace
-        planner = GradientMPC(None, r.plan, ws, r.sim.max_push_length, r.sim.min_push_length, r.sim.pusher_length,
-                              r.sim.pusher_thickness)
+        planner = GradientMPC.for_sim(None, r.plan, r.sim)
         z_cold, _ = fit_frame(obs.rgb, obs.depth, cams, r.splat, ws, background=(bg.rgb, bg.depth))
         with torch.no_grad():
             d_ref = planner.density(z_cold).reshape(-1)

@@ -152,8 +152,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
 
         pcfg = pcfg.for_regions(len(task.regions))
         # one density field / query set for the planner and the logged costs
-        planner = GradientMPC(model, pcfg, bounds, sim.max_push_length, sim.min_push_length,
-                              sim.pusher_length, sim.pusher_thickness)
+        planner = GradientMPC.for_sim(model, pcfg, sim)
         with torch.no_grad():
             d_target = planner.density(z_target).reshape(-1)
 

@@ -234,6 +234,13 @@ def _split_counts(k: int, mix) -> list[int]:
 class GradientMPC:
     """K x N x T gradient MPC with a density-field cost (Algorithm 1, batched over K)."""
 
+    @classmethod
+    def for_sim(cls, dynamics: Dynamics, cfg: PlanConfig, sim) -> "GradientMPC":
+        """The planner for a simulated scene: workspace, push-length limits and blade size from
+        ``sim`` (a :class:`~workbench.sim.config.SimConfig`)."""
+        return cls(dynamics, cfg, sim.workspace, sim.max_push_length, sim.min_push_length, sim.pusher_length,
+                   sim.pusher_thickness)
+
     def __init__(self, dynamics: Dynamics, cfg: PlanConfig | None = None, bounds: Bounds = (0.35, 0.65, -0.15, 0.15),
                  max_push_length: float = 0.15, min_push_length: float = 0.005, pusher_length: float = 0.10,
                  pusher_thickness: float = 0.008):
