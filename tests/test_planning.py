@@ -865,3 +865,67 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("collect", "plan.retry_rounds=0") == sig("collect", "plan.retry_rounds=0", "plan.retry_max_regions=0")
     assert sig("collect") == sig("collect", "plan.retry_max_regions=0")  # one region: the rounds run either way
     assert sig("split") != sig("split", "plan.retry_max_regions=0") and "retry_max_regions" not in sig("split")
+
+
+def test_contact_gate_counts_material_in_the_swept_rectangle():
+    z = pile(60, centre=(0.5, 0.0), radius=0.02, seed=3)  # x in [0.48, 0.52]
+    mpc = GradientMPC(ToyPushDynamics(), PlanConfig(contact_gate=True), BOUNDS, MAX_LEN, MIN_LEN,
+                      pusher_length=0.10, pusher_thickness=0.008)
+    through = torch.tensor([[0.44, 0.0, 0.50, 0.0]])  # the blade ends in the middle of the pile
+    short = torch.tensor([[0.40, 0.0, 0.46, 0.0]])  # its front face stops at 0.464, 1.6 cm short
+    beside = torch.tensor([[0.44, 0.09, 0.56, 0.09]])  # the 10 cm blade spans y in [0.04, 0.14]
+    away = torch.tensor([[0.53, 0.0, 0.60, 0.0]])  # its back face starts 6 mm beyond the pile and leaves it
+    grazing = torch.tensor([[0.44, 0.0695, 0.56, 0.0695]])  # its end passes 0.5 mm from the pile's edge
+    assert float(mpc.contact(z, through)) == pytest.approx(1.0)
+    for u in (short, beside, away):
+        assert float(mpc.contact(z, u)) < 1e-4
+    assert 0.0 < float(mpc.contact(z, grazing)) <= 1.0  # within contact_margin: counted as touched
+    # batched: one value per scene, and a gradient that pulls a near-miss onto the material
+    zk = z.repeat(2)
+    both = mpc.contact(zk, torch.cat([through, short]))
+    assert both.shape == (2,) and float(both[0]) == pytest.approx(1.0) and float(both[1]) < 1e-6
+    near = torch.tensor([[0.40, 0.0, 0.4745, 0.0]], requires_grad=True)  # front face 1.5 mm short of x = 0.48
+    mpc.contact(z, near).sum().backward()
+    assert float(near.grad[0, 2]) > 0  # pushing further would touch more
+
+
+class _Hallucinating:
+    """A model that moves every Gaussian 1 cm along +x whatever the push (a stand-in for motion
+    predicted beside the blade)."""
+
+    def __call__(self, z, u):
+        return z.replace(means=z.means + torch.tensor([0.01, 0.0, 0.0]), quats=z.quats.flip(-1))
+
+
+def test_contact_gate_makes_a_push_that_touches_nothing_a_no_op():
+    z = pile(40, centre=(0.5, 0.0), radius=0.02, seed=5)
+    air = torch.tensor([[0.40, 0.0, 0.46, 0.0]])
+    hit = torch.tensor([[0.44, 0.0, 0.50, 0.0]])
+    gated = GradientMPC(_Hallucinating(), PlanConfig(contact_gate=True), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(_Hallucinating(), PlanConfig(contact_gate=False), BOUNDS, MAX_LEN, MIN_LEN)
+    with torch.no_grad():
+        still = gated.step(z, air)
+        moved = gated.step(z, hit)
+        free = plain.step(z, air)
+    assert torch.allclose(still.means, z.means, atol=1e-7) and torch.allclose(still.quats, z.quats, atol=1e-6)
+    assert torch.allclose(moved.means, z.means + torch.tensor([0.01, 0.0, 0.0]), atol=1e-6)
+    assert torch.allclose(free.means, z.means + torch.tensor([0.01, 0.0, 0.0]), atol=1e-6)
+    # the whole objective: an air push scores as not pushing, with the gate
+    zt = z.replace(means=z.means + torch.tensor([0.01, 0.0, 0.0]))
+    with torch.no_grad():
+        d_t = gated.density(zt)[0]
+        now = float(gated.cost(z, d_t)[0])
+        s_air = float(gated.score(z.repeat(1), air[:, None], d_t, now)[0])
+        s_plain = float(plain.score(z.repeat(1), air[:, None], d_t, now)[0])
+    assert s_air == pytest.approx(now, rel=1e-5) and s_plain < 0.5 * now
+
+
+def test_mpc_with_the_contact_gate_still_solves_a_push_task():
+    dyn = ToyPushDynamics()
+    z0 = pile(200, seed=16)
+    with torch.no_grad():
+        zt = dyn(z0, torch.tensor([[0.46, 0.0, 0.505, 0.0]]))
+    mpc = GradientMPC(dyn, PlanConfig(num_samples=16, num_iters=20, contact_gate=True), BOUNDS, MAX_LEN, MIN_LEN)
+    r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert float(mpc.contact(z0, r.actions[:1])) == pytest.approx(1.0)
+    assert chamfer(r.rollout[-1].means, zt.means) < 0.003

@@ -129,6 +129,19 @@ class PlanConfig:
                                  "landing and 15 % of the pushes put down clear (most within 5 mm of a cube); "
                                  "2 mm saturates 97 % of the landings and none of the clear ones")
     landing_count: float = spec(3.0, gt=0.0, help="Gaussians under the blade at which the landing penalty is full")
+    # -- pushes that touch nothing
+    contact_gate: bool = spec(
+        False, help="a push whose blade sweeps past every Gaussian (none within contact_margin of the swept "
+                    "rectangle) moves nothing: the planner's prediction of it is Z unchanged, whatever the "
+                    "model says (soft in u, sigmoids of softness 0.4 mm, so the gradient can still pull a blade onto material). The model "
+                    "predicts motion for Gaussians a few mm beside the blade, and the optimiser finds such "
+                    "pushes: in the split demo 4 of 20 executed pushes moved no cube (<= 0.3 mm), each "
+                    "predicted to lower the cost by 4-16 %")
+    contact_margin: float = spec(0.0015, ge=0.0, help="contact gate: a Gaussian centre this close (m) to the swept "
+                                 "rectangle is touched. Demo and a ring episode (40 pushes): the pushes that moved "
+                                 "no cube had their nearest Gaussian 3.0-11.3 mm from it, the others 0-1.8 mm")
+    contact_count: float = spec(0.5, gt=0.0, help="contact gate: opacity-weighted Gaussians in the swept rectangle "
+                                "at which the push counts as fully touching (the gate is linear below it)")
     # -- how far the model is trusted
     length_penalty: float = spec(
         0.0, ge=0.0, help="> 0: a push longer than length_free is charged this fraction of the cost of not pushing, "

@@ -377,10 +377,7 @@ class GradientMPC:
                 pen = pen + self.landing(z, u[:, t])
             if c.length_penalty > 0:
                 lpen = lpen + self.length_excess(u[:, t])
-            if t == 0 and edges0 is not None:
-                z = self.dynamics(z, u[:, t], edges=edges0)
-            else:
-                z = self.dynamics(z, u[:, t])
+            z = self.step(z, u[:, t], edges=edges0 if t == 0 else None)
         cost = self.cost(z, d_target, mass0)
         if c.landing_weight > 0:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
@@ -401,9 +398,48 @@ class GradientMPC:
         """[Z_0, ..., Z_T] for batched Z_0 (num_scenes = K) and u (K, T, 4): T batched calls of f."""
         out = [z]
         for t in range(u.shape[1]):
-            z = self.dynamics(z, u[:, t])
+            z = self.step(z, u[:, t])
             out.append(z)
         return out
+
+    def step(self, z: Gaussians, u: torch.Tensor, edges=None) -> Gaussians:
+        """One predicted push: f(z, u) for batched z and u (num_scenes, 4); with ``cfg.contact_gate``
+        each scene's predicted change is scaled by :meth:`contact` (0: the blade touches nothing,
+        so nothing moves)."""
+        nxt = self.dynamics(z, u) if edges is None else self.dynamics(z, u, edges=edges)
+        if not self.cfg.contact_gate:
+            return nxt
+        g = self.contact(z, u)[z.batch_vector()][:, None]
+        q0, q1 = z.quats, nxt.quats
+        q1 = torch.where((q0 * q1).sum(-1, keepdim=True) < 0, -q1, q1)  # the same hemisphere as q0
+        q = q0 + g * (q1 - q0)
+        q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return nxt.replace(means=z.means + g * (nxt.means - z.means), quats=q)
+
+    def contact(self, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
+        """(num_scenes,) how much push u (num_scenes, 4) touches z: the opacity-weighted soft count of
+        Gaussian centres in the rectangle the blade sweeps (``pusher_length`` across, from the blade's
+        back face at the start to its front face at the end), grown by ``cfg.contact_margin``, over
+        ``cfg.contact_count``, saturated at 1; differentiable in u (sigmoids of softness 0.4 mm: a Gaussian
+        1.5 mm beyond the grown rectangle still counts 2 %)."""
+        c = self.cfg
+        S = z.num_scenes if z.batch is not None else 1
+        b = z.batch_vector()
+        u = u.reshape(S, 4).to(z.dtype)
+        s, e = u[b, :2], u[b, 2:]
+        d = e - s
+        L = torch.sqrt((d * d).sum(-1) + 1e-12)
+        t = d / L[:, None]
+        n = torch.stack([-t[:, 1], t[:, 0]], 1)
+        rel = z.means.detach()[:, :2] - s
+        a = (rel * t).sum(-1) - 0.5 * L  # along the push, from the middle of the swept rectangle
+        w = (rel * n).sum(-1)
+        ha = 0.5 * L + 0.5 * self.pusher_thickness + c.contact_margin
+        hw = 0.5 * self.pusher_length + c.contact_margin
+        tau = 0.0004
+        m = torch.sigmoid((ha - a.abs()) / tau) * torch.sigmoid((hw - w.abs()) / tau) * z.opacities.detach()
+        cnt = torch.zeros(S, dtype=m.dtype, device=m.device).index_add_(0, b, m)
+        return (cnt / c.contact_count).clamp(max=1.0)
 
     # -------------------------------------------------------------- initial samples
     @torch.no_grad()
@@ -428,7 +464,7 @@ class GradientMPC:
                 d_now = self.field(z0).expand(K, -1) if t == 0 else self.field(z)
             u[:, t] = self.project(self._sample_step(means, opac, valid, z_target, kinds, generator, d_now, d_t))
             if t + 1 < T:
-                z = self.dynamics(z, u[:, t]).detach()
+                z = self.step(z, u[:, t]).detach()
         return u, [INIT_KINDS[int(k)] for k in kinds]
 
     def _sample_step(self, means, opac, valid, z_target: Gaussians, kinds, gen, d_now=None, d_t=None
