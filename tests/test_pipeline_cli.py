@@ -98,6 +98,10 @@ def test_episode_smoke(pipeline):
 
     assert s["plan"]["batches"] == 2 and s["plan"]["batch_threads"] == min(2, available_cpus())
     assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])
+    # each push says how far it truly moved the particles; the summary counts those that moved none
+    assert all(e["moved_max"] >= 0.0 and 0 <= e["moved_count"] <= 12 for e in s["log"])
+    assert all((e["moved_count"] == 0) == (e["moved_max"] <= 0.001) for e in s["log"])
+    assert s["pushes_moving_nothing"] == sum(e["moved_count"] == 0 for e in s["log"])
     assert s["regions"] == ["target_a", "target_b"] and len(s["region_fractions"]) == 2
     assert all(len(e["region_fractions"]) == 2 for e in s["log"])  # how the split went, push by push
     # every particle left outside is listed (none when all are in), farthest from the target first

@@ -278,6 +278,10 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
         "state_error_median": float(np.median(errs)) if n else None,
         "fraction_in_target_mean": _mean([float(r["fraction_in_target"]) for r in ok]),
         "steps_mean": _mean([float(r["steps"]) for r in ok]),
+        # pushes that truly moved no particle (trials recorded before 2026-12-16 do not say: None)
+        "pushes_moving_nothing": (sum(int(r["pushes_moving_nothing"]) for r in ok)
+                                  if ok and all("pushes_moving_nothing" in r for r in ok) else None),
+        "pushes": sum(int(r["steps"]) for r in ok),
         "time_per_trial_s": _mean([float(r["wall_s"]) for r in ok]),
         "plan_s_median": float(statistics.median(plan)) if plan else None,
         "confidence": cfg.confidence,

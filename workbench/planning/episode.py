@@ -5,7 +5,9 @@ records the camera frames, the fitted splats, the target (splats and regions), e
 cost over the optimisation iterations, density slices (current / target / predicted), the chosen
 plan's predicted rollout, the candidate pushes (dimmed) and the chosen push, and the executed
 result with the cost before and after. The summary holds ``task, seed, success,
-fraction_in_target, state_error, steps, wall_s, plan_s`` (per step) and the checkpoint id.
+fraction_in_target, state_error, steps, wall_s, plan_s`` (per step) and the checkpoint id; each
+step of its ``log`` also says how far the push truly moved the particles (``moved_max``, m, and
+``moved_count``, particles moved more than 1 mm): a push with ``moved_count == 0`` touched nothing.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ if TYPE_CHECKING:
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 DEFAULT_CHECKPOINT = ASSETS / "default-model.safetensors"
+MOVED_DISTANCE = 0.001  # m: a particle moved by a push (settling jitter of an untouched pile is ~0.3 mm)
 
 
 def checkpoint_id(path: Path) -> str:
@@ -216,6 +219,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
             t0 = time.perf_counter()
             oracle = None
+            pos_before = scene.particle_states()[0]
             try:
                 if policy == "oracle":  # the MPC's choice first, then its K final candidates
                     cands = [u] + [clip_push(c, sim) for c in plan.final_actions[:, 0].detach().numpy()]
@@ -236,8 +240,11 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             pos, quat = scene.particle_states()
             metrics = task_metrics(pos, task, tcfg)
             cost_after = cost_of(z)
+            moved = np.linalg.norm(pos - pos_before, axis=1)  # true motion: did the push touch anything?
             entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
                      "cost_after": cost_after, "predicted_cost": float(plan.cost) if plan is not None else None,
+                     "moved_max": float(moved.max()) if len(moved) else 0.0,
+                     "moved_count": int((moved > MOVED_DISTANCE).sum()),
                      "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
                      "region_fractions": metrics["region_fractions"], "physics_issues": res.issues,
                      "splat_psnr": m_fit.get("psnr_mean")}
@@ -269,6 +276,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
             "outside": outside,
             "steps": len([s for s in steps_log if "error" not in s]),
+            "pushes_moving_nothing": sum(1 for s in steps_log if s.get("moved_count", 1) == 0),
             "wall_s": time.perf_counter() - wall0,
             "plan_s": timings["plan_s"],
             "splat_s": timings["splat_s"],
