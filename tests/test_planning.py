@@ -918,6 +918,13 @@ def test_contact_gate_makes_a_push_that_touches_nothing_a_no_op():
         s_air = float(gated.score(z.repeat(1), air[:, None], d_t, now)[0])
         s_plain = float(plain.score(z.repeat(1), air[:, None], d_t, now)[0])
     assert s_air == pytest.approx(now, rel=1e-5) and s_plain < 0.5 * now
+    # with contact_weight, an air push also pays that many times the cost of not pushing
+    weighted = GradientMPC(_Hallucinating(), PlanConfig(contact_gate=True, contact_weight=1.0), BOUNDS, MAX_LEN,
+                           MIN_LEN)
+    with torch.no_grad():
+        s_w = float(weighted.score(z.repeat(1), air[:, None], d_t, now)[0])
+        s_hit = float(weighted.score(z.repeat(1), hit[:, None], d_t, now)[0])
+    assert s_w == pytest.approx(2 * now, rel=1e-5) and s_hit < 0.5 * now
 
 
 def test_mpc_with_the_contact_gate_still_solves_a_push_task():

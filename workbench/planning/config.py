@@ -142,6 +142,11 @@ class PlanConfig:
                                  "no cube had their nearest Gaussian 3.0-11.3 mm from it, the others 0-1.8 mm")
     contact_count: float = spec(0.5, gt=0.0, help="contact gate: opacity-weighted Gaussians in the swept rectangle "
                                 "at which the push counts as fully touching (the gate is linear below it)")
+    contact_weight: float = spec(0.0, ge=0.0, help="contact gate: a push that touches nothing is also scored this many "
+                                 "times the cost of not pushing worse (as the landing penalty), so it is chosen only "
+                                 "when every other candidate is predicted worse still; 0 = it scores as not pushing, "
+                                 "and the planner picks it whenever every push that touches material is predicted "
+                                 "to do harm")
     # -- how far the model is trusted
     length_penalty: float = spec(
         0.0, ge=0.0, help="> 0: a push longer than length_free is charged this fraction of the cost of not pushing, "

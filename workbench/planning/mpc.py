@@ -372,9 +372,12 @@ class GradientMPC:
         z = z0
         pen = 0.0
         lpen = 0.0
+        apen = 0.0
         for t in range(u.shape[1]):
             if c.landing_weight > 0:
                 pen = pen + self.landing(z, u[:, t])
+            if c.contact_gate and c.contact_weight > 0:
+                apen = apen + (1.0 - self.contact(z, u[:, t]))
             if c.length_penalty > 0:
                 lpen = lpen + self.length_excess(u[:, t])
             z = self.step(z, u[:, t], edges=edges0 if t == 0 else None)
@@ -383,6 +386,8 @@ class GradientMPC:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
         if c.length_penalty > 0:
             cost = cost + c.length_penalty * max(cost_now, 1e-12) * lpen
+        if c.contact_gate and c.contact_weight > 0:
+            cost = cost + c.contact_weight * max(cost_now, 1e-12) * apen
         return cost
 
     def length_excess(self, u: torch.Tensor) -> torch.Tensor:
