@@ -1,9 +1,9 @@
 """Recipe section ``[eval]``: evaluation trials (``workbench eval``) and how they are summarised.
 
-Trial ``i`` runs the task with seed ``seed_offset + i``, or with ``seeds[i]`` where ``seeds`` names the
-task seeds explicitly (then ``trials`` and ``seed_offset`` are not used: e.g. only the ring
-instances of a *redistribute* row, ``--set 'eval.seeds=[1000002, 1000006]'``). ``label`` names the method in the report's
-tables (default: the policy and checkpoint id); ``sweep_name`` / ``sweep_value`` mark a result as
+Trial ``i`` runs the task with seed ``seed_offset + i``, or with ``seeds[i]`` where ``seeds`` names
+the task seeds explicitly (then ``trials`` and ``seed_offset`` are not used: e.g. only the ring
+instances of a *redistribute* row, ``--set 'eval.seeds=[1000002, 1000006]'``). ``label`` names the
+method in the report's tables (default: the policy and checkpoint id); ``sweep_name`` / ``sweep_value`` mark a result as
 one point of an ablation sweep (``views``, ``particles``, ``mp_steps``, ... plotted against the
 value; ``shape`` gives the generalisation table).
 """

@@ -133,8 +133,9 @@ class PlanConfig:
     contact_gate: bool = spec(
         False, help="a push whose blade sweeps past every Gaussian (none within contact_margin of the swept "
                     "rectangle) moves nothing: the planner's prediction of it is Z unchanged, whatever the "
-                    "model says (soft in u, sigmoids of softness 0.4 mm, so the gradient can still pull a blade onto material). The model "
-                    "predicts motion for Gaussians a few mm beside the blade, and the optimiser finds such "
+                    "model says (soft in u, sigmoids of softness 0.4 mm, so the gradient can still pull a "
+                    "blade onto material). The model predicts motion for Gaussians a few mm beside the "
+                    "blade, and the optimiser finds such "
                     "pushes: in the split demo 4 of 20 executed pushes moved no cube (<= 0.3 mm), each "
                     "predicted to lower the cost by 4-16 %")
     contact_margin: float = spec(0.0015, ge=0.0, help="contact gate: a Gaussian centre this close (m) to the swept "

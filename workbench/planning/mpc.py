@@ -342,23 +342,33 @@ class GradientMPC:
         ``pusher_thickness`` rectangle, grown by ``cfg.landing_margin``. Membership is a product of
         sigmoids of softness 1 mm of the along / across coordinates, weighted by opacity.
         """
-        c = self.cfg
+        cnt = self._blade_box_count(z, u, swept=False, margin=self.cfg.landing_margin, tau=0.001)
+        return (cnt / self.cfg.landing_count).clamp(max=1.0)
+
+    def _blade_box_count(self, z: Gaussians, u: torch.Tensor, swept: bool, margin: float, tau: float
+                         ) -> torch.Tensor:
+        """(num_scenes,) opacity-weighted soft count of the Gaussian centres in a rectangle of push u's
+        frame, grown by ``margin``: the blade's footprint at the start (``swept=False``) or the whole
+        rectangle the blade sweeps from its back face at the start to its front face at the end
+        (``swept=True``); sigmoids of softness ``tau`` (m) of the along / across coordinates."""
         S = z.num_scenes if z.batch is not None else 1
         b = z.batch_vector()
         u = u.reshape(S, 4).to(z.dtype)
         s, e = u[b, :2], u[b, 2:]
         d = e - s
-        t = d / torch.sqrt((d * d).sum(-1, keepdim=True) + 1e-12)
+        L = torch.sqrt((d * d).sum(-1, keepdim=True) + 1e-12)
+        t = d / L
         n = torch.stack([-t[:, 1], t[:, 0]], 1)
         rel = z.means.detach()[:, :2] - s
         a = (rel * t).sum(-1)
         w = (rel * n).sum(-1)
-        ha = 0.5 * self.pusher_thickness + c.landing_margin
-        hw = 0.5 * self.pusher_length + c.landing_margin
-        tau = 0.001
+        ha = 0.5 * self.pusher_thickness + margin
+        if swept:  # measured from the middle of the swept rectangle
+            a = a - 0.5 * L[:, 0]
+            ha = ha + 0.5 * L[:, 0]
+        hw = 0.5 * self.pusher_length + margin
         m = (torch.sigmoid((ha - a.abs()) / tau) * torch.sigmoid((hw - w.abs()) / tau)) * z.opacities.detach()
-        cnt = torch.zeros(S, dtype=m.dtype, device=m.device).index_add_(0, b, m)
-        return (cnt / c.landing_count).clamp(max=1.0)
+        return torch.zeros(S, dtype=m.dtype, device=m.device).index_add_(0, b, m)
 
     def score(self, z0: Gaussians, u: torch.Tensor, d_target: torch.Tensor, cost_now: float,
               edges0=None, mass0: float | None = None) -> torch.Tensor:
@@ -376,11 +386,12 @@ class GradientMPC:
         for t in range(u.shape[1]):
             if c.landing_weight > 0:
                 pen = pen + self.landing(z, u[:, t])
-            if c.contact_gate and c.contact_weight > 0:
-                apen = apen + (1.0 - self.contact(z, u[:, t]))
+            gate = self.contact(z, u[:, t]) if c.contact_gate else None
+            if gate is not None and c.contact_weight > 0:
+                apen = apen + (1.0 - gate)
             if c.length_penalty > 0:
                 lpen = lpen + self.length_excess(u[:, t])
-            z = self.step(z, u[:, t], edges=edges0 if t == 0 else None)
+            z = self.step(z, u[:, t], edges=edges0 if t == 0 else None, gate=gate)
         cost = self.cost(z, d_target, mass0)
         if c.landing_weight > 0:
             cost = cost + c.landing_weight * max(cost_now, 1e-12) * pen
@@ -407,14 +418,14 @@ class GradientMPC:
             out.append(z)
         return out
 
-    def step(self, z: Gaussians, u: torch.Tensor, edges=None) -> Gaussians:
+    def step(self, z: Gaussians, u: torch.Tensor, edges=None, gate: torch.Tensor | None = None) -> Gaussians:
         """One predicted push: f(z, u) for batched z and u (num_scenes, 4); with ``cfg.contact_gate``
         each scene's predicted change is scaled by :meth:`contact` (0: the blade touches nothing,
-        so nothing moves)."""
+        so nothing moves; ``gate``: that value when the caller has it already)."""
         nxt = self.dynamics(z, u) if edges is None else self.dynamics(z, u, edges=edges)
         if not self.cfg.contact_gate:
             return nxt
-        g = self.contact(z, u)[z.batch_vector()][:, None]
+        g = (self.contact(z, u) if gate is None else gate)[z.batch_vector()][:, None]
         q0, q1 = z.quats, nxt.quats
         q1 = torch.where((q0 * q1).sum(-1, keepdim=True) < 0, -q1, q1)  # the same hemisphere as q0
         q = q0 + g * (q1 - q0)
@@ -425,26 +436,10 @@ class GradientMPC:
         """(num_scenes,) how much push u (num_scenes, 4) touches z: the opacity-weighted soft count of
         Gaussian centres in the rectangle the blade sweeps (``pusher_length`` across, from the blade's
         back face at the start to its front face at the end), grown by ``cfg.contact_margin``, over
-        ``cfg.contact_count``, saturated at 1; differentiable in u (sigmoids of softness 0.4 mm: a Gaussian
-        1.5 mm beyond the grown rectangle still counts 2 %)."""
-        c = self.cfg
-        S = z.num_scenes if z.batch is not None else 1
-        b = z.batch_vector()
-        u = u.reshape(S, 4).to(z.dtype)
-        s, e = u[b, :2], u[b, 2:]
-        d = e - s
-        L = torch.sqrt((d * d).sum(-1) + 1e-12)
-        t = d / L[:, None]
-        n = torch.stack([-t[:, 1], t[:, 0]], 1)
-        rel = z.means.detach()[:, :2] - s
-        a = (rel * t).sum(-1) - 0.5 * L  # along the push, from the middle of the swept rectangle
-        w = (rel * n).sum(-1)
-        ha = 0.5 * L + 0.5 * self.pusher_thickness + c.contact_margin
-        hw = 0.5 * self.pusher_length + c.contact_margin
-        tau = 0.0004
-        m = torch.sigmoid((ha - a.abs()) / tau) * torch.sigmoid((hw - w.abs()) / tau) * z.opacities.detach()
-        cnt = torch.zeros(S, dtype=m.dtype, device=m.device).index_add_(0, b, m)
-        return (cnt / c.contact_count).clamp(max=1.0)
+        ``cfg.contact_count``, saturated at 1; differentiable in u (sigmoids of softness 0.4 mm: a
+        Gaussian 1.5 mm beyond the grown rectangle still counts 2 %)."""
+        cnt = self._blade_box_count(z, u, swept=True, margin=self.cfg.contact_margin, tau=0.0004)
+        return (cnt / self.cfg.contact_count).clamp(max=1.0)
 
     # -------------------------------------------------------------- initial samples
     @torch.no_grad()
