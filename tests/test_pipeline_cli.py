@@ -152,6 +152,19 @@ def test_baseline_episode(pipeline, policy):
     assert s["policy"] == policy and s["checkpoint"] is None
 
 
+def test_sweep_baseline_eval(tmp_path):
+    """The ``sweep`` baseline plans like the MPC, with the analytic sweep model instead of a checkpoint:
+    no checkpoint is loaded, the model's id stands in its place, and the planner's log is there."""
+    d = tmp_path / "sweep"
+    run_cli("eval", "--task", "collect", "--trials", 1, "--policy", "sweep", *TINY, *SPLAT_TINY, *PLAN_TINY,
+            "--set", "episode.max_pushes=1", "--out", d)
+    s = json.loads((d / "summary.json").read_text())
+    t = json.loads((d / "trials.jsonl").read_text().splitlines()[0])
+    assert s["policy"] == "sweep" and s["checkpoint"] == t["checkpoint"] == "analytic-w100mm-f4mm-tau2mm"
+    assert t["steps"] == 1 and t["log"][0]["predicted_cost"] is not None and t["plan"]["K"] == 3
+    assert "checkpoint = \"\"" in (d / "config.toml").read_text()
+
+
 def test_oracle_episode(pipeline):
     """The oracle diagnostic plans with the checkpoint, tries the MPC's choice and the K final candidates
     in the simulator, and logs which one it kept and where the MPC's choice ranked."""

@@ -24,7 +24,8 @@ from workbench.planning.density import (
     outside_weights,
 )
 from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
-from workbench.planning.mpc import GradientMPC, ToyPushDynamics, frozen_parameters, project_pushes, pushes_feasible
+from workbench.dynamics.analytic import SweepDynamics
+from workbench.planning.mpc import GradientMPC, frozen_parameters, project_pushes, pushes_feasible
 
 BOUNDS = (0.35, 0.65, -0.15, 0.15)
 MAX_LEN, MIN_LEN = 0.15, 0.005
@@ -238,7 +239,7 @@ def test_project_pushes_respects_limits():
 
 @pytest.fixture(scope="module")
 def toy_problem():
-    dyn = ToyPushDynamics()
+    dyn = SweepDynamics()
     z0 = pile(200, seed=16)
     u_star = torch.tensor([[0.50, -0.01, 0.52, 0.09]])
     with torch.no_grad():
@@ -246,7 +247,7 @@ def toy_problem():
     return dyn, z0, zt, u_star
 
 
-def test_toy_dynamics_is_batched_and_differentiable(toy_problem):
+def test_sweep_dynamics_is_batched_and_differentiable(toy_problem):
     dyn, z0, _, _ = toy_problem
     u = torch.tensor([[0.45, 0.0, 0.55, 0.0], [0.5, -0.05, 0.5, 0.05]], requires_grad=True)
     z = dyn(z0.repeat(2), u)
@@ -254,6 +255,32 @@ def test_toy_dynamics_is_batched_and_differentiable(toy_problem):
     assert torch.allclose(z.scene(0).means, dyn(z0, u[:1]).means)
     z.means.sum().backward()
     assert torch.isfinite(u.grad).all() and u.grad.abs().sum() > 0
+
+
+def test_sweep_dynamics_carries_swept_gaussians_to_the_blade_front():
+    """The ``sweep`` baseline's model: a Gaussian in the swept rectangle ends on the blade's final front
+    face (push end + half the blade thickness); beside the blade, behind its start or beyond its end
+    front it stays; heights, rotations and opacities never change."""
+    from types import SimpleNamespace
+
+    dyn = SweepDynamics.for_sim(SimpleNamespace(pusher_length=0.10, pusher_thickness=0.008))
+    assert (dyn.width, dyn.front) == (0.10, 0.004) and dyn.describe() == "analytic-w100mm-f4mm-tau2mm"
+    xy = torch.tensor([[0.52, 0.00], [0.55, 0.03], [0.52, 0.08], [0.45, 0.0], [0.60, 0.0]], dtype=torch.float64)
+    n = len(xy)
+    z = Gaussians(means=torch.cat([xy, torch.full((n, 1), 0.005, dtype=torch.float64)], 1),
+                  quats=torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).repeat(n, 1),
+                  scales=torch.full((n, 3), 0.004, dtype=torch.float64),
+                  opacities=torch.full((n,), 0.9, dtype=torch.float64),
+                  colors=torch.full((n, 3), 0.5, dtype=torch.float64))
+    u = torch.tensor([0.50, 0.0, 0.56, 0.0], dtype=torch.float64)  # 6 cm along +x
+    out = dyn(z, u)
+    moved = out.means[:, 0] - z.means[:, 0]
+    assert torch.allclose(out.means[:2, 0], torch.tensor([0.564, 0.564], dtype=torch.float64), atol=1e-4)
+    assert moved[2:].abs().max() < 1e-4  # beside the blade (8 cm across), behind the start, beyond the end
+    assert torch.equal(out.means[:, 1:], z.means[:, 1:]) and torch.equal(out.quats, z.quats)
+    assert torch.equal(out.opacities, z.opacities) and torch.equal(out.scales, z.scales)
+    with pytest.raises(ValueError, match="width > 0"):
+        SweepDynamics(width=0.0)
 
 
 def test_mpc_recovers_a_known_push(toy_problem):
@@ -302,7 +329,7 @@ def test_mpc_recovers_a_known_push(toy_problem):
 
 def test_landing_penalty_counts_material_under_the_put_down_blade():
     z = pile(60, centre=(0.5, 0.0), radius=0.02, seed=3)
-    mpc = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN, pusher_length=0.10,
+    mpc = GradientMPC(SweepDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN, pusher_length=0.10,
                       pusher_thickness=0.008)
     on = torch.tensor([[0.5, 0.0, 0.6, 0.0]])  # blade put down across the middle of the pile
     behind = torch.tensor([[0.45, 0.0, 0.55, 0.0]])  # 3 cm behind the pile's edge
@@ -322,7 +349,7 @@ def test_landing_penalty_counts_material_under_the_put_down_blade():
 def test_mpc_avoids_putting_the_pusher_down_on_material():
     """The hidden push starts 1 cm behind the pile; pushes that land on the pile can reach a similar
     state in the toy model, but the landing penalty steers the planner to an off-material start."""
-    dyn = ToyPushDynamics()
+    dyn = SweepDynamics()
     z0 = pile(200, seed=16)
     u_star = torch.tensor([[0.46, 0.0, 0.505, 0.0]])
     with torch.no_grad():
@@ -339,7 +366,7 @@ def test_length_penalty_charges_only_the_excess_and_shortens_long_pushes():
     pile): without the penalty they score the same; with it the long one pays exactly
     length_penalty * c(Z_0) * excess, and the gradient shortens it (moves its start forward)."""
     z0 = pile(60, centre=(0.47, 0.0), radius=0.015, seed=4, dtype=torch.float64)
-    dyn = ToyPushDynamics()
+    dyn = SweepDynamics()
     short = torch.tensor([[[0.445, 0.0, 0.515, 0.0]]], dtype=torch.float64)  # 7 cm: under length_free
     long_ = torch.tensor([[[0.375, 0.0, 0.515, 0.0]]], dtype=torch.float64)  # 14 cm
     with torch.no_grad():
@@ -371,8 +398,8 @@ def test_coarse_term_sees_material_far_from_the_target():
     offset = torch.tensor([0.14, 0.15, 0.0], dtype=torch.float64)
     zt = z.replace(means=z.means + offset)
     toward = offset / offset.norm()
-    fine = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    both = GradientMPC(ToyPushDynamics(), PlanConfig(coarse_scale=0.04, leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    fine = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    both = GradientMPC(SweepDynamics(), PlanConfig(coarse_scale=0.04, leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     assert both.density(z).shape[-1] == fine.density(z).shape[-1] + both.coarse.M
 
     def slope(mpc):
@@ -396,8 +423,8 @@ def test_outside_weight_counts_stray_material_more():
     still cost 0, a uniform weight gives the plain mean, and a Gaussian left 6 cm outside the
     target raises the cost relative to a shape difference inside it."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    heavy = GradientMPC(ToyPushDynamics(), PlanConfig(outside_weight=3.0, leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    heavy = GradientMPC(SweepDynamics(), PlanConfig(outside_weight=3.0, leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_t = plain.density(zt)[0]
     w = outside_weights(d_t, 3.0, 0.05)
     assert set(torch.unique(w).tolist()) == {1.0, 4.0}
@@ -421,9 +448,9 @@ def test_leak_term_sees_material_just_outside_the_target():
     material of Z_0 not inside the target, so losing, lifting or spreading material outside changes
     nothing (the "squared" form rewards spreading it); leak_weight = 0 leaves the paper's cost."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    leak = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    both = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    leak = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    both = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
     assert plain.leak is None and leak.density(zt).shape[-1] == plain.field.M + leak.leak.M
     assert both.density(zt).shape[-1] == plain.field.M + both.coarse.M + both.leak.M
     assert torch.equal(both.density(zt)[0, -both.leak.M:], leak.leak(zt)[0])
@@ -485,7 +512,7 @@ def test_leak_term_sees_material_just_outside_the_target():
         assert float(leak.cost(g, d_tp, mass0)[0]) == pytest.approx(c0 - fine_drop, rel=1e-6)
         assert float(leak.cost(g, d_tp)[0]) < c0 - fine_drop  # without mass0, vanishing would pay
     assert float(leak.cost(moved(0.5), d_tp, mass0)[0]) < c0
-    off = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    off = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_tp = plain.density(zt)[0]
     assert float(off.cost(moved(0.55), d_tp)[0]) == float(density_cost(plain.field(moved(0.55)), d_tp)[0])
 
@@ -529,14 +556,14 @@ def test_candidate_groups_split_the_batch_and_keep_the_maths(toy_problem):
 def test_group_threads_follow_the_cpu_share():
     from workbench.threads import available_cpus, cpu_share, set_cpu_share
 
-    mpc = GradientMPC(ToyPushDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    mpc = GradientMPC(SweepDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
     try:
         set_cpu_share(1)
         assert cpu_share() == 1 and mpc.group_threads(2) == 1
         set_cpu_share(None)
         assert cpu_share() == available_cpus() and mpc.group_threads(2) == min(2, available_cpus())
         assert mpc.group_threads(1) == 1
-        fixed = GradientMPC(ToyPushDynamics(), PlanConfig(group_threads=3), BOUNDS, MAX_LEN, MIN_LEN)
+        fixed = GradientMPC(SweepDynamics(), PlanConfig(group_threads=3), BOUNDS, MAX_LEN, MIN_LEN)
         set_cpu_share(1)
         assert fixed.group_threads(2) == 2 and fixed.group_threads(8) == 3  # an explicit count is taken as given
     finally:
@@ -606,7 +633,7 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
                       ("means", "quats", "scales", "opacities", "colors")})
     z0 = pile(80, centre=a, radius=0.02, seed=3)
     cfg = PlanConfig(num_samples=12, init_mix=(0.0, 0.0, 0.0), init_rebalance=1.0, init_jitter=0.0)
-    mpc = GradientMPC(ToyPushDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    mpc = GradientMPC(SweepDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
     f = mpc.field
     assert torch.equal(f.nearest_index(f.points64), torch.arange(f.M))
     assert torch.equal(f.nearest_index(f.points64 + 0.4 * f.hx), torch.arange(f.M))
@@ -617,7 +644,7 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
     assert ((start - ta).norm(dim=1) < 0.02 + cfg.approach_distance + 1e-6).all()
     assert ((end - tb).norm(dim=1) < 0.021).all()
     assert (end[:, 0] > start[:, 0]).all()  # every one pushes from A towards B
-    mixed = GradientMPC(ToyPushDynamics(), PlanConfig(num_samples=12, init_mix=(1.0, 0.0, 0.0), init_rebalance=1.0),
+    mixed = GradientMPC(SweepDynamics(), PlanConfig(num_samples=12, init_mix=(1.0, 0.0, 0.0), init_rebalance=1.0),
                         BOUNDS, MAX_LEN, MIN_LEN)
     assert mixed.sample_initial(z0, zt)[1] == ["transfer"] * 6 + ["rebalance"] * 6
 
@@ -633,7 +660,7 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
                       ("means", "quats", "scales", "opacities", "colors")})
     z0.means = torch.cat([zt.means, stray])
     cfg = PlanConfig(num_samples=8, init_mix=(0.0, 0.0, 0.0), init_nudge=1.0, init_jitter=0.0)
-    mpc = GradientMPC(ToyPushDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
+    mpc = GradientMPC(SweepDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
     u, kinds = mpc.sample_initial(z0, zt, torch.Generator().manual_seed(0))
     assert kinds == ["nudge"] * 8 and pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
     start, end = u[:, 0, :2].double(), u[:, 0, 2:].double()
@@ -647,7 +674,7 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
     d = end - start
     assert torch.allclose(d / d.norm(dim=1, keepdim=True), dn.expand(8, 2), atol=1e-5)
     assert torch.allclose((end - a) @ dn, ((b - a).norm() - 0.009).expand(8), atol=1e-5)
-    none = GradientMPC(ToyPushDynamics(), PlanConfig(num_samples=8), BOUNDS, MAX_LEN, MIN_LEN)
+    none = GradientMPC(SweepDynamics(), PlanConfig(num_samples=8), BOUNDS, MAX_LEN, MIN_LEN)
     assert "nudge" not in none.sample_initial(z0, zt)[1]
 
 
@@ -701,7 +728,7 @@ def test_mpc_horizon_two_and_warm_start(toy_problem):
 
 
 def test_mpc_survives_degenerate_inputs():
-    dyn = ToyPushDynamics()
+    dyn = SweepDynamics()
     cfg = PlanConfig(num_samples=4, num_iters=2)
     mpc = GradientMPC(dyn, cfg, BOUNDS, MAX_LEN, MIN_LEN)
     z0 = pile(30, centre=(0.64, 0.14), radius=0.01, seed=17)  # a pile in a corner
@@ -816,7 +843,7 @@ def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     costs = {}
     for kind in ("mass", "capped", "mass+coarse"):
         cfg = PlanConfig(leak_weight=1.0, leak_kind=kind.split("+")[0], coarse_scale=0.04 if "coarse" in kind else 0.0)
-        m = GradientMPC(ToyPushDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
+        m = GradientMPC(SweepDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
         d_t = m.density(zt)[0]
         costs[kind] = [float(m.cost(s, d_t, m.leak_mass(over))[0]) for s in (zt, over, moved, balanced)]
         d_l = m.leak(zt)[0]
@@ -834,9 +861,9 @@ def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     assert both[3] < both[2] < 0.95 * both[1]
     # material left far outside is still charged by the capped term
     far = _union(pile(37, a, 0.03, 13, dt), pile(23, (0.57, 0.12), 0.01, 16, dt))
-    m = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=1.0, leak_kind="capped", coarse_scale=0.0), BOUNDS,
+    m = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=1.0, leak_kind="capped", coarse_scale=0.0), BOUNDS,
                     MAX_LEN, MIN_LEN)
-    plain = GradientMPC(ToyPushDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_t, d_p = m.density(zt)[0], plain.density(zt)[0]
     extra = lambda s: float(m.cost(s, d_t)[0] - plain.cost(s, d_p)[0])  # noqa: E731
     assert extra(far) > extra(balanced) + 0.1
@@ -869,7 +896,7 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
 
 def test_contact_gate_counts_material_in_the_swept_rectangle():
     z = pile(60, centre=(0.5, 0.0), radius=0.02, seed=3)  # x in [0.48, 0.52]
-    mpc = GradientMPC(ToyPushDynamics(), PlanConfig(contact_gate=True), BOUNDS, MAX_LEN, MIN_LEN,
+    mpc = GradientMPC(SweepDynamics(), PlanConfig(contact_gate=True), BOUNDS, MAX_LEN, MIN_LEN,
                       pusher_length=0.10, pusher_thickness=0.008)
     through = torch.tensor([[0.44, 0.0, 0.50, 0.0]])  # the blade ends in the middle of the pile
     short = torch.tensor([[0.40, 0.0, 0.46, 0.0]])  # its front face stops at 0.464, 1.6 cm short
@@ -928,7 +955,7 @@ def test_contact_gate_makes_a_push_that_touches_nothing_a_no_op():
 
 
 def test_mpc_with_the_contact_gate_still_solves_a_push_task():
-    dyn = ToyPushDynamics()
+    dyn = SweepDynamics()
     z0 = pile(200, seed=16)
     with torch.no_grad():
         zt = dyn(z0, torch.tensor([[0.46, 0.0, 0.505, 0.0]]))

@@ -185,7 +185,7 @@ def episode(
     task: str = typer.Option(None, help="task.name: collect | split | redistribute"),
     seed: int = typer.Option(None, help="task.seed"),
     checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
-    policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | oracle"),
+    policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     record: Path = RecordOpt,
@@ -224,7 +224,7 @@ def eval_cmd(
     trials: int = typer.Option(None, help="eval.trials (trial i uses task seed eval.seed_offset + i; "
                                             "--set 'eval.seeds=[...]' names the seeds instead)"),
     checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
-    policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | oracle"),
+    policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     workers: int = typer.Option(None, help="eval.workers (parallel trials)"),

@@ -54,13 +54,13 @@ from workbench.data.atomic import write_text_atomic
 from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
-from workbench.planning.config import PLANNING_POLICIES
+from workbench.planning.config import MODEL_POLICIES, PLANNING_POLICIES
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
 from workbench.threads import available_cpus, set_cpu_share
 
 TRIALS_FILE = "trials.jsonl"
 SUMMARY_FILE = "summary.json"
-POLICIES = ("mpc", "random", "heuristic", "oracle")
+POLICIES = ("mpc", "random", "heuristic", "sweep", "oracle")
 
 
 # ---------------------------------------------------------------------------- paths and seeds
@@ -304,9 +304,14 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
 # ---------------------------------------------------------------------------- evaluate
 
 
-def _resolve_checkpoint(checkpoint, policy: str) -> tuple[str, str | None, dict]:
-    """(path recorded in config.toml, checkpoint id, model config) — loaded once to fail early."""
-    if policy not in PLANNING_POLICIES:
+def _resolve_checkpoint(checkpoint, policy: str, sim) -> tuple[str, str | None, dict]:
+    """(path recorded in config.toml, checkpoint id, model config) — loaded once to fail early. The
+    ``sweep`` policy's "checkpoint" is its analytic model (its id names the blade it models)."""
+    if policy == "sweep":
+        from workbench.dynamics.analytic import SweepDynamics
+
+        return "", SweepDynamics.for_sim(sim).describe(), {}
+    if policy not in MODEL_POLICIES:
         return "", None, {}
     from workbench.dynamics.train import load_checkpoint
     from workbench.planning.episode import DEFAULT_CHECKPOINT, checkpoint_id
@@ -342,7 +347,7 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
     record_dir = (ev.record_dir or None) if record_dir is None else (str(record_dir) or None)
     if trials < 1 or workers < 1:
         raise ConfigError(f"need trials >= 1 and workers >= 1, got {trials} and {workers}")
-    ckpt_path, ckpt_id, model_cfg = _resolve_checkpoint(checkpoint, policy)
+    ckpt_path, ckpt_id, model_cfg = _resolve_checkpoint(checkpoint, policy, recipe.sim)
     out = format_out(out_dir if out_dir is not None else ev.out, recipe, policy)
     recipe = dataclasses.replace(
         recipe,

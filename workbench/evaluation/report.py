@@ -302,7 +302,7 @@ def _budget(s: dict):
     return (s.get("setting") or {}).get("max_pushes")
 
 
-POLICY_ORDER = ("oracle", "mpc", "heuristic", "random")
+POLICY_ORDER = ("oracle", "mpc", "sweep", "heuristic", "random")
 
 
 def _main_order(s: dict):

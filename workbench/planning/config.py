@@ -175,7 +175,8 @@ class PlanConfig:
         return None
 
 
-PLANNING_POLICIES = ("mpc", "oracle")  # the episode policies that load a checkpoint and run [plan]
+PLANNING_POLICIES = ("mpc", "oracle", "sweep")  # the episode policies that run the planner ([plan])
+MODEL_POLICIES = ("mpc", "oracle")  # ... and those of them that plan with a checkpoint
 
 
 @dataclass
@@ -183,8 +184,10 @@ class EpisodeConfig:
     max_pushes: int = spec(20, ge=1, help="stop after this many pushes (or on success); Ravens and Dyn-Res "
                            "allow 20. With 10: success 0.45 / 0.10 / 0.15 instead of 0.75 / 0.35 / 0.35 "
                            "(collect / split / redistribute, seeds 0-19, without the leak term)")
-    policy: Literal["mpc", "random", "heuristic", "oracle"] = spec(
-        "mpc", help="mpc = gradient MPC with the GNN; random / heuristic = baselines without a model; oracle = "
+    policy: Literal["mpc", "random", "heuristic", "sweep", "oracle"] = spec(
+        "mpc", help="mpc = gradient MPC with the GNN; random / heuristic = baselines without a model; sweep = the "
+                    "same MPC with an analytic model instead of the GNN (the blade carries what it sweeps to its "
+                    "front face; a baseline, no checkpoint); oracle = "
                     "a diagnostic: the MPC's choice and its K final candidates are each tried in the simulator "
                     "and the best true outcome is kept (reads the true state: an upper bound, not a method)")
     checkpoint: str = spec("", help="'' = the checkpoint shipped with the package")

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from workbench.errors import DataError, PushError
-from workbench.planning.config import PLANNING_POLICIES
+from workbench.planning.config import MODEL_POLICIES
 
 if TYPE_CHECKING:
     from workbench.sim.scene import PushResult
@@ -108,11 +108,14 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 policy: str = "mpc") -> dict:
     """Run one closed-loop episode for ``recipe.task`` (name, seed); returns the summary dict.
 
-    ``policy``: ``mpc`` (the method), ``random`` or ``heuristic`` (baselines, no model needed), or
+    ``policy``: ``mpc`` (the method), ``random`` or ``heuristic`` (baselines, no model needed),
+    ``sweep`` (the baseline of the same MPC with :class:`~workbench.dynamics.analytic.SweepDynamics`
+    instead of the GNN; its "checkpoint" id names that model), or
     ``oracle`` (a diagnostic, not a method: the MPC plans as usual, then its chosen push and its K final
     candidates are each tried in the simulator itself and the one with the best true outcome is kept;
     an upper bound of what the planner's proposals allow with perfect foresight of one push).
     """
+    from workbench.dynamics.analytic import SweepDynamics
     from workbench.dynamics.train import load_checkpoint
     from workbench.perception.fitting import fit_frame
     from workbench.planning.density import density_slice_image
@@ -127,7 +130,10 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     sim, tcfg, pcfg, ecfg = recipe.sim, recipe.task, recipe.plan, recipe.episode
     ckpt_id = None
     model = None
-    if policy in PLANNING_POLICIES:
+    if policy == "sweep":
+        model = SweepDynamics.for_sim(sim)
+        ckpt_id = model.describe()
+    elif policy in MODEL_POLICIES:
         ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not ckpt.is_file():
             raise DataError(f"the checkpoint shipped with the package is missing: {ckpt}")

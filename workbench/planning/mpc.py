@@ -26,7 +26,8 @@ and the optional length penalty (``length_penalty * c(Z_0) * excess length``, se
 :meth:`GradientMPC.length_excess`), which prefers a shorter push where the model's promise is equal.
 
 The dynamics is any callable ``f(z: Gaussians with num_scenes = K, u: (K, 4)) -> Gaussians`` that is
-differentiable in ``u``; :class:`ToyPushDynamics` is an analytic stand-in for tests and smoke runs.
+differentiable in ``u``: the GNN (:class:`~workbench.dynamics.model.GaussianDynamics`), or the analytic
+:class:`~workbench.dynamics.analytic.SweepDynamics` (the ``sweep`` baseline, and the tests' stand-in).
 """
 
 from __future__ import annotations
@@ -108,40 +109,6 @@ def pushes_feasible(u: torch.Tensor, bounds: Bounds, max_push_length: float, min
                 and (L >= min_push_length - eps).all())
 
 
-# ---------------------------------------------------------------------------- toy dynamics
-
-
-class ToyPushDynamics:
-    """Analytic, differentiable stand-in for f(Z, u) -- for tests, timing and smoke runs, not a
-    physical model. Gaussians whose centre lies in the rectangle swept by a ``width`` pusher
-    moving from (x0, y0) to (x1, y1) are carried to the end line of the push; membership is a
-    product of sigmoids of softness ``tau`` (m), so the result is smooth in ``u``. Heights,
-    shapes, colours and opacities are unchanged."""
-
-    def __init__(self, width: float = 0.10, tau: float = 0.002):
-        self.width = width
-        self.tau = tau
-
-    def __call__(self, z: Gaussians, u: torch.Tensor) -> Gaussians:
-        u = u.reshape(-1, 4).to(z.dtype)
-        b = z.batch_vector()
-        if u.shape[0] != (z.num_scenes if z.batch is not None else 1):
-            raise ValueError(f"{u.shape[0]} pushes for {z.num_scenes} scenes")
-        s, e = u[b, :2], u[b, 2:]
-        d = e - s
-        L = d.norm(dim=1, keepdim=True).clamp_min(1e-6)
-        t = d / L
-        n = torch.stack([-t[:, 1], t[:, 0]], 1)
-        rel = z.means[:, :2] - s
-        a = (rel * t).sum(1, keepdim=True)
-        c = (rel * n).sum(1, keepdim=True)
-        h, tau = self.width / 2, self.tau
-        w = (torch.sigmoid(a / tau) * torch.sigmoid((L - a) / tau)
-             * torch.sigmoid((h - c) / tau) * torch.sigmoid((h + c) / tau))
-        xy = z.means[:, :2] + w * (L - a) * t
-        return z.replace(means=torch.cat([xy, z.means[:, 2:]], 1))
-
-
 # ---------------------------------------------------------------------------- result
 
 
@@ -194,7 +161,7 @@ def frozen_parameters(module):
     parameters autograd would also build and run the weight gradients, and every tensor that
     depends on the weights alone -- e.g. the model's per-edge features, fixed by Z_0 -- would be
     part of the backward pass. Freezing leaves d cost / d u bit-identical and cuts a plan's time
-    by about a quarter. Non-modules (e.g. :class:`ToyPushDynamics`) pass through."""
+    by about a quarter. Non-modules (e.g. :class:`~workbench.dynamics.analytic.SweepDynamics`) pass through."""
     params = [p for p in module.parameters() if p.requires_grad] if isinstance(module, torch.nn.Module) else []
     for p in params:
         p.requires_grad_(False)
