@@ -20,7 +20,7 @@ import torch
 from workbench.perception.fitting import fit_frame
 from workbench.perception.rasterizer import cameras_to_tensors, render
 from workbench.recipe import load_recipe
-from workbench.sim.collect import sample_push
+from workbench.sim.collect import collector_push
 from workbench.sim.scene import Scene
 
 FIT = [0, 2, 4, 6]
@@ -61,7 +61,7 @@ def run(episodes: int, steps: int) -> None:
             for t in range(steps + 1):
                 if t:
                     pos, _ = scene.particle_states()
-                    scene.push(sample_push(rng, pos, r.sim, 0.9, (0.02, 0.05), (0.04, 0.12)))
+                    scene.push(collector_push(rng, pos, r.sim))
                 obs = scene.render()
                 t0 = time.perf_counter()
                 z, m = fit_frame(obs.rgb[FIT], obs.depth[FIT], fit_cams, r.splat, r.sim.workspace,

@@ -30,7 +30,7 @@ from workbench.perception.fitting import fit_frame
 from workbench.planning.episode import clip_push
 from workbench.planning.mpc import GradientMPC
 from workbench.recipe import load_recipe
-from workbench.sim.collect import sample_push
+from workbench.sim.collect import collector_push
 from workbench.sim.scene import Scene
 
 
@@ -96,7 +96,7 @@ def main() -> None:
             scene.random_pile(rng, center_xy=np.array([rng.uniform(x0 + 0.1, x1 - 0.1), rng.uniform(y0 + 0.1, y1 - 0.1)]))
             for _ in range(args.spread_pushes):
                 pos, _ = scene.particle_states()
-                scene.push(sample_push(rng, pos, sim, 0.9, (0.02, 0.05), (0.04, 0.12)))
+                scene.push(collector_push(rng, pos, sim))
             obs = scene.render()
             z = fit_frame(obs.rgb, obs.depth, scene.cameras, recipe.splat, sim.workspace,
                           background=(bg.rgb, bg.depth))[0]

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from workbench.recipe import load_recipe
-from workbench.sim.collect import sample_push
+from workbench.sim.collect import collector_push
 from workbench.sim.scene import Scene
 
 
@@ -30,7 +30,7 @@ def run(pushes: int) -> None:
                 sim, wall = [], []
                 for _ in range(pushes):
                     pos, _ = s.particle_states()
-                    u = sample_push(rng, pos, r.sim, 0.9, (0.02, 0.05), (0.04, 0.12))
+                    u = collector_push(rng, pos, r.sim)
                     out = s.push(u)
                     sim.append(out.sim_seconds)
                     wall.append(out.wall_seconds)

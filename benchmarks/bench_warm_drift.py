@@ -28,7 +28,7 @@ import torch
 from workbench.perception.fitting import fit_frame
 from workbench.planning.mpc import GradientMPC
 from workbench.recipe import load_recipe
-from workbench.sim.collect import sample_push
+from workbench.sim.collect import collector_push
 from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task
 
@@ -46,7 +46,7 @@ def run(refits: int, seed: int, pushes: int = 0) -> None:
         if pushes:
             rng = np.random.default_rng([seed, 31])
             for _ in range(pushes):
-                scene.push(sample_push(rng, scene.particle_states()[0], r.sim, 0.9, (0.02, 0.05), (0.04, 0.12)))
+                scene.push(collector_push(rng, scene.particle_states()[0], r.sim))
             obs = scene.render()
         else:
             obs = task.target_obs

@@ -20,7 +20,7 @@ from workbench.data import rgbd
 from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
-from workbench.sim.config import SimConfig
+from workbench.sim.config import CollectConfig, SimConfig
 
 
 def sample_push(rng: np.random.Generator, positions: np.ndarray, sim: SimConfig, touch_fraction: float,
@@ -57,6 +57,16 @@ def sample_push(rng: np.random.Generator, positions: np.ndarray, sim: SimConfig,
         return np.concatenate([start, end])
     c = (lo + hi) / 2
     return np.concatenate([c - [min_len / 2, 0], c + [min_len / 2, 0]])
+
+
+def collector_push(rng: np.random.Generator, positions: np.ndarray, sim: SimConfig,
+                   cfg: CollectConfig | None = None) -> np.ndarray:
+    """A push drawn the way ``workbench collect`` draws them, with the push distribution of ``cfg``
+    (a ``[collect]`` table; default: its defaults, i.e. the shipped model's data). Benchmarks use it
+    to spread a pile "like the collector" before measuring something on it."""
+    c = cfg if cfg is not None else CollectConfig()
+    return sample_push(rng, positions, sim, c.touch_fraction, c.approach_distance, c.push_length,
+                       c.landing_fraction)
 
 
 def footprint_hits(start: np.ndarray, d: np.ndarray, positions: np.ndarray, sim: SimConfig) -> bool:
@@ -97,8 +107,7 @@ def collect_episode(recipe_toml: str, index: int) -> dict:
         capture()
         pushes, results, issues = [], [], []
         for t in range(cfg.steps):
-            u = sample_push(rng, frames["particle_pos"][-1], recipe.sim, cfg.touch_fraction, cfg.approach_distance,
-                            cfg.push_length, cfg.landing_fraction)
+            u = collector_push(rng, frames["particle_pos"][-1], recipe.sim, cfg)
             res = scene.push(u)
             pushes.append(u)
             issues += [f"step {t}: {m}" for m in res.issues]
