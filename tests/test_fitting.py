@@ -184,6 +184,20 @@ def test_repeated_warm_fits_of_a_static_frame_do_not_inflate(scene, cold_fit):
     assert counts_u[-1] > counts[-1] + 20 and masses_u[-1] > masses[-1]  # the failure the cap prevents
 
 
+def test_warm_start_schedule():
+    """Frame t of an episode starts from the previous fit, except frame 0, a missing previous fit and
+    (``cold_every = N``) every N-th frame, which are fitted cold."""
+    from workbench.perception.fitting import warm_start
+
+    prev = object()
+    never = SplatConfig()
+    assert warm_start(never, 0, prev) is None and warm_start(never, 1, None) is None
+    assert all(warm_start(never, t, prev) is prev for t in range(1, 30))
+    every4 = SplatConfig(cold_every=4)
+    assert [warm_start(every4, t, prev) is None for t in range(9)] == [True, False, False, False, True,
+                                                                       False, False, False, True]
+
+
 def test_fit_without_background_uses_the_table_plane(scene):
     cfg = SplatConfig(iters_cold=30, num_points=150)
     z, m = fit_frame(scene["rgb"], scene["depth"], scene["cams"], cfg, BOUNDS)

@@ -53,6 +53,9 @@ class SplatConfig:
     fill_depth: float = spec(0.003, ge=0.0, help="a gap-filling centre sits this far (m) behind its surface point")
     fill_scale: float = spec(0.003, gt=0.0, help="std (m) of a gap-filling Gaussian")
     # ---- warm start
+    cold_every: int = spec(0, ge=0, help="fit frame t of an episode cold (no warm start) when t is a multiple of "
+                           "this; 0 = only frame 0. Warm fits drift: 24 re-fits of one unchanged frame raised its cost against "
+                           "a redistribute target from 59.8 to 67.5 (benchmarks/bench_warm_drift.py)")
     drop_distance: float = spec(0.008, gt=0.0, help="warm start: drop Gaussians with no observed point this close (m)")
     reseed_max: int = spec(30, ge=0, help="warm start: at most this many new Gaussians on uncovered material")
     reseed_distance: float = spec(0.004, gt=0.0, help="a point this far (m) from every centre is uncovered")

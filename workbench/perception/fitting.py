@@ -77,6 +77,14 @@ Z_CROP_MIN = -0.005
 # ------------------------------------------------------------------------------------- point cloud
 
 
+def warm_start(cfg: SplatConfig, frame: int, prev: Gaussians | None) -> Gaussians | None:
+    """The ``init`` of frame ``frame`` of an episode: the previous fit, or None (a cold fit) for
+    frame 0, when there is no previous fit, and on every ``cfg.cold_every``-th frame."""
+    if prev is None or frame == 0 or (cfg.cold_every > 0 and frame % cfg.cold_every == 0):
+        return None
+    return prev
+
+
 def lift_points(rgb: np.ndarray, depth: np.ndarray, cameras: list[PinholeCamera]) -> tuple[np.ndarray, np.ndarray]:
     """World points (P, 3) and colours (P, 3) in [0, 1] of every valid depth pixel of every view."""
     pts, cols = [], []

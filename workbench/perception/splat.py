@@ -41,7 +41,7 @@ def splat_episode(recipe_toml: str, src: str, name: str, threads: int | None = N
     """Fit every frame of one episode and write it atomically. Runs in a worker process."""
     import torch
 
-    from workbench.perception.fitting import fit_frame
+    from workbench.perception.fitting import fit_frame, warm_start
 
     if threads:
         torch.set_num_threads(threads)
@@ -65,10 +65,11 @@ def splat_episode(recipe_toml: str, src: str, name: str, threads: int | None = N
             if i % 5 == 0:
                 losses.append(float(d.get("loss", np.nan)))
 
-        z, m = fit_frame(ep.rgb[t], ep.depth[t], ds.cameras, cfg, recipe.sim.workspace, background=bg, init=prev,
+        init = warm_start(cfg, t, prev)
+        z, m = fit_frame(ep.rgb[t], ep.depth[t], ds.cameras, cfg, recipe.sim.workspace, background=bg, init=init,
                          on_iter=on_iter)
         m = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in m.items()}
-        m["warm"] = prev is not None
+        m["warm"] = init is not None
         m["loss"] = losses
         frame_metrics.append(m)
         z.save(tmp / f"z_{t:03d}.safetensors", metadata={"episode": name, "frame": str(t)})

@@ -117,7 +117,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     """
     from workbench.dynamics.analytic import SweepDynamics
     from workbench.dynamics.train import load_checkpoint
-    from workbench.perception.fitting import fit_frame
+    from workbench.perception.fitting import fit_frame, warm_start
     from workbench.planning.density import density_slice_image
     from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
     from workbench.planning.mpc import GradientMPC
@@ -241,7 +241,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             timings["sim_s"].append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             obs = scene.render()
-            z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background, init=z)
+            z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background,
+                             init=warm_start(recipe.splat, step + 1, z))
             timings["splat_s"].append(time.perf_counter() - t0)
             pos, quat = scene.particle_states()
             metrics = task_metrics(pos, task, tcfg)
