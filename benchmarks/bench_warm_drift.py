@@ -13,9 +13,12 @@ Two kinds of frame:
 * ``--pushes N``: a *redistribute* task's initial pile spread by N collector pushes (piled, tilted
   cubes, as in the middle of an episode). Then it also prints the cost against the task's *target*
   fit — the number an episode logs as ``cost_before`` / ``cost_after`` — which should not change
-  either while nothing moves.
+  either while nothing moves, and the least-squares trend of that cost per re-fit.
 
-Run: python benchmarks/bench_warm_drift.py [refits] [seed] [--pushes N]
+Per re-fit it also prints the Gaussians' shape: the geometric mean of their standard deviations and
+the mean of their longest ones (mm). ``--capped-only`` skips the uncapped run.
+
+Run: python benchmarks/bench_warm_drift.py [refits] [seed] [--pushes N] [--capped-only]
 """
 
 import argparse
@@ -33,7 +36,7 @@ from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task
 
 
-def run(refits: int, seed: int, pushes: int = 0) -> None:
+def run(refits: int, seed: int, pushes: int = 0, capped_only: bool = False) -> None:
     torch.set_num_threads(1)
     task_name = "redistribute" if pushes else "collect"
     r = load_recipe(overrides=[f"task.name={task_name}", f"task.seed={seed}"])
@@ -63,18 +66,33 @@ def run(refits: int, seed: int, pushes: int = 0) -> None:
         print(f"{'redistribute pile after ' + str(pushes) + ' pushes' if pushes else 'collect target'}, "
               f"seed {seed}; cold fit: {len(z_cold)} Gaussians, opacity sum {float(z_cold.opacities.sum()):.1f}"
               + (f", cost against the target {cost(z_cold, d_tgt):.3f}" if pushes else ""))
-        last = {}
-        for cap in (1.0, 0.0):
+        last, trend = {}, {}
+        for cap in ((1.0,) if capped_only else (1.0, 0.0)):
             cfg = dataclasses.replace(r.splat, warm_count_cap=cap)
             z, t0 = z_cold, time.perf_counter()
             print(f"\nwarm_count_cap = {cap:g}\n refit  Gaussians  opacity sum  cost vs cold fit"
-                  + ("  cost vs target" if pushes else "") + "  psnr")
+                  + ("  cost vs target" if pushes else "") + "  psnr   std geo-mean / longest (mm)")
+            series = []
             for i in range(refits):
                 z, m = fit_frame(obs.rgb, obs.depth, cams, cfg, ws, background=B, init=z)
+                series.append(cost(z, d_tgt) if pushes else cost(z, d_ref))
+                geo = float(torch.exp(torch.log(z.scales).mean())) * 1000
+                longest = float(z.scales.max(1).values.mean()) * 1000
                 print(f" {i + 1:5d}  {len(z):9d}  {float(z.opacities.sum()):11.1f}  {cost(z, d_ref):16.3f}"
-                      + (f"  {cost(z, d_tgt):15.3f}" if pushes else "") + f"  {m['psnr_mean']:.2f}")
+                      + (f"  {series[-1]:15.3f}" if pushes else "") + f"  {m['psnr_mean']:.2f}"
+                      + f"  {geo:.2f} / {longest:.2f}")
+            trend[cap] = float(np.polyfit(np.arange(1, refits + 1), series, 1)[0]) if refits > 1 else 0.0
             last[cap] = (len(z), cost(z, d_ref), (time.perf_counter() - t0) / refits,
                          cost(z, d_tgt) if pushes else None)
+        what = "against the target" if pushes else "against the cold fit"
+        print(f"\ntrend of the cost {what}, least squares per re-fit: "
+              + ", ".join(f"{'capped' if cap else 'uncapped'} {v:+.3f}" for cap, v in trend.items()))
+        if capped_only:
+            if pushes:
+                c_t = cost(z_cold, d_tgt)
+                print(f"cost against the target: cold fit {c_t:.3f}, after {refits} capped re-fits {last[1.0][3]:.3f} "
+                      f"(x{last[1.0][3] / max(c_t, 1e-9):.2f})")
+            return
         (n1, c1, s1, t1), (n0, c0, s0, t0_) = last[1.0], last[0.0]
         print(f"\nafter {refits} re-fits: capped {n1} Gaussians, cost {c1:.3f} ({s1:.2f} s per fit); "
               f"uncapped {n0} Gaussians, cost {c0:.3f} ({s0:.2f} s per fit); "
@@ -91,8 +109,9 @@ def main() -> None:
     ap.add_argument("seed", type=int, nargs="?", default=1000001, help="task seed of the frame (default 1000001)")
     ap.add_argument("--pushes", type=int, default=0, help="spread a redistribute task's pile by this many collector "
                     "pushes and also report the cost against its target (default 0: a collect target frame)")
+    ap.add_argument("--capped-only", action="store_true", help="only the default, capped re-fits")
     a = ap.parse_args()
-    run(a.refits, a.seed, a.pushes)
+    run(a.refits, a.seed, a.pushes, a.capped_only)
 
 
 if __name__ == "__main__":
