@@ -27,8 +27,6 @@ class SweepDynamics:
     """f(Z, u): Gaussians swept by a ``width`` blade moving from (x0, y0) to (x1, y1) end on its
     front face, ``front`` beyond the push end. Batched: ``u`` is (num_scenes, 4) for a batched Z."""
 
-    name = "sweep"
-
     def __init__(self, width: float = 0.10, front: float = 0.0, tau: float = 0.002):
         if width <= 0 or front < 0 or tau <= 0:
             raise ValueError(f"SweepDynamics needs width > 0, front >= 0, tau > 0 (got {width}, {front}, {tau})")

@@ -242,7 +242,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             t0 = time.perf_counter()
             obs = scene.render()
             z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background,
-                             init=warm_start(recipe.splat, step + 1, z))
+                                 init=warm_start(recipe.splat, step + 1, z))
             timings["splat_s"].append(time.perf_counter() - t0)
             pos, quat = scene.particle_states()
             metrics = task_metrics(pos, task, tcfg)
