@@ -87,20 +87,16 @@ def run(refits: int, seed: int, pushes: int = 0, capped_only: bool = False) -> N
         what = "against the target" if pushes else "against the cold fit"
         print(f"\ntrend of the cost {what}, least squares per re-fit: "
               + ", ".join(f"{'capped' if cap else 'uncapped'} {v:+.3f}" for cap, v in trend.items()))
-        if capped_only:
-            if pushes:
-                c_t = cost(z_cold, d_tgt)
-                print(f"cost against the target: cold fit {c_t:.3f}, after {refits} capped re-fits {last[1.0][3]:.3f} "
-                      f"(x{last[1.0][3] / max(c_t, 1e-9):.2f})")
-            return
-        (n1, c1, s1, t1), (n0, c0, s0, t0_) = last[1.0], last[0.0]
-        print(f"\nafter {refits} re-fits: capped {n1} Gaussians, cost {c1:.3f} ({s1:.2f} s per fit); "
-              f"uncapped {n0} Gaussians, cost {c0:.3f} ({s0:.2f} s per fit); "
-              f"cost ratio uncapped / capped {c0 / max(c1, 1e-9):.1f}x")
+        if not capped_only:
+            (n1, c1, s1, _), (n0, c0, s0, _) = last[1.0], last[0.0]
+            print(f"\nafter {refits} re-fits: capped {n1} Gaussians, cost {c1:.3f} ({s1:.2f} s per fit); "
+                  f"uncapped {n0} Gaussians, cost {c0:.3f} ({s0:.2f} s per fit); "
+                  f"cost ratio uncapped / capped {c0 / max(c1, 1e-9):.1f}x")
         if pushes:
             c_t = cost(z_cold, d_tgt)
-            print(f"cost against the target: cold fit {c_t:.3f}, after {refits} capped re-fits {t1:.3f} "
-                  f"(x{t1 / max(c_t, 1e-9):.2f}), uncapped {t0_:.3f} (x{t0_ / max(c_t, 1e-9):.2f})")
+            after = [f"{v:.3f} (x{v / max(c_t, 1e-9):.2f})" for v in (last[cap][3] for cap in last)]
+            print(f"cost against the target: cold fit {c_t:.3f}, after {refits} capped re-fits {after[0]}"
+                  + (f", uncapped {after[1]}" if len(after) > 1 else ""))
 
 
 def main() -> None:
