@@ -18,7 +18,7 @@ Two kinds of frame:
 Per re-fit it also prints the Gaussians' shape: the geometric mean of their standard deviations and
 the mean of their longest ones (mm). ``--capped-only`` skips the uncapped run.
 
-Run: python benchmarks/bench_warm_drift.py [refits] [seed] [--pushes N] [--capped-only]
+Run: python benchmarks/bench_warm_drift.py [refits] [seed] [--pushes N] [--capped-only] [--set KEY=VALUE ...]
 """
 
 import argparse
@@ -36,10 +36,10 @@ from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task
 
 
-def run(refits: int, seed: int, pushes: int = 0, capped_only: bool = False) -> None:
+def run(refits: int, seed: int, pushes: int = 0, capped_only: bool = False, overrides: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     task_name = "redistribute" if pushes else "collect"
-    r = load_recipe(overrides=[f"task.name={task_name}", f"task.seed={seed}"])
+    r = load_recipe(overrides=[f"task.name={task_name}", f"task.seed={seed}", *(overrides or [])])
     with Scene(r.sim, r.cameras) as scene:
         task = make_task(scene, r.task, seed)
         bg = scene.render_background()
@@ -106,8 +106,10 @@ def main() -> None:
     ap.add_argument("--pushes", type=int, default=0, help="spread a redistribute task's pile by this many collector "
                     "pushes and also report the cost against its target (default 0: a collect target frame)")
     ap.add_argument("--capped-only", action="store_true", help="only the default, capped re-fits")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="recipe override for every fit and the cost, e.g. splat.min_scale=0.001 (repeatable)")
     a = ap.parse_args()
-    run(a.refits, a.seed, a.pushes, a.capped_only)
+    run(a.refits, a.seed, a.pushes, a.capped_only, a.overrides)
 
 
 if __name__ == "__main__":

@@ -287,6 +287,24 @@ def test_report_mp_steps_sweep_is_one_line_over_checkpoints(tmp_path):
     assert (out / "mp_steps.png").is_file()
 
 
+def test_report_rehashes_settings_from_each_config(tmp_path):
+    """A summary written before a recipe field existed hashed a recipe without it; the report
+    recomputes the setting hashes from the result's config.toml, so such a row still pairs with a
+    newer one of the same experiment, while a row that changed a trial's settings does not."""
+    from workbench.evaluation.eval import setting_hashes
+    from workbench.evaluation.report import load_results
+
+    old = _fake_result(tmp_path, "old", "split", [], 2, 4)
+    floor = _fake_result(tmp_path, "floor", "split", ["splat.min_scale=0.001"], 2, 4)
+    s = json.loads((old / "summary.json").read_text())
+    s["setting"]["splat_sha"], s["setting"]["plan_sha"] = "stale00000", "stale11111"  # an older signature
+    (old / "summary.json").write_text(json.dumps(s))
+    a, b = load_results([old, floor])
+    want = setting_hashes(load_recipe(overrides=["task.name=split"]))
+    assert {k: a["setting"][k] for k in want} == want
+    assert b["setting"]["splat_sha"] != a["setting"]["splat_sha"] and b["setting"]["plan_sha"] == a["setting"]["plan_sha"]
+
+
 def test_report_rows_name_the_push_budget_when_it_differs(tmp_path):
     """The same method at two push budgets is two rows of Table I (named with the budget), not one
     row overwritten; with one budget throughout the names stay bare."""

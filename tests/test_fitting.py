@@ -184,6 +184,22 @@ def test_repeated_warm_fits_of_a_static_frame_do_not_inflate(scene, cold_fit):
     assert counts_u[-1] > counts[-1] + 20 and masses_u[-1] > masses[-1]  # the failure the cap prevents
 
 
+def test_scale_floor_bounds_every_std(scene, cold_fit):
+    """``min_scale`` is a floor on every standard deviation of a fit (warm re-fits otherwise flatten
+    Gaussians onto the cube faces), and a floor at or above ``max_scale`` is refused."""
+    from workbench.config import ConfigError, from_dict
+
+    z0, _, _ = cold_fit
+    floor = 0.0012
+    assert float(z0.scales.min()) < floor  # the cold fit has thinner axes: the floor has work to do
+    cfg = SplatConfig(min_scale=floor, iters_warm=10)
+    z, m = fit_frame(scene["rgb"], scene["depth"], scene["cams"], cfg, BOUNDS, background=scene["bg"], init=z0)
+    assert float(z.scales.min()) >= floor * (1 - 1e-5), float(z.scales.min())
+    assert min(m["psnr"]) >= 30.0, m
+    with pytest.raises(ConfigError, match="min_scale"):
+        from_dict(SplatConfig, {"min_scale": 0.03, "max_scale": 0.02})
+
+
 def test_warm_start_schedule():
     """Frame t of an episode starts from the previous fit, except frame 0, a missing previous fit and
     (``cold_every = N``) every N-th frame, which are fitted cold."""

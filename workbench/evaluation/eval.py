@@ -163,6 +163,16 @@ def _signature(recipe) -> dict:
     }
 
 
+def setting_hashes(recipe) -> dict:
+    """Short hashes of the [plan] and [splat] a trial depends on (``plan_sha`` is None for a policy
+    that does not plan). The report recomputes them from each result's ``config.toml``, so that a
+    field added after a result was made (read back at the default that reproduces it, or migrated)
+    does not make the same experiment look like another one."""
+    sig = _signature(recipe)
+    return {"plan_sha": _short_hash(sig["plan"]) if sig["plan"] is not None else None,
+            "splat_sha": _short_hash(sig["splat"])}
+
+
 def _splat_signature(d: dict) -> dict:
     return {k: v for k, v in d["splat"].items() if k not in ("out", "workers", "resume")}
 
@@ -258,7 +268,6 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
     k = sum(bool(r["success"]) for r in ok)
     errs = [float(r["state_error"]) for r in ok]
     plan = [float(p) for r in ok for p in r.get("plan_s", [])]
-    sig = _signature(recipe)
     s = {
         "task": recipe.task.name,
         "policy": recipe.episode.policy,
@@ -293,8 +302,7 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
                     "particle_shape": recipe.sim.particle_shape, "max_pushes": recipe.episode.max_pushes,
                     "plan_K": recipe.plan.num_samples, "plan_N": recipe.plan.num_iters,
                     # what else a trial depends on, so that results are only compared like with like
-                    "plan_sha": _short_hash(sig["plan"]) if sig["plan"] is not None else None,
-                    "splat_sha": _short_hash(sig["splat"])},
+                    **setting_hashes(recipe)},
     }
     if extra:
         s.update(extra)

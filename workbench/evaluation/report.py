@@ -31,7 +31,7 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-from workbench.errors import DataError
+from workbench.errors import DataError, WorkbenchError
 
 TASKS = ("collect", "split", "redistribute")
 TASK_TITLES = {"collect": "Collection", "split": "Splitting", "redistribute": "Redistributing"}
@@ -70,7 +70,24 @@ def _read_summary(d: Path) -> dict:
                               or not isinstance(sweep.get("value"), (int, float))):
         raise DataError(f"{p}: 'sweep' must be {{\"name\": str, \"value\": number}}, got {sweep!r}")
     s["_dir"] = str(d)
+    _refresh_setting_hashes(s, d)
     return s
+
+
+def _refresh_setting_hashes(s: dict, d: Path) -> None:
+    """Recompute the summary's ``plan_sha`` / ``splat_sha`` from the result's ``config.toml`` with
+    today's signature: a summary written before a field existed hashed a recipe without it, one
+    written after hashed it at its default, and the two must still pair as the same experiment.
+    Summaries without a readable config keep what they recorded."""
+    from workbench.evaluation.eval import setting_hashes
+
+    if not isinstance(s.get("setting"), dict) or "splat_sha" not in s["setting"]:
+        return
+    try:
+        recipe = _result_recipe(d)
+    except (OSError, WorkbenchError, ValueError):
+        return
+    s["setting"].update(setting_hashes(recipe))
 
 
 def load_results(paths) -> list[dict]:

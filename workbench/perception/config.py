@@ -31,6 +31,10 @@ class SplatConfig:
     init_opacity: float = spec(0.7, gt=0.0, lt=1.0)
     init_scale_factor: float = spec(0.3, gt=0.0, help="isotropic std = this x mean distance to 3 nearest samples")
     max_scale: float = spec(0.02, gt=0.0, help="upper bound on every std (m) during the fit")
+    min_scale: float = spec(1e-5, gt=0.0, help="lower bound on every std (m) during the fit. Warm re-fits flatten the "
+                            "Gaussians onto the cube faces (geometric-mean std 1.5 -> 0.44 mm over 24 re-fits of one frame); "
+                            "0.0008 keeps it at 1.7 mm, but the planner's density cost drifts nearly as much "
+                            "(benchmarks/bench_warm_drift.py --set splat.min_scale=...)")
     # ---- optimiser (Adam; per-step sizes for a ~0.3 m scene and a ~100-iteration schedule)
     lr_means: float = spec(6e-4, ge=0.0, help="metres per step")
     lr_scales: float = spec(0.05, ge=0.0, help="on log-std")
@@ -65,3 +69,8 @@ class SplatConfig:
                           "down to it. The render saturates where Gaussians pile up, but the density field adds "
                           "them up: uncapped, re-fitting one static frame 12 times grows 289 -> 380 Gaussians and "
                           "the density cost against its own cold fit 0 -> 2.4. 0 = off")
+
+    def check(self) -> str | None:
+        if self.min_scale >= self.max_scale:
+            return f"min_scale ({self.min_scale:g} m) must be below max_scale ({self.max_scale:g} m)"
+        return None

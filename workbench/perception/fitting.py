@@ -251,7 +251,7 @@ class _Params:
         self.cfg = cfg
         self.means = g.means.detach().clone().requires_grad_(True)
         self.quats = torch.nn.functional.normalize(g.quats.detach(), dim=-1).clone().requires_grad_(True)
-        self.log_scales = g.scales.detach().clamp(1e-5, cfg.max_scale).log().clone().requires_grad_(True)
+        self.log_scales = g.scales.detach().clamp(cfg.min_scale, cfg.max_scale).log().clone().requires_grad_(True)
         o = g.opacities.detach().clamp(1e-4, 1 - 1e-4)
         self.logit_opacities = torch.log(o / (1 - o)).clone().requires_grad_(True)
         self.colors = g.colors.detach().clamp(0, 1).clone().requires_grad_(True)
@@ -274,7 +274,7 @@ class _Params:
     def project_(self) -> None:
         """Keep the variables in their valid sets after a step."""
         self.colors.clamp_(0, 1)
-        self.log_scales.clamp_(math.log(1e-5), math.log(self.cfg.max_scale))
+        self.log_scales.clamp_(math.log(self.cfg.min_scale), math.log(self.cfg.max_scale))
         self.quats.div_(self.quats.norm(dim=-1, keepdim=True).clamp_min(1e-8))
 
     def all(self):
