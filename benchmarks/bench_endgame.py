@@ -2,6 +2,7 @@
 
     python benchmarks/bench_endgame.py results/main/mpc-split [--pushes 5] [--max-distance 0.01]
                                        [--seeds 1000008 1000011 ...] [--set plan.leak_weight=1 ...]
+                                       [--no-control]
 
 Most failed trials end with a few cubes just outside the target (`outside` in trials.jsonl). This
 picks the failed trials of a result directory whose every left-out particle lies within
@@ -9,7 +10,8 @@ picks the failed trials of a result directory whose every left-out particle lies
 the check against the logged metrics is printed) to their end state, and from that same state
 continues each for up to ``--pushes`` more pushes under the directory's own recipe and under each
 ``--set`` variant (a fresh scene set to the end state and a fresh fit of it, the same planner seed
-per trial); a variant that sets ``episode.checkpoint`` plans with that model. It prints, per
+per trial); a variant that sets ``episode.checkpoint`` plans with that model, one that sets
+``episode.policy=sweep`` with the analytic sweep model. It prints, per
 setting, how many trials reach success, the mean state error at the end and the median plan time,
 next to the first setting. The directory's own recipe is the control: it says what more pushes
 alone would do. Not a substitute for whole episodes: it measures the end game only.
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from workbench.dynamics.analytic import SweepDynamics
 from workbench.dynamics.train import load_checkpoint
 from workbench.perception.fitting import fit_frame
 from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push
@@ -90,6 +93,7 @@ def main() -> None:
                     help="the planner's generator seed is the trial's seed plus this (not the episode's own)")
     ap.add_argument("--set", dest="sets", action="append", default=[],
                     help="a planner variant: comma-separated section.field=value overrides (repeatable)")
+    ap.add_argument("--no-control", action="store_true", help="skip the directory's own recipe (run only the --set variants)")
     args = ap.parse_args()
     trials = [json.loads(line) for line in (args.results / "trials.jsonl").read_text().splitlines() if line.strip()]
     failed = [t for t in trials if not t["success"] and "error" not in t]
@@ -99,9 +103,14 @@ def main() -> None:
         picked = [t for t in failed if t["outside"] and max(o["distance"] for o in t["outside"]) <= args.max_distance]
     variants = [("recipe of the results", [])] + [(s, s.split(",")) for s in args.sets]
     recipes = [load_recipe(args.results / "config.toml", ov) for _, ov in variants]
+    if args.no_control:  # the directory's own recipe was measured before: only the variants
+        variants, recipes = variants[1:], recipes[1:]
+        if not variants:
+            ap.error("--no-control needs at least one --set variant")
     ckpts = [Path(r.episode.checkpoint) if r.episode.checkpoint else DEFAULT_CHECKPOINT for r in recipes]
     models = {c: load_checkpoint(c)[0].eval() for c in set(ckpts)}  # each variant plans with its own model
-    model_of = [models[c] for c in ckpts]
+    # a variant with episode.policy = "sweep" plans with the analytic model instead
+    model_of = [SweepDynamics.for_sim(r.sim) if r.episode.policy == "sweep" else models[c] for r, c in zip(recipes, ckpts)]
     print(f"{args.results}: {len(picked)} of {len(failed)} failed trials "
           f"({'given seeds' if args.seeds else f'all left-out particles within {args.max_distance * 1000:.0f} mm'}), "
           f"up to {args.pushes} more pushes each", flush=True)

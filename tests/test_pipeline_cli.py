@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from workbench.recording.readback import read_rrd
@@ -119,6 +120,41 @@ def test_episode_smoke(pipeline):
                          ("metrics/plan/candidate_00", "Scalars"), ("metrics/episode/cost_after", "Scalars"),
                          ("world/push", "Arrows3D"), ("summary", "TextDocument")]:
         assert r.has(entity, comp), (entity, r.entities())
+    # read back headless by `workbench inspect`: the per-push table, and push 1's images as PNG files
+    png = root / "ep-png"
+    p = run_cli("inspect", rrd, "--png", png, "--push", 1)
+    assert "kind: episode" in p.stdout and "rerun rrd verify: " in p.stdout and "NO FOOTER" not in p.stdout
+    table = [ln.split() for ln in p.stdout.splitlines() if ln[:4].strip().isdigit()]
+    assert [int(t[0]) for t in table] == list(range(s["steps"] + 1))
+    assert float(table[0][1]) == pytest.approx(s["log"][0]["cost_before"], rel=1e-3)
+    from PIL import Image
+
+    from workbench.recording.inspect import decode_image, read
+
+    for name in ("push001_top_down.png", "push001_density_current.png", "push001_density_predicted.png",
+                 "push001_world_cameras_cam0_rgb.png", "push001_world_cameras_cam0_depth.png"):
+        assert (png / name).is_file(), sorted(x.name for x in png.iterdir())
+    logged = decode_image(read(rrd).at("/density/current", "push", 1))
+    assert np.array_equal(np.asarray(Image.open(png / "push001_density_current.png")), logged)
+
+
+def test_inspect_stage_recordings_and_bad_files(pipeline, tmp_path):
+    """`workbench inspect` reads every stage's recording back without a viewer, and refuses files
+    that are not (complete) recordings with one line and exit code 2."""
+    root = pipeline["root"]
+    p = run_cli("inspect", root / "splat.rrd")
+    assert "kind: splat" in p.stdout and "/world/splats" in p.stdout and "verified without error" in p.stdout
+    p = run_cli("inspect", root / "train.rrd", "--no-verify")
+    assert "kind: train" in p.stdout and "scalar series" in p.stdout and "rerun rrd verify" not in p.stdout
+    for bad, why in ((tmp_path / "missing.rrd", "not found"), (tmp_path / "junk.rrd", "not a readable Rerun")):
+        if bad.name == "junk.rrd":
+            bad.write_bytes(b"not a recording at all" * 10)
+        p = run_cli("inspect", bad, check=False)
+        assert p.returncode == 2 and why in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    cut = tmp_path / "cut.rrd"  # a writer killed mid-run: no footer
+    cut.write_bytes((root / "splat.rrd").read_bytes()[: (root / "splat.rrd").stat().st_size // 2])
+    p = run_cli("inspect", cut, check=False)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
 def test_mpc_eval_resume(pipeline):

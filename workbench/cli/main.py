@@ -268,6 +268,31 @@ def report_cmd(
     echo_kv(f"report {r.path}", {"results": r.results, "plots": ", ".join(p.name for p in r.plots) or "-"})
 
 
+@app.command("inspect")
+@stage
+def inspect_cmd(
+    recording: Path = typer.Argument(..., help="a .rrd file written by any workbench command"),
+    push: int = typer.Option(None, "--push", help="with --png: the push (or frame) to export; default the last"),
+    png: Path = typer.Option(None, "--png", help="write that push's camera frames, density slices and a top-down "
+                             "plot of the scene to this directory as PNG"),
+    check: bool = typer.Option(True, "--verify/--no-verify", help="also run `rerun rrd verify` on the file"),
+):
+    """What a recording holds, read back headless: entities, timelines, per-push metrics, images as PNG."""
+    from workbench.errors import DataError
+    from workbench.recording import inspect as ins
+
+    rec = ins.read(recording)
+    typer.echo(ins.describe(rec))
+    if png is not None:
+        files = ins.export_pngs(rec, png, push)
+        typer.echo(f"\nwrote {len(files)} PNG file(s) to {png}")
+    if check:
+        ok, line = ins.verify(recording)
+        typer.echo(f"rerun rrd verify: {line}")
+        if not ok:
+            raise DataError(f"{recording}: `rerun rrd verify` failed: {line}")
+
+
 @app.command("recipe")
 @stage
 def show_recipe(

@@ -1,0 +1,395 @@
+"""Headless inspection of a saved recording: what it holds, its metrics, its images as PNG files.
+
+``workbench inspect REC.rrd`` is the command-line shell over this module. It reads the file with
+``rerun.chunk.RrdReader`` (no viewer, no display) and reports
+
+* every entity with its archetypes, row count, timelines and whether it is static;
+* every timeline's range;
+* the per-push metrics of an episode (cost before / predicted / after, fraction in target, state
+  error, planning time) or, for other recordings, first / last / min / max of every scalar series;
+* the recording's summary document, when it has one;
+
+and, with ``png_dir``, writes what a person would look at for one push (``push``; default the
+last): each camera's frame, the density slices (current, predicted, target) and a top-down plot of
+the scene (true particles, fitted Gaussians, the chosen plan's prediction, the target regions, the
+candidate, chosen and executed pushes).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import subprocess
+import sys
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from workbench.errors import DataError
+
+_SKIP = ("rerun.controls.RowId", "log_time")
+EPISODE_METRICS = ("cost_before", "predicted_cost", "cost_after", "fraction_in_target", "state_error", "plan_s")
+
+
+@dataclass
+class Entity:
+    path: str
+    archetypes: set[str] = field(default_factory=set)
+    components: set[str] = field(default_factory=set)
+    rows: int = 0
+    timelines: set[str] = field(default_factory=set)
+    static: bool = False
+
+
+@dataclass
+class Recording:
+    """Everything read from one ``.rrd``: entities, timeline ranges and the rows themselves
+    (per entity: a list of ``(times, {component: value})``, times as ``{timeline: value}``)."""
+
+    path: Path
+    size_bytes: int
+    entities: dict[str, Entity] = field(default_factory=dict)
+    timelines: dict[str, tuple[float, float]] = field(default_factory=dict)
+    rows: dict[str, list[tuple[dict, dict]]] = field(default_factory=lambda: defaultdict(list))
+    footer: bool = True  # False: the writer did not close the file (killed mid-run)
+
+    # ------------------------------------------------------------------ queries
+    def kind(self) -> str:
+        """What wrote the recording, guessed from its entities."""
+        names = set(self.entities)
+        if any(e.startswith("/metrics/episode/") for e in names):
+            return "episode"
+        if "/world/rollouts" in names or any(e.startswith("/world/rollouts/") for e in names):
+            return "rollout"
+        if any(e.startswith("/metrics/train") for e in names):
+            return "train"
+        if any(e.startswith("/render/") for e in names):
+            return "splat"
+        if any(e.startswith("/world/cameras/") for e in names):
+            return "collect"
+        return "unknown"
+
+    def scalars(self, entity: str, timeline: str) -> list[tuple[int, float]]:
+        """(time on ``timeline``, value) of every row of a Scalars entity that is on that timeline."""
+        out = []
+        for times, comps in self.rows.get(entity, []):
+            v = comps.get("Scalars:scalars")
+            if v is None or timeline not in times:
+                continue
+            out.append((times[timeline], float(v[0] if isinstance(v, (list, tuple)) else v)))
+        return out
+
+    def at(self, entity: str, timeline: str | None = None, value: int | None = None, exact: bool = False):
+        """The components of the last row of ``entity`` at or before ``value`` on ``timeline``
+        (exactly at it with ``exact``; static rows and rows off the timeline count as "before")."""
+        best = None
+        for times, comps in self.rows.get(entity, []):
+            t = times.get(timeline) if timeline else None
+            if value is not None and timeline:
+                if exact and t != value:
+                    continue
+                if t is not None and t > value:
+                    continue
+            best = comps
+        return best
+
+    def last(self, timeline: str) -> int | None:
+        r = self.timelines.get(timeline)
+        return None if r is None else int(r[1])
+
+
+def read(path: str | Path) -> Recording:
+    from rerun.chunk import RrdReader
+
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"recording not found: {p}")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            chunks = list(RrdReader(str(p)).stream().to_chunks())
+    except Exception as e:  # noqa: BLE001  (truncated or foreign files raise assorted errors)
+        raise DataError(f"{p}: not a readable Rerun recording ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+    rec = Recording(p, p.stat().st_size)
+    rec.footer = not any("no footer" in str(w.message) for w in caught)
+    for chunk in chunks:
+        e = str(chunk.entity_path)
+        rb = chunk.to_record_batch()
+        tn = chunk.timeline_names
+        tls = set(tn() if callable(tn) else tn) - {"log_time"}
+        ent = rec.entities.setdefault(e, Entity(e))
+        comps = [n for n in rb.schema.names if n not in _SKIP and n not in tls]
+        ent.components |= set(comps)
+        ent.archetypes |= {c.split(":")[0] for c in comps}
+        ent.rows += rb.num_rows
+        ent.timelines |= tls
+        ent.static = ent.static or bool(chunk.is_static)
+        cols = {n: rb.column(n).to_pylist() for n in comps}
+        tcols = {}
+        for t in tls:
+            vals = [_time_value(v) for v in rb.column(t).to_pylist()]
+            tcols[t] = vals
+            finite = [v for v in vals if v is not None]
+            if finite:
+                lo, hi = rec.timelines.get(t, (min(finite), max(finite)))
+                rec.timelines[t] = (min(lo, min(finite)), max(hi, max(finite)))
+        for i in range(rb.num_rows):
+            times = {t: tcols[t][i] for t in tls if tcols[t][i] is not None}
+            rec.rows[e].append((times, {n: cols[n][i] for n in comps}))
+    return rec
+
+
+def _time_value(v):
+    if v is None:
+        return None
+    if hasattr(v, "total_seconds"):  # duration timelines (sim_time) come back as timedelta
+        return float(v.total_seconds())
+    if hasattr(v, "timestamp"):
+        return float(v.timestamp())
+    return int(v) if isinstance(v, (int, np.integer)) else float(v)
+
+
+# ---------------------------------------------------------------------- text report
+
+
+def describe(rec: Recording, max_entities: int = 200) -> str:
+    """A plain-text report of the recording (what ``workbench inspect`` prints)."""
+    lines = [f"{rec.path}: {rec.size_bytes / 1e6:.2f} MB, {len(rec.entities)} entities, kind: {rec.kind()}"
+             + ("" if rec.footer else ", NO FOOTER (the writer did not close it: killed mid-run?)")]
+    if rec.timelines:
+        lines.append("timelines: " + ", ".join(f"{t} [{_fmt(lo)} .. {_fmt(hi)}]"
+                                               for t, (lo, hi) in sorted(rec.timelines.items())))
+    lines.append("")
+    ents = sorted(rec.entities.values(), key=lambda e: e.path)
+    # the planner logs one Scalars entity per candidate: one line for all of them
+    cand = [e for e in ents if e.path.startswith("/metrics/plan/candidate_")]
+    ents = [e for e in ents if not e.path.startswith("/metrics/plan/candidate_")]
+    w = max([len(e.path) for e in ents] + [len("/metrics/plan/candidate_*")]) + 2
+    lines.append(f"{'entity':<{w}}{'archetypes':<34}{'rows':>6}  timelines")
+    for e in ents[:max_entities]:
+        tl = ("static" if e.static else "log_time only") if not e.timelines else ", ".join(sorted(e.timelines))
+        lines.append(f"{e.path:<{w}}{', '.join(sorted(e.archetypes)):<34}{e.rows:>6}  {tl}")
+    if len(ents) > max_entities:
+        lines.append(f"... {len(ents) - max_entities} more")
+    if cand:
+        rows = sum(e.rows for e in cand)
+        lines.append(f"{'/metrics/plan/candidate_*':<{w}}{'Scalars (' + str(len(cand)) + ' candidates)':<34}{rows:>6}  "
+                     + ", ".join(sorted(set().union(*(e.timelines for e in cand)))))
+    lines.append("")
+    if rec.kind() == "episode":
+        lines += _episode_table(rec)
+    else:
+        lines += _scalar_table(rec)
+    summary = rec.at("/summary")
+    if summary and summary.get("TextDocument:text"):
+        text = summary["TextDocument:text"]
+        lines += ["", "summary:", *_summary_lines(text[0] if isinstance(text, list) else str(text))]
+    return "\n".join(lines)
+
+
+def _summary_lines(text: str) -> list[str]:
+    """The summary document, compact: a JSON summary's scalar fields, and lists as count / median."""
+    body = text.strip().removeprefix("```json").removeprefix("```").removesuffix("```").strip()
+    try:
+        d = json.loads(body)
+    except ValueError:
+        return ["  " + ln for ln in text.splitlines()]
+    if not isinstance(d, dict):
+        return ["  " + body]
+    out = []
+    for k, v in d.items():
+        if isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
+            out.append(f"  {k}: {len(v)} values, median {float(np.median(v)):.4g}, sum {float(np.sum(v)):.4g}")
+        elif isinstance(v, list):
+            out.append(f"  {k}: {len(v)} item(s)" + (f", first {json.dumps(v[0])[:100]}" if v else ""))
+        elif isinstance(v, dict):
+            out.append(f"  {k}: " + ", ".join(f"{a}={b}" for a, b in v.items() if not isinstance(b, (list, dict))))
+        else:
+            out.append(f"  {k}: {v}")
+    return out
+
+
+def verify(path: str | Path) -> tuple[bool, str]:
+    """``rerun rrd verify`` on the file: (passed, its last line). (True, "skipped ...") when the
+    ``rerun`` command is not installed beside this Python."""
+    exe = Path(sys.executable).with_name("rerun")
+    cmd = str(exe) if exe.is_file() else shutil.which("rerun")
+    if not cmd:
+        return True, "skipped (no `rerun` command found)"
+    r = subprocess.run([cmd, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300)
+    msg = [ln.strip() for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    return r.returncode == 0, (msg[-1] if msg else f"exit {r.returncode}")
+
+
+def _fmt(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _episode_table(rec: Recording) -> list[str]:
+    series = {k: dict(rec.scalars(f"/metrics/episode/{k}", "push")) for k in ("cost", *EPISODE_METRICS)}
+    pushes = sorted(set().union(*(s.keys() for s in series.values())))
+    cols = [k for k in ("cost_before", "predicted_cost", "cost_after", "fraction_in_target", "state_error", "plan_s")
+            if series[k]]
+    head = "push  " + "  ".join(f"{c:>18}" for c in cols)
+    out = ["per push (the state observed at push t and the push planned from it):", head]
+    for t in pushes:
+        vals = []
+        for c in cols:
+            v = series[c].get(t)
+            if c == "cost_before" and v is None:
+                v = series["cost"].get(t)  # the last observation has a cost but no push
+            if v is None:
+                vals.append(f"{'':>18}")
+            elif c == "state_error":
+                vals.append(f"{v * 1000:>15.1f} mm")
+            elif c == "plan_s":
+                vals.append(f"{v:>16.2f} s")
+            else:
+                vals.append(f"{v:>18.4g}")
+        out.append(f"{t:>4}  " + "  ".join(vals))
+    cands = [e for e in rec.entities if e.startswith("/metrics/plan/candidate_")]
+    if cands:
+        n_iter = rec.timelines.get("iter", (0, -1))[1] + 1
+        out.append(f"planner: {len(cands)} candidates' costs over {int(n_iter)} optimisation iterations in all")
+    return out
+
+
+def _scalar_table(rec: Recording) -> list[str]:
+    ents = [e for e in sorted(rec.entities) if "Scalars" in rec.entities[e].archetypes]
+    if not ents:
+        return ["no scalar series"]
+    out = [f"{'scalar series':<48}{'n':>6}{'first':>12}{'last':>12}{'min':>12}{'max':>12}"]
+    for e in ents:
+        vals = [float(v[0] if isinstance(v, (list, tuple)) else v)
+                for _, c in rec.rows[e] if (v := c.get("Scalars:scalars")) is not None]
+        if vals:
+            out.append(f"{e:<48}{len(vals):>6}{vals[0]:>12.4g}{vals[-1]:>12.4g}{min(vals):>12.4g}{max(vals):>12.4g}")
+    return out
+
+
+# ---------------------------------------------------------------------- images
+
+
+def decode_image(comps: dict) -> np.ndarray | None:
+    """An (H, W, 3) / (H, W) array from the components of an EncodedImage, Image or DepthImage row."""
+    from PIL import Image
+
+    if comps is None:
+        return None
+    blob = comps.get("EncodedImage:blob")
+    if blob is not None:
+        blob = blob[0] if isinstance(blob, list) and blob and isinstance(blob[0], (list, bytes)) else blob
+        return np.asarray(Image.open(io.BytesIO(bytes(blob))).convert("RGB"))
+    for arch in ("Image", "DepthImage"):
+        buf, fmt = comps.get(f"{arch}:buffer"), comps.get(f"{arch}:format")
+        if buf is None or fmt is None:
+            continue
+        buf = buf[0] if isinstance(buf, list) and buf and isinstance(buf[0], (list, bytes)) else buf
+        fmt = fmt[0] if isinstance(fmt, list) else fmt
+        w, h = int(fmt["width"]), int(fmt["height"])
+        raw = np.frombuffer(bytes(buf), dtype=np.uint16 if arch == "DepthImage" else np.uint8)
+        ch = raw.size // (w * h)
+        return raw.reshape(h, w, ch) if ch > 1 else raw.reshape(h, w)
+    return None
+
+
+def export_pngs(rec: Recording, out_dir: str | Path, push: int | None = None) -> list[Path]:
+    """Write the images of one push (default: the last) and a top-down plot of the scene as PNG."""
+    from PIL import Image
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tl = "push" if "push" in rec.timelines else ("frame" if "frame" in rec.timelines else None)
+    t = (rec.last(tl) if push is None else int(push)) if tl else None
+    if tl and push is not None:
+        lo, hi = rec.timelines[tl]
+        if not lo <= t <= hi:
+            raise DataError(f"{rec.path}: {tl} {t} is outside the recording ({tl} {int(lo)}..{int(hi)})")
+    tag = f"{tl}{t:03d}_" if tl else ""
+    written = []
+    for e, ent in sorted(rec.entities.items()):
+        if not ent.archetypes & {"EncodedImage", "Image", "DepthImage"}:
+            continue
+        img = decode_image(rec.at(e, tl, t))
+        if img is None:
+            continue
+        if img.dtype == np.uint16:  # depth in mm: scale the observed range to 8 bits
+            valid = img[img > 0]
+            top = float(valid.max()) if valid.size else 1.0
+            img = np.where(img > 0, 255 - np.clip(img / top * 255, 0, 255), 0).astype(np.uint8)
+        name = tag + e.strip("/").replace("/", "_") + ".png"
+        Image.fromarray(img).save(out / name)
+        written.append(out / name)
+    if "/world/splats" in rec.entities or "/world/particles" in rec.entities:
+        written.append(_top_down(rec, out / f"{tag}top_down.png", tl, t))
+    return written
+
+
+def _points(comps, key):
+    v = None if comps is None else comps.get(key)
+    return None if v is None or len(v) == 0 else np.asarray(v, dtype=np.float64)
+
+
+def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 6.4), dpi=110)
+    ws = rec.at("/world/workspace")
+    if ws is not None and ws.get("LineStrips3D:strips"):
+        for s in ws["LineStrips3D:strips"]:
+            s = np.asarray(s)
+            ax.plot(s[:, 0], s[:, 1], color="0.5", lw=1, label="workspace")
+    reg = rec.at("/world/target/regions")
+    if reg is not None and reg.get("LineStrips3D:strips"):
+        for i, s in enumerate(reg["LineStrips3D:strips"]):
+            s = np.asarray(s)
+            ax.plot(s[:, 0], s[:, 1], color="tab:green", lw=1.5, label="target" if i == 0 else None)
+    p = _points(rec.at("/world/particles", tl, t), "Boxes3D:centers")
+    if p is not None:
+        ax.scatter(p[:, 0], p[:, 1], s=28, marker="s", facecolors="none", edgecolors="k", lw=0.8,
+                   label=f"particles ({len(p)})")
+    g_comps = rec.at("/world/splats", tl, t)
+    g = _points(g_comps, "Ellipsoids3D:centers")
+    if g is not None:
+        cols = g_comps.get("Ellipsoids3D:colors")
+        c = None
+        if cols is not None and len(cols) == len(g):
+            c = np.array([[(int(x) >> 24 & 255) / 255, (int(x) >> 16 & 255) / 255, (int(x) >> 8 & 255) / 255]
+                          for x in cols])
+        ax.scatter(g[:, 0], g[:, 1], s=6, c=c if c is not None else "tab:orange", label=f"Gaussians ({len(g)})")
+    roll = [e for e in rec.entities if e.startswith("/world/plan/rollout/")]
+    if roll:
+        r = _points(rec.at(sorted(roll)[-1], tl, t, exact=True), "Ellipsoids3D:centers")
+        if r is not None:
+            ax.scatter(r[:, 0], r[:, 1], s=6, color="tab:blue", alpha=0.35, label="predicted")
+    for e, color, lw, label in (("/world/plan/candidates", "0.6", 0.8, "candidates"),
+                                ("/world/plan/chosen", "gold", 2.0, "chosen"),
+                                ("/world/push", "tab:red", 1.2, "executed")):
+        a = rec.at(e, tl, t, exact=True) if tl else rec.at(e)
+        o, v = _points(a, "Arrows3D:origins"), _points(a, "Arrows3D:vectors")
+        if o is None or v is None:
+            continue
+        for i in range(len(o)):
+            ax.annotate("", xy=(o[i, 0] + v[i, 0], o[i, 1] + v[i, 1]), xytext=(o[i, 0], o[i, 1]),
+                        arrowprops=dict(arrowstyle="->", color=color, lw=lw))
+        ax.plot([], [], color=color, lw=lw, label=label)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{rec.path.name}" + (f", {tl} {t}" if tl else ""))
+    handles, labels = ax.get_legend_handles_labels()
+    keep = {}
+    for h, lab in zip(handles, labels):
+        keep.setdefault(lab, h)
+    ax.legend(keep.values(), keep.keys(), loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
