@@ -273,6 +273,8 @@ def report_cmd(
 def inspect_cmd(
     recording: Path = typer.Argument(..., help="a .rrd file written by any workbench command"),
     push: int = typer.Option(None, "--push", help="with --png: the push (or frame) to export; default the last"),
+    episode: int = typer.Option(None, "--episode", help="with --png, for a collection's recording: the episode; "
+                                "default the last"),
     png: Path = typer.Option(None, "--png", help="write that push's camera frames, density slices and a top-down "
                              "plot of the scene to this directory as PNG"),
     check: bool = typer.Option(True, "--verify/--no-verify", help="also run `rerun rrd verify` on the file"),
@@ -284,7 +286,7 @@ def inspect_cmd(
     rec = ins.read(recording)
     typer.echo(ins.describe(rec))
     if png is not None:
-        files = ins.export_pngs(rec, png, push)
+        files = ins.export_pngs(rec, png, push, episode)
         typer.echo(f"\nwrote {len(files)} PNG file(s) to {png}")
     if check:
         ok, line = ins.verify(recording)

@@ -83,11 +83,16 @@ class Recording:
             out.append((times[timeline], float(v[0] if isinstance(v, (list, tuple)) else v)))
         return out
 
-    def at(self, entity: str, timeline: str | None = None, value: int | None = None, exact: bool = False):
+    def at(self, entity: str, timeline: str | None = None, value: int | None = None, exact: bool = False,
+           where: dict | None = None):
         """The components of the last row of ``entity`` at or before ``value`` on ``timeline``
-        (exactly at it with ``exact``; static rows and rows off the timeline count as "before")."""
+        (exactly at it with ``exact``; static rows and rows off the timeline count as "before").
+        ``where`` ({timeline: value}) skips rows that are on one of those timelines at another value
+        (e.g. the other episodes of a collection, whose push numbers start again at 0)."""
         best = None
         for times, comps in self.rows.get(entity, []):
+            if where and any(k in times and times[k] != v for k, v in where.items()):
+                continue
             t = times.get(timeline) if timeline else None
             if value is not None and timeline:
                 if exact and t != value:
@@ -131,7 +136,7 @@ def read(path: str | Path) -> Recording:
         cols = {n: rb.column(n).to_pylist() for n in comps}
         tcols = {}
         for t in tls:
-            vals = [_time_value(v) for v in rb.column(t).to_pylist()]
+            vals = _time_values(rb.column(t))
             tcols[t] = vals
             finite = [v for v in vals if v is not None]
             if finite:
@@ -143,14 +148,15 @@ def read(path: str | Path) -> Recording:
     return rec
 
 
-def _time_value(v):
-    if v is None:
-        return None
-    if hasattr(v, "total_seconds"):  # duration timelines (sim_time) come back as timedelta
-        return float(v.total_seconds())
-    if hasattr(v, "timestamp"):
-        return float(v.timestamp())
-    return int(v) if isinstance(v, (int, np.integer)) else float(v)
+def _time_values(col) -> list:
+    """A timeline column as Python numbers: sequences as ints, durations and timestamps (stored in
+    nanoseconds, which ``datetime`` cannot hold) as float seconds."""
+    import pyarrow as pa
+
+    if pa.types.is_duration(col.type) or pa.types.is_timestamp(col.type):
+        scale = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}[col.type.unit]
+        return [None if v is None else v * scale for v in col.cast(pa.int64()).to_pylist()]
+    return [None if v is None else (int(v) if isinstance(v, int) else float(v)) for v in col.to_pylist()]
 
 
 # ---------------------------------------------------------------------- text report
@@ -297,24 +303,41 @@ def decode_image(comps: dict) -> np.ndarray | None:
     return None
 
 
-def export_pngs(rec: Recording, out_dir: str | Path, push: int | None = None) -> list[Path]:
-    """Write the images of one push (default: the last) and a top-down plot of the scene as PNG."""
+def export_pngs(rec: Recording, out_dir: str | Path, push: int | None = None,
+                episode: int | None = None) -> list[Path]:
+    """Write the images of one push (default: the last) and a top-down plot of the scene as PNG.
+    A collection's recording holds several episodes: ``episode`` picks one (default: the last)."""
     from PIL import Image
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    where = None
+    if "episode" in rec.timelines:
+        lo, hi = (int(x) for x in rec.timelines["episode"])
+        ep = hi if episode is None else int(episode)
+        if not lo <= ep <= hi:
+            raise DataError(f"{rec.path}: episode {ep} is outside the recording (episodes {lo}..{hi})")
+        where = {"episode": ep}
+    elif episode is not None:
+        raise DataError(f"{rec.path}: the recording has no episode timeline")
     tl = "push" if "push" in rec.timelines else ("frame" if "frame" in rec.timelines else None)
-    t = (rec.last(tl) if push is None else int(push)) if tl else None
-    if tl and push is not None:
-        lo, hi = rec.timelines[tl]
+    if tl is None and push is not None:
+        raise DataError(f"{rec.path}: the recording has no push or frame timeline")
+    if tl:
+        on_tl = [times[tl] for rows in rec.rows.values() for times, _ in rows
+                 if tl in times and not (where and times.get("episode", where["episode"]) != where["episode"])]
+        lo, hi = int(min(on_tl)), int(max(on_tl))
+        t = hi if push is None else int(push)
         if not lo <= t <= hi:
-            raise DataError(f"{rec.path}: {tl} {t} is outside the recording ({tl} {int(lo)}..{int(hi)})")
-    tag = f"{tl}{t:03d}_" if tl else ""
+            raise DataError(f"{rec.path}: {tl} {t} is outside the recording ({tl} {lo}..{hi})")
+    else:
+        t = None
+    tag = (f"episode{where['episode']:03d}_" if where else "") + (f"{tl}{t:03d}_" if tl else "")
     written = []
     for e, ent in sorted(rec.entities.items()):
         if not ent.archetypes & {"EncodedImage", "Image", "DepthImage"}:
             continue
-        img = decode_image(rec.at(e, tl, t))
+        img = decode_image(rec.at(e, tl, t, where=where))
         if img is None:
             continue
         if img.dtype == np.uint16:  # depth in mm: scale the observed range to 8 bits
@@ -325,7 +348,7 @@ def export_pngs(rec: Recording, out_dir: str | Path, push: int | None = None) ->
         Image.fromarray(img).save(out / name)
         written.append(out / name)
     if "/world/splats" in rec.entities or "/world/particles" in rec.entities:
-        written.append(_top_down(rec, out / f"{tag}top_down.png", tl, t))
+        written.append(_top_down(rec, out / f"{tag}top_down.png", tl, t, where))
     return written
 
 
@@ -334,7 +357,7 @@ def _points(comps, key):
     return None if v is None or len(v) == 0 else np.asarray(v, dtype=np.float64)
 
 
-def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None) -> Path:
+def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None, where: dict | None = None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -351,11 +374,11 @@ def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None) -> Path
         for i, s in enumerate(reg["LineStrips3D:strips"]):
             s = np.asarray(s)
             ax.plot(s[:, 0], s[:, 1], color="tab:green", lw=1.5, label="target" if i == 0 else None)
-    p = _points(rec.at("/world/particles", tl, t), "Boxes3D:centers")
+    p = _points(rec.at("/world/particles", tl, t, where=where), "Boxes3D:centers")
     if p is not None:
         ax.scatter(p[:, 0], p[:, 1], s=28, marker="s", facecolors="none", edgecolors="k", lw=0.8,
                    label=f"particles ({len(p)})")
-    g_comps = rec.at("/world/splats", tl, t)
+    g_comps = rec.at("/world/splats", tl, t, where=where)
     g = _points(g_comps, "Ellipsoids3D:centers")
     if g is not None:
         cols = g_comps.get("Ellipsoids3D:colors")
@@ -366,13 +389,13 @@ def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None) -> Path
         ax.scatter(g[:, 0], g[:, 1], s=6, c=c if c is not None else "tab:orange", label=f"Gaussians ({len(g)})")
     roll = [e for e in rec.entities if e.startswith("/world/plan/rollout/")]
     if roll:
-        r = _points(rec.at(sorted(roll)[-1], tl, t, exact=True), "Ellipsoids3D:centers")
+        r = _points(rec.at(sorted(roll)[-1], tl, t, exact=True, where=where), "Ellipsoids3D:centers")
         if r is not None:
             ax.scatter(r[:, 0], r[:, 1], s=6, color="tab:blue", alpha=0.35, label="predicted")
     for e, color, lw, label in (("/world/plan/candidates", "0.6", 0.8, "candidates"),
                                 ("/world/plan/chosen", "gold", 2.0, "chosen"),
                                 ("/world/push", "tab:red", 1.2, "executed")):
-        a = rec.at(e, tl, t, exact=True) if tl else rec.at(e)
+        a = rec.at(e, tl, t, exact=True, where=where) if tl else rec.at(e)
         o, v = _points(a, "Arrows3D:origins"), _points(a, "Arrows3D:vectors")
         if o is None or v is None:
             continue
@@ -383,7 +406,7 @@ def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None) -> Path
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"{rec.path.name}" + (f", {tl} {t}" if tl else ""))
+    ax.set_title(f"{rec.path.name}" + (f", episode {where['episode']}" if where else "") + (f", {tl} {t}" if tl else ""))
     handles, labels = ax.get_legend_handles_labels()
     keep = {}
     for h, lab in zip(handles, labels):
