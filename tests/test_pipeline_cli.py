@@ -31,7 +31,7 @@ def _verify(path: Path) -> None:
 def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipe")
     rgbd, gs = root / "rgbd", root / "gs"
-    run_cli("collect", "--episodes", 3, "--steps", 2, "--out", rgbd, *TINY)
+    run_cli("collect", "--episodes", 3, "--steps", 2, "--out", rgbd, *TINY, "--record", root / "collect.rrd")
     p = run_cli("splat", rgbd, "--out", gs, *TINY, *SPLAT_TINY, "--record", root / "splat.rrd")
     run_cli("train", gs, "--out", root / "runA", *TINY, *TRAIN_TINY, "--record", root / "train.rrd")
     run_cli("train", gs, "--out", root / "runB", *TINY, *TRAIN_TINY, "--set", "train.seed=1")
@@ -147,17 +147,16 @@ def test_inspect_stage_recordings_and_bad_files(pipeline, tmp_path):
     p = run_cli("inspect", root / "train.rrd", "--no-verify")
     assert "kind: train" in p.stdout and "scalar series" in p.stdout and "rerun rrd verify" not in p.stdout
     # a collection holds several episodes whose push numbers restart: --episode picks one
-    run_cli("collect", "--episodes", 2, "--steps", 1, "--out", tmp_path / "c", *TINY, "--record", tmp_path / "c.rrd")
     png = tmp_path / "png"
     for ep in (0, 1):
-        p = run_cli("inspect", tmp_path / "c.rrd", "--png", png, "--episode", ep, "--push", 1, "--no-verify")
+        p = run_cli("inspect", root / "collect.rrd", "--png", png, "--episode", ep, "--push", 1, "--no-verify")
         assert "kind: collect" in p.stdout
     from PIL import Image
 
     a, b = (np.asarray(Image.open(png / f"episode00{ep}_push001_world_cameras_cam0_rgb.png")) for ep in (0, 1))
     assert a.shape == b.shape and np.abs(a.astype(int) - b).mean() > 0.5  # two different scenes
     assert (png / "episode001_push001_top_down.png").is_file()
-    p = run_cli("inspect", tmp_path / "c.rrd", "--png", png, "--episode", 7, "--no-verify", check=False)
+    p = run_cli("inspect", root / "collect.rrd", "--png", png, "--episode", 7, "--no-verify", check=False)
     assert p.returncode == 2 and "episode 7 is outside" in p.stderr
     for bad, why in ((tmp_path / "missing.rrd", "not found"), (tmp_path / "junk.rrd", "not a readable Rerun")):
         if bad.name == "junk.rrd":
