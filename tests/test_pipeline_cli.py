@@ -80,6 +80,9 @@ def test_rollout_and_compare(pipeline):
     assert s.has("world/rollouts/runA", "Ellipsoids3D:centers") and s.has("world/rollouts/runB", "Ellipsoids3D:centers")
     assert s.has("world/splats") and s.has("world/particles") and s.has("tables", "TextDocument:text")
     assert (root / "cmp.md").read_text().count("|") > 10
+    p = run_cli("inspect", root / "cmp.rrd", "--png", root / "cmp-png", "--no-verify")
+    assert "kind: rollout" in p.stdout and "/world/rollouts/runB" in p.stdout
+    assert any(f.name.endswith("top_down.png") for f in (root / "cmp-png").iterdir())
 
 
 def test_episode_smoke(pipeline):

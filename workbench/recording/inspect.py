@@ -190,10 +190,19 @@ def describe(rec: Recording, max_entities: int = 200) -> str:
         lines += _episode_table(rec)
     else:
         lines += _scalar_table(rec)
-    summary = rec.at("/summary")
-    if summary and summary.get("TextDocument:text"):
-        text = summary["TextDocument:text"]
-        lines += ["", "summary:", *_summary_lines(text[0] if isinstance(text, list) else str(text))]
+    for e in sorted(x for x, ent in rec.entities.items() if "TextDocument" in ent.archetypes):
+        doc = rec.at(e)
+        text = None if doc is None else doc.get("TextDocument:text")
+        if not text:
+            continue
+        text = text[0] if isinstance(text, list) else str(text)
+        if e == "/summary":  # a run's JSON summary: compact
+            lines += ["", "summary:", *_summary_lines(text)]
+        else:
+            body = text.splitlines()
+            lines += ["", f"{e.strip('/')}:", *("  " + ln for ln in body[:60])]
+            if len(body) > 60:
+                lines.append(f"  ... {len(body) - 60} more lines")
     return "\n".join(lines)
 
 
@@ -387,6 +396,11 @@ def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None, where: 
             c = np.array([[(int(x) >> 24 & 255) / 255, (int(x) >> 16 & 255) / 255, (int(x) >> 8 & 255) / 255]
                           for x in cols])
         ax.scatter(g[:, 0], g[:, 1], s=6, c=c if c is not None else "tab:orange", label=f"Gaussians ({len(g)})")
+    # open-loop predictions of several checkpoints (workbench rollout / compare), one colour each
+    for k, e in enumerate(sorted(x for x in rec.entities if x.startswith("/world/rollouts/"))):
+        r = _points(rec.at(e, tl, t, where=where), "Ellipsoids3D:centers")
+        if r is not None:
+            ax.scatter(r[:, 0], r[:, 1], s=6, color=f"C{(k + 2) % 10}", alpha=0.5, label=e.rsplit("/", 1)[-1])
     roll = [e for e in rec.entities if e.startswith("/world/plan/rollout/")]
     if roll:
         r = _points(rec.at(sorted(roll)[-1], tl, t, exact=True, where=where), "Ellipsoids3D:centers")
