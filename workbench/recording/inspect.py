@@ -63,7 +63,7 @@ class Recording:
         names = set(self.entities)
         if any(e.startswith("/metrics/episode/") for e in names):
             return "episode"
-        if "/world/rollouts" in names or any(e.startswith("/world/rollouts/") for e in names):
+        if any(e.startswith("/world/rollouts/") for e in names):
             return "rollout"
         if any(e.startswith("/metrics/train") for e in names):
             return "train"
@@ -101,10 +101,6 @@ class Recording:
                     continue
             best = comps
         return best
-
-    def last(self, timeline: str) -> int | None:
-        r = self.timelines.get(timeline)
-        return None if r is None else int(r[1])
 
 
 def read(path: str | Path) -> Recording:

@@ -1,6 +1,6 @@
-"""Read a saved ``.rrd`` back (``rerun.chunk.RrdReader``): entity paths, components, timelines, rows.
-
-Used by the tests and by ``workbench inspect`` to check what a recording holds without a viewer.
+"""Summaries of a saved ``.rrd`` for the tests: which entities, components and timelines it holds,
+and one component's values. Both are views of :func:`workbench.recording.inspect.read`, which
+``workbench inspect`` prints.
 """
 
 from __future__ import annotations
@@ -8,10 +8,6 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-
-from workbench.errors import DataError
-
-_CONTROL = ("rerun.controls.RowId", "log_time")
 
 
 @dataclass
@@ -33,38 +29,23 @@ class RrdSummary:
 
 
 def read_rrd(path: str | Path) -> RrdSummary:
-    from rerun.chunk import RrdReader
+    """Which entities, components and timelines a recording holds (read by
+    :func:`workbench.recording.inspect.read`)."""
+    from workbench.recording.inspect import read
 
-    p = Path(path)
-    if not p.is_file():
-        raise DataError(f"recording not found: {p}")
     out = RrdSummary()
-    for chunk in RrdReader(str(p)).stream().to_chunks():
-        e = str(chunk.entity_path)
-        rb = chunk.to_record_batch()
-        tn = chunk.timeline_names
-        tls = set(tn() if callable(tn) else tn)
-        for name in rb.schema.names:
-            if name in _CONTROL or name in tls:
-                continue
-            out.components[e].add(name)
-        out.timelines[e] |= tls - {"log_time"}
-        out.rows[e] += rb.num_rows
-        if chunk.is_static:
+    for e, ent in read(path).entities.items():
+        out.components[e] |= ent.components
+        out.timelines[e] |= ent.timelines
+        out.rows[e] += ent.rows
+        if ent.static:
             out.static.add(e)
     return out
 
 
 def read_column(path: str | Path, entity: str, component: str) -> list:
     """All values of one component column of one entity, in file order (Python objects)."""
-    from rerun.chunk import RrdReader
+    from workbench.recording.inspect import read
 
     e = entity if entity.startswith("/") else "/" + entity
-    vals = []
-    for chunk in RrdReader(str(path)).stream().to_chunks():
-        if str(chunk.entity_path) != e:
-            continue
-        rb = chunk.to_record_batch()
-        if component in rb.schema.names:
-            vals.extend(rb.column(component).to_pylist())
-    return vals
+    return [comps[component] for _, comps in read(path).rows.get(e, []) if component in comps]
