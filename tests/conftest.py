@@ -19,6 +19,14 @@ def run_cli(*args, check=True, timeout=600, env=None):
     return p
 
 
+def assert_rrd_verifies(path) -> None:
+    """`rerun rrd verify` passes on the recording (the rerun command must be installed)."""
+    from workbench.recording.inspect import verify
+
+    ok, line = verify(path)
+    assert ok and not line.startswith("skipped"), line
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """Small tensor ops: one intra-op thread is as fast and does not stall when other jobs share

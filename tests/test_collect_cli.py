@@ -14,7 +14,7 @@ import pytest
 from workbench.data.rgbd import RGBDDataset
 from workbench.recording.readback import read_rrd
 
-from .conftest import ROOT, TINY
+from .conftest import ROOT, TINY, assert_rrd_verifies
 
 
 def _collect_args(out, episodes=3, steps=2, extra=()):
@@ -45,9 +45,7 @@ def test_collect_deterministic_and_recorded(cli, tmp_path):
     assert (a / "config.toml").is_file() and (a / "background.npz").is_file()
 
     # the recording verifies and holds cameras, images, particles and pushes on a sequence timeline
-    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
-                       capture_output=True, text=True)
-    assert v.returncode == 0, v.stderr
+    assert_rrd_verifies(rrd)
     s = read_rrd(rrd)
     for cam in ("cam0", "cam1"):
         assert s.has(f"world/cameras/{cam}", "Pinhole:image_from_camera")

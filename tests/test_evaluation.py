@@ -7,8 +7,6 @@ cameras, with one push per episode: a few seconds per trial.
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +19,7 @@ from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
 from workbench.planning.config import EpisodeConfig
 from workbench.recipe import load_recipe, recipe_to_toml
 
-from .conftest import TINY, run_cli
+from .conftest import TINY, assert_rrd_verifies, run_cli
 
 EVAL_TINY = [*TINY, "--set", "cameras.width=32", "--set", "cameras.height=32", "--set", "splat.num_points=30",
              "--set", "splat.iters_cold=5", "--set", "splat.iters_warm=2", "--set", "episode.max_pushes=1"]
@@ -204,9 +202,7 @@ def test_eval_label_and_recordings(evals, random_eval):
     assert s["label"] == "random pushes" and s["task"] == "split" and s["n"] == 1
     rrds = sorted((evals["root"] / "rrd").glob("*.rrd"))
     assert [p.name for p in rrds] == [f"split-trial0000-seed{OFFSET}.rrd"]
-    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrds[0])],
-                       capture_output=True, text=True)
-    assert v.returncode == 0, v.stderr
+    assert_rrd_verifies(rrds[0])
 
 
 # ---------------------------------------------------------------------------- workbench report

@@ -4,27 +4,18 @@ The recordings each stage writes are read back and must hold the entities the st
 """
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from workbench.recording.readback import read_rrd
 
-from .conftest import TINY, run_cli
+from .conftest import TINY, assert_rrd_verifies, run_cli
 
 SPLAT_TINY = ["--set", "splat.num_points=60", "--set", "splat.iters_cold=25", "--set", "splat.iters_warm=8"]
 TRAIN_TINY = ["--set", "train.epochs=2", "--set", "train.batch_size=4", "--set", "model.hidden=16",
               "--set", "model.message_passing_steps=1", "--set", "train.val_fraction=0.34"]
 PLAN_TINY = ["--set", "plan.num_samples=3", "--set", "plan.num_iters=2", "--set", "episode.max_pushes=2"]
-
-
-def _verify(path: Path) -> None:
-    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(path)],
-                       capture_output=True, text=True)
-    assert v.returncode == 0, v.stderr
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +38,7 @@ def test_splat_outputs_and_recording(pipeline):
     assert all(k in ep["metrics"][0] for k in ("psnr", "depth_l1", "num_gaussians", "iters", "seconds"))
     assert (gs / "episode_00000" / "z_002.safetensors").is_file() and (gs / "config.toml").is_file()
     rrd = pipeline["root"] / "splat.rrd"
-    _verify(rrd)
+    assert_rrd_verifies(rrd)
     s = read_rrd(rrd)
     assert s.has("world/splats", "Ellipsoids3D:centers") and s.has("world/splats", "Ellipsoids3D:quaternions")
     assert s.has("render/cam0/rendered", "EncodedImage:blob") and s.has("render/cam0/observed")
@@ -75,7 +66,7 @@ def test_rollout_and_compare(pipeline):
     p = run_cli("compare", root / "runA", root / "runB", "--data", pipeline["gs"], "--episode", 0,
                 "--record", root / "cmp.rrd")
     assert "runA" in p.stdout and "runB" in p.stdout
-    _verify(root / "cmp.rrd")
+    assert_rrd_verifies(root / "cmp.rrd")
     s = read_rrd(root / "cmp.rrd")
     assert s.has("world/rollouts/runA", "Ellipsoids3D:centers") and s.has("world/rollouts/runB", "Ellipsoids3D:centers")
     assert s.has("world/splats") and s.has("world/particles") and s.has("tables", "TextDocument:text")
@@ -113,7 +104,7 @@ def test_episode_smoke(pipeline):
     d = [o["distance"] for o in s["outside"]]
     assert d == sorted(d, reverse=True) and all(x > 0 for x in d)
     assert "num_samples = 3" in (root / "ep.config.toml").read_text()  # the resolved recipe beside the output
-    _verify(rrd)
+    assert_rrd_verifies(rrd)
     r = read_rrd(rrd)
     for entity, comp in [("world/cameras/cam0/rgb", "EncodedImage"), ("world/splats", "Ellipsoids3D"),
                          ("world/target/splats", "Ellipsoids3D"), ("world/target/regions", "LineStrips3D"),

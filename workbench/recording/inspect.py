@@ -73,14 +73,15 @@ class Recording:
             return "collect"
         return "unknown"
 
-    def scalars(self, entity: str, timeline: str) -> list[tuple[int, float]]:
-        """(time on ``timeline``, value) of every row of a Scalars entity that is on that timeline."""
+    def scalars(self, entity: str, timeline: str | None = None) -> list[tuple[int | None, float]]:
+        """(time on ``timeline``, value) of every row of a Scalars entity that is on that timeline;
+        with no timeline every row, its time None."""
         out = []
         for times, comps in self.rows.get(entity, []):
             v = comps.get("Scalars:scalars")
-            if v is None or timeline not in times:
+            if v is None or (timeline is not None and timeline not in times):
                 continue
-            out.append((times[timeline], float(v[0] if isinstance(v, (list, tuple)) else v)))
+            out.append((times.get(timeline) if timeline else None, float(_first(v))))
         return out
 
     def at(self, entity: str, timeline: str | None = None, value: int | None = None, exact: bool = False,
@@ -144,6 +145,11 @@ def read(path: str | Path) -> Recording:
     return rec
 
 
+def _first(v):
+    """A component cell as rerun returns it: one value, or a one-element list holding it."""
+    return v[0] if isinstance(v, (list, tuple)) and len(v) == 1 else v
+
+
 def _time_values(col) -> list:
     """A timeline column as Python numbers: sequences as ints, durations and timestamps (stored in
     nanoseconds, which ``datetime`` cannot hold) as float seconds."""
@@ -191,7 +197,7 @@ def describe(rec: Recording, max_entities: int = 200) -> str:
         text = None if doc is None else doc.get("TextDocument:text")
         if not text:
             continue
-        text = text[0] if isinstance(text, list) else str(text)
+        text = str(_first(text))
         if e == "/summary":  # a run's JSON summary: compact
             lines += ["", "summary:", *_summary_lines(text)]
         else:
@@ -243,8 +249,7 @@ def _fmt(v) -> str:
 def _episode_table(rec: Recording) -> list[str]:
     series = {k: dict(rec.scalars(f"/metrics/episode/{k}", "push")) for k in ("cost", *EPISODE_METRICS)}
     pushes = sorted(set().union(*(s.keys() for s in series.values())))
-    cols = [k for k in ("cost_before", "predicted_cost", "cost_after", "fraction_in_target", "state_error", "plan_s")
-            if series[k]]
+    cols = [k for k in EPISODE_METRICS if series[k]]
     head = "push  " + "  ".join(f"{c:>18}" for c in cols)
     out = ["per push (the state observed at push t and the push planned from it):", head]
     for t in pushes:
@@ -275,8 +280,7 @@ def _scalar_table(rec: Recording) -> list[str]:
         return ["no scalar series"]
     out = [f"{'scalar series':<48}{'n':>6}{'first':>12}{'last':>12}{'min':>12}{'max':>12}"]
     for e in ents:
-        vals = [float(v[0] if isinstance(v, (list, tuple)) else v)
-                for _, c in rec.rows[e] if (v := c.get("Scalars:scalars")) is not None]
+        vals = [v for _, v in rec.scalars(e)]
         if vals:
             out.append(f"{e:<48}{len(vals):>6}{vals[0]:>12.4g}{vals[-1]:>12.4g}{min(vals):>12.4g}{max(vals):>12.4g}")
     return out
@@ -293,14 +297,12 @@ def decode_image(comps: dict) -> np.ndarray | None:
         return None
     blob = comps.get("EncodedImage:blob")
     if blob is not None:
-        blob = blob[0] if isinstance(blob, list) and blob and isinstance(blob[0], (list, bytes)) else blob
-        return np.asarray(Image.open(io.BytesIO(bytes(blob))).convert("RGB"))
+        return np.asarray(Image.open(io.BytesIO(bytes(_first(blob)))).convert("RGB"))
     for arch in ("Image", "DepthImage"):
         buf, fmt = comps.get(f"{arch}:buffer"), comps.get(f"{arch}:format")
         if buf is None or fmt is None:
             continue
-        buf = buf[0] if isinstance(buf, list) and buf and isinstance(buf[0], (list, bytes)) else buf
-        fmt = fmt[0] if isinstance(fmt, list) else fmt
+        buf, fmt = _first(buf), _first(fmt)
         w, h = int(fmt["width"]), int(fmt["height"])
         raw = np.frombuffer(bytes(buf), dtype=np.uint16 if arch == "DepthImage" else np.uint8)
         ch = raw.size // (w * h)
