@@ -33,9 +33,13 @@ def one_thread():
     the two cores. Modules opt in with ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
     import torch
 
+    from workbench.threads import set_cpu_share
+
     n = torch.get_num_threads()
     torch.set_num_threads(1)
+    set_cpu_share(1)  # the fits' and the planner's "0 = my share of the CPUs" then mean one
     yield
+    set_cpu_share(None)
     torch.set_num_threads(n)
 
 

@@ -200,6 +200,22 @@ def test_scale_floor_bounds_every_std(scene, cold_fit):
         from_dict(SplatConfig, {"min_scale": 0.03, "max_scale": 0.02})
 
 
+def test_fit_does_not_depend_on_the_thread_count(scene, cold_fit):
+    """``threads`` only changes how fast a fit runs: 1 and 2 intra-op threads give the same
+    Gaussians bit for bit (so ``threads = 0``, the process's share of the CPUs, is safe to default)."""
+    z0, _, _ = cold_fit
+    fits = []
+    for n in (1, 2):
+        cfg = SplatConfig(iters_warm=8, threads=n)
+        fits.append(fit_frame(scene["rgb"], scene["depth"], scene["cams"], cfg, BOUNDS, background=scene["bg"],
+                              init=z0)[0])
+    a, b = fits
+    assert len(a) == len(b) > 0
+    for f in ("means", "quats", "scales", "opacities", "colors"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    assert torch.get_num_threads() == 1  # the fit restores the caller's thread count
+
+
 def test_warm_start_schedule():
     """Frame t of an episode starts from the previous fit, except frame 0, a missing previous fit and
     (``cold_every = N``) every N-th frame, which are fitted cold."""

@@ -888,6 +888,9 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     # the candidate batches are part of the experiment (float rounding), the threads that run them are not
     assert sig("split") != sig("split", "plan.candidate_groups=1")
     assert sig("split") == sig("split", "plan.group_threads=1") and "group_threads" not in sig("split")
+    # nor do a fit's threads (bit for bit the same Gaussians): results made with threads = 1 resume under 0
+    splat = lambda *ov: _signature(load_recipe(overrides=list(ov)))["splat"]  # noqa: E731
+    assert splat() == splat("splat.threads=1") and splat() != splat("splat.iters_warm=39")
     # the gating of the retry rounds is held by its effect: the rounds that run on this task
     assert sig("collect", "plan.retry_rounds=0") == sig("collect", "plan.retry_rounds=0", "plan.retry_max_regions=0")
     assert sig("collect") == sig("collect", "plan.retry_max_regions=0")  # one region: the rounds run either way

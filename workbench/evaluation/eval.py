@@ -174,7 +174,8 @@ def setting_hashes(recipe) -> dict:
 
 
 def _splat_signature(d: dict) -> dict:
-    return {k: v for k, v in d["splat"].items() if k not in ("out", "workers", "resume")}
+    # where the output goes, how many workers and threads fit it: none of them changes a fit
+    return {k: v for k, v in d["splat"].items() if k not in ("out", "workers", "resume", "threads")}
 
 
 def _short_hash(obj) -> str:

@@ -18,8 +18,12 @@ class SplatConfig:
     ssim_weight: float = spec(0.2, ge=0.0, le=1.0, help="beta in L1 + beta (1 - SSIM)")
     depth_weight: float = spec(1.0, ge=0.0)
     min_opacity: float = spec(0.05, ge=0.0, le=1.0, help="drop Gaussians less opaque than this")
-    threads: int = spec(1, ge=0, le=64, help="torch intra-op threads during a fit (0 = leave as is); the fit's ops "
-                        "are small, and one thread avoids stalls when other processes share the cores")
+    threads: int = spec(0, ge=0, le=64, help="torch intra-op threads during a fit; 0 = the CPUs this process may "
+                        "keep busy (all of them in `workbench episode`, cpus // workers in the workers of `workbench "
+                        "eval` and `workbench splat`). A fit's result does not depend on it (bit for bit: same pushes "
+                        "and costs in a 5-push split episode with 1 and 2 threads). A warm fit alone took a median "
+                        "2.66 s on 2 threads against 3.13 s on 1 (6 alternating repeats); in the split demo the "
+                        "per-push medians were 3.72 against 3.91 s, within that slow machine's noise")
     # ---- point cloud (lift, crop, table removal, outliers)
     region_margin: float = spec(0.04, ge=0.0, help="reconstruct material this far (m) beyond the push workspace: "
                                 "the cameras see it, and material pushed out of the workspace must stay in Z_t")

@@ -69,7 +69,7 @@ from workbench.perception.config import SplatConfig
 from workbench.perception.gaussians import Gaussians
 from workbench.perception.rasterizer import cameras_to_tensors, render
 from workbench.perception.ssim import ssim_hwc
-from workbench.threads import torch_threads
+from workbench.threads import cpu_share, torch_threads
 
 Z_CROP_MIN = -0.005
 
@@ -488,7 +488,7 @@ def fit_frame(
     x0, x1, y0, y1 = bounds
     m = cfg.region_margin
     region = (x0 - m, x1 + m, y0 - m, y1 + m)
-    with torch_threads(cfg.threads):
+    with torch_threads(cfg.threads or cpu_share()):
         return _fit_frame(rgb, depth, cameras, cfg, region, background, init, on_iter, device)
 
 

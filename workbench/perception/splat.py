@@ -32,7 +32,7 @@ from workbench.data import rgbd
 from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
 from workbench.recipe import recipe_from_toml_text, recipe_to_toml, save_resolved
-from workbench.threads import available_cpus
+from workbench.threads import available_cpus, set_cpu_share
 
 FORMAT = "gs-mpc-gs"
 
@@ -43,8 +43,9 @@ def splat_episode(recipe_toml: str, src: str, name: str, threads: int | None = N
 
     from workbench.perception.fitting import fit_frame, warm_start
 
-    if threads:
+    if threads:  # a worker beside others: its share of the CPUs (the fits' threads = 0 take it)
         torch.set_num_threads(threads)
+        set_cpu_share(threads)
     recipe = recipe_from_toml_text(recipe_toml)
     cfg = recipe.splat
     ds = rgbd.RGBDDataset(src)
