@@ -114,16 +114,23 @@ def test_episode_smoke(pipeline):
                          ("metrics/plan/candidate_00", "Scalars"), ("metrics/episode/cost_after", "Scalars"),
                          ("world/push", "Arrows3D"), ("summary", "TextDocument")]:
         assert r.has(entity, comp), (entity, r.entities())
+    # the viewer shows an entity on the push timeline only if it is static or logged on it
+    from workbench.recording.inspect import read
+
+    assert read(rrd).log_time_only() == []
     # read back headless by `workbench inspect`: the per-push table, and push 1's images as PNG files
     png = root / "ep-png"
-    p = run_cli("inspect", rrd, "--png", png, "--push", 1)
-    assert "kind: episode" in p.stdout and "rerun rrd verify: " in p.stdout and "NO FOOTER" not in p.stdout
-    table = [ln.split() for ln in p.stdout.splitlines() if ln[:4].strip().isdigit()]
+    out = run_cli("inspect", rrd, "--png", png, "--push", 1).stdout
+    assert "kind: episode" in out and "rerun rrd verify: " in out and "NO FOOTER" not in out
+    assert "log_time only" not in out and "recipe: the run's resolved recipe" in out
+    # the recording carries the resolved recipe: the same TOML as the config saved beside the summary
+    assert run_cli("inspect", rrd, "--recipe").stdout == (root / "ep.config.toml").read_text()
+    table = [ln.split() for ln in out.splitlines() if ln[:4].strip().isdigit()]
     assert [int(t[0]) for t in table] == list(range(s["steps"] + 1))
     assert float(table[0][1]) == pytest.approx(s["log"][0]["cost_before"], rel=1e-3)
     from PIL import Image
 
-    from workbench.recording.inspect import decode_image, read
+    from workbench.recording.inspect import decode_image
 
     for name in ("push001_top_down.png", "push001_density_current.png", "push001_density_predicted.png",
                  "push001_world_cameras_cam0_rgb.png", "push001_world_cameras_cam0_depth.png"):
@@ -138,13 +145,25 @@ def test_inspect_stage_recordings_and_bad_files(pipeline, tmp_path):
     root = pipeline["root"]
     p = run_cli("inspect", root / "splat.rrd")
     assert "kind: splat" in p.stdout and "/world/splats" in p.stdout and "verified without error" in p.stdout
+    assert "log_time only" not in p.stdout  # every entity is static or on the frame timeline
+    assert "[splat]" in run_cli("inspect", root / "splat.rrd", "--recipe").stdout  # the stage's recipe rides along
     p = run_cli("inspect", root / "train.rrd", "--no-verify")
     assert "kind: train" in p.stdout and "scalar series" in p.stdout and "rerun rrd verify" not in p.stdout
+    assert "log_time only" not in p.stdout and "recipe: the run's resolved recipe" in p.stdout
+    import rerun as rr
+
+    from workbench.recording.layout import Recorder
+
+    with Recorder(tmp_path / "old.rrd", "train") as rec:  # as recorded before recipes were logged
+        rec.set_time(step=0)
+        rec.log("metrics/train/loss", rr.Scalars(1.0))
+    p = run_cli("inspect", tmp_path / "old.rrd", "--recipe", check=False)
+    assert p.returncode == 2 and "holds no recipe" in p.stderr and len(p.stderr.strip().splitlines()) == 1
     # a collection holds several episodes whose push numbers restart: --episode picks one
     png = tmp_path / "png"
     for ep in (0, 1):
         p = run_cli("inspect", root / "collect.rrd", "--png", png, "--episode", ep, "--push", 1, "--no-verify")
-        assert "kind: collect" in p.stdout
+        assert "kind: collect" in p.stdout and "log_time only" not in p.stdout
     from PIL import Image
 
     a, b = (np.asarray(Image.open(png / f"episode00{ep}_push001_world_cameras_cam0_rgb.png")) for ep in (0, 1))

@@ -28,3 +28,29 @@ def test_recorder_replaces_an_old_recording_only_once_the_run_has_begun(tmp_path
             raise KeyboardInterrupt
     s = read_rrd(path)
     assert s.has("metrics/y") and not s.has("metrics/x") and sorted(p.name for p in tmp_path.iterdir()) == ["ep.rrd"]
+
+
+def test_a_recording_carries_its_recipe_and_flags_log_time_only_entities(tmp_path):
+    """The recipe a Recorder is given is logged once, static, and reads back as TOML that parses to
+    the same recipe; an entity logged before any timeline was set is reported as log_time only."""
+    from workbench.recipe import load_recipe, recipe_from_toml_text, recipe_to_toml
+    from workbench.recording.inspect import describe, read
+
+    recipe = load_recipe(overrides=["task.name=collect", "plan.num_samples=5"])
+    path = tmp_path / "ep.rrd"
+    with Recorder(path, "episode", recipe=recipe) as rec:
+        rec.log("density/forgotten", rr.Scalars(0.0))  # no set_time yet: on log_time only
+        rec.set_time(push=0)
+        rec.log("metrics/episode/cost", rr.Scalars(1.0))
+    r = read(path)
+    assert r.recipe() == recipe_to_toml(recipe)
+    assert recipe_from_toml_text(r.recipe()) == recipe
+    assert r.entities["/recipe"].static and r.entities["/recipe"].rows == 1
+    assert r.log_time_only() == ["/density/forgotten"]
+    text = describe(r)
+    assert "warning: 1 entity on log_time only" in text and "/density/forgotten" in text
+    assert "--recipe prints it" in text and "num_samples" not in text  # the TOML itself only on request
+    with Recorder(tmp_path / "bare.rrd", "episode") as rec:
+        rec.set_time(push=0)
+        rec.log("metrics/episode/cost", rr.Scalars(1.0))
+    assert read(tmp_path / "bare.rrd").recipe() is None

@@ -47,7 +47,7 @@ def collect(
                              workers=workers, resume=resume),
                 record=dict(path=str(record) if record else None))
     with Recorder(r.record.path or None, "collect", r.record, name=f"collect {r.collect.out}",
-                  cameras=make_rig(r.cameras, r.sim)) as rec:
+                  cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
         summary = run(r, recorder=rec)
     echo_kv(f"collected into {r.collect.out}", summary)
 
@@ -71,7 +71,7 @@ def splat(
     r = resolve(recipe, sets, "splat", splat=dict(out=str(out) if out else None, workers=workers, resume=resume),
                 record=dict(path=str(record) if record else None))
     cams = RGBDDataset(data_dir).cameras
-    with Recorder(r.record.path or None, "splat", r.record, name=f"splat {data_dir}", cameras=cams) as rec:
+    with Recorder(r.record.path or None, "splat", r.record, name=f"splat {data_dir}", cameras=cams, recipe=r) as rec:
         summary = run(data_dir, r, recorder=rec)
     echo_kv(f"splatted {data_dir} into {r.splat.out}", summary)
 
@@ -98,7 +98,7 @@ def train(
             raise_missing(gs_dir)
     r = resolve(recipe, sets, "train", train=dict(out=str(out) if out else None, epochs=epochs, resume=resume),
                 record=dict(path=str(record) if record else None))
-    with Recorder(r.record.path or None, "train", r.record, name=f"train {r.train.out}") as rec:
+    with Recorder(r.record.path or None, "train", r.record, name=f"train {r.train.out}", recipe=r) as rec:
         def on_metrics(step, metrics):
             rec.set_time(step=step)
             for k, v in metrics.items():
@@ -166,7 +166,7 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
     typer.echo(table)
     if r.record.path:
         with Recorder(r.record.path, "compare", r.record, name=f"compare {name}",
-                      extra_views={"rollout_names": list(rollouts)}) as rec:
+                      extra_views={"rollout_names": list(rollouts)}, recipe=r) as rec:
             record_rollouts(rec, rollouts, zs, particles, pushes, r.sim.particle_size, table)
         Path(r.record.path).with_suffix(".md").write_text(table + "\n")
         typer.echo(f"recorded {r.record.path} (table: {Path(r.record.path).with_suffix('.md')})")
@@ -205,7 +205,7 @@ def episode(
     rec_path = r.record.path or f"runs/episodes/{r.task.name}-seed{r.task.seed}.rrd"
     sum_path = Path(r.episode.summary or Path(rec_path).with_suffix(".json"))
     with Recorder(rec_path, "episode", r.record, name=f"episode {r.task.name} seed {r.task.seed}",
-                  cameras=make_rig(r.cameras, r.sim)) as rec:
+                  cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
         s = run_episode(r, r.episode.checkpoint or None, recorder=rec, policy=r.episode.policy)
     write_json_atomic(sum_path, s)
     save_resolved(r, sum_path.parent, name=sum_path.stem + ".config.toml")
@@ -278,12 +278,20 @@ def inspect_cmd(
     png: Path = typer.Option(None, "--png", help="write that push's camera frames, density slices and a top-down "
                              "plot of the scene to this directory as PNG"),
     check: bool = typer.Option(True, "--verify/--no-verify", help="also run `rerun rrd verify` on the file"),
+    recipe: bool = typer.Option(False, "--recipe", help="print only the resolved recipe the run logged (TOML: "
+                                "save it and pass it as --recipe to re-run)"),
 ):
     """What a recording holds, read back headless: entities, timelines, per-push metrics, images as PNG."""
     from workbench.errors import DataError
     from workbench.recording import inspect as ins
 
     rec = ins.read(recording)
+    if recipe:
+        text = rec.recipe()
+        if text is None:
+            raise DataError(f"{recording}: holds no recipe (recorded before the workbench logged them)")
+        typer.echo(text, nl=False)
+        return
     typer.echo(ins.describe(rec))
     if png is not None:
         files = ins.export_pngs(rec, png, push, episode)

@@ -240,7 +240,7 @@ def run_trial(recipe_toml: str, trial: int, seed: int, record_path: str | None =
         if record_path:
             with Recorder(record_path, "episode", recipe.record,
                           name=f"eval {recipe.task.name} trial {trial} seed {seed}",
-                          cameras=make_rig(recipe.cameras, recipe.sim)) as rec:
+                          cameras=make_rig(recipe.cameras, recipe.sim), recipe=recipe) as rec:
                 s = run_episode(recipe, ckpt, recorder=rec, progress=False, policy=recipe.episode.policy)
         else:
             s = run_episode(recipe, ckpt, recorder=None, progress=False, policy=recipe.episode.policy)

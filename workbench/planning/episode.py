@@ -176,7 +176,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             rec.log_splats(z_target, path=f"{TARGET}/splats", static=True)
             rec.log_particles(task.target_positions, task.target_quats, sim.particle_size, path=f"{TARGET}/particles",
                               static=True)
-            rec.log_image("density/target", density_slice_image(z_target, bounds), colormap=True)
+            rec.log_image("density/target", density_slice_image(z_target, bounds), colormap=True, static=True)
             for v, cam in enumerate(cams):
                 rec.log_image(f"{TARGET}/observation/{cam.name}", task.target_obs.rgb[v], jpeg=True, static=True)
 

@@ -73,6 +73,24 @@ class Recording:
             return "collect"
         return "unknown"
 
+    def recipe(self) -> str | None:
+        """The resolved recipe the run logged (TOML text), or None (recordings before 2026-12-17)."""
+        doc = self.at("/recipe")
+        text = None if doc is None else doc.get("TextDocument:text")
+        if not text:
+            return None
+        body = str(_first(text)).strip()
+        if body.startswith("```"):
+            body = body.split("\n", 1)[1] if "\n" in body else ""
+            body = body[: body.rfind("```")] if body.rstrip().endswith("```") else body
+        return body.strip() + "\n"
+
+    def log_time_only(self) -> list[str]:
+        """Entities neither static nor on any timeline but the automatic ``log_time``: the viewer
+        shows them only while that timeline is selected (not on ``push``, ``frame`` ...)."""
+        return sorted(p for p, e in self.entities.items()
+                      if not e.static and not e.timelines and not p.startswith("/__"))
+
     def scalars(self, entity: str, timeline: str | None = None) -> list[tuple[int | None, float]]:
         """(time on ``timeline``, value) of every row of a Scalars entity that is on that timeline;
         with no timeline every row, its time None."""
@@ -187,6 +205,10 @@ def describe(rec: Recording, max_entities: int = 200) -> str:
         rows = sum(e.rows for e in cand)
         lines.append(f"{'/metrics/plan/candidate_*':<{w}}{'Scalars (' + str(len(cand)) + ' candidates)':<34}{rows:>6}  "
                      + ", ".join(sorted(set().union(*(e.timelines for e in cand)))))
+    hidden = rec.log_time_only()
+    if hidden:
+        lines.append(f"warning: {len(hidden)} entit{'y' if len(hidden) == 1 else 'ies'} on log_time only, which the "
+                     f"viewer shows on no other timeline: {', '.join(hidden[:6])}{' ...' if len(hidden) > 6 else ''}")
     lines.append("")
     if rec.kind() == "episode":
         lines += _episode_table(rec)
@@ -200,6 +222,9 @@ def describe(rec: Recording, max_entities: int = 200) -> str:
         text = str(_first(text))
         if e == "/summary":  # a run's JSON summary: compact
             lines += ["", "summary:", *_summary_lines(text)]
+        elif e == "/recipe":  # long: one line, the TOML itself on request
+            n = len((rec.recipe() or "").splitlines())
+            lines += ["", f"recipe: the run's resolved recipe, {n} lines of TOML (--recipe prints it)"]
         else:
             body = text.splitlines()
             lines += ["", f"{e.strip('/')}:", *("  " + ln for ln in body[:60])]

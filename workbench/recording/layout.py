@@ -27,6 +27,7 @@ Entity tree (everything 3D lives under ``world``, z up, metres)::
     render/<cam>/{observed,rendered}   splat renders beside observations
     density/{current,target,predicted} horizontal density slices (images)
     metrics/...                 Scalars (losses, costs, errors)
+    recipe                      the run's resolved recipe as TOML (static): the recording says what made it
 
 Timelines: ``push`` (sequence: observation index t), ``sim_time`` (duration, seconds of physics),
 ``iter`` (sequence: optimisation iterations), ``step`` (sequence: training steps), ``episode``.
@@ -64,6 +65,7 @@ ROLLOUTS = "world/rollouts"
 RENDER = "render"
 DENSITY = "density"
 METRICS = "metrics"
+RECIPE = "recipe"
 
 PUSH_COLOR = (230, 40, 40)
 CANDIDATE_COLOR = (200, 200, 200, 60)
@@ -79,7 +81,7 @@ class Recorder:
 
     def __init__(self, path: str | Path | None, kind: str = "collect", cfg: RecordConfig | None = None,
                  name: str | None = None, cameras: list[PinholeCamera] | None = None,
-                 extra_views: dict | None = None):
+                 extra_views: dict | None = None, recipe=None):
         self.cfg = cfg or RecordConfig()
         self.path = Path(path) if path else None
         self.kind = kind
@@ -94,6 +96,8 @@ class Recorder:
             self.rec.save(str(self._partial), default_blueprint=blueprint(kind, self.cameras, **(extra_views or {})))
             self.rec.send_recording_name(name or kind)
             self.rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            if recipe is not None:
+                self.log_recipe(recipe)
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -263,6 +267,13 @@ class Recorder:
         img = rr.Image(_colorize(image) if colormap else _to_u8(image))
         self.log(path, img.compress(jpeg_quality=self.cfg.jpeg_quality) if jpeg else img, static=static)
 
+    def log_recipe(self, recipe) -> None:
+        """The resolved recipe (a :class:`~workbench.recipe.Recipe`), as TOML in a static document:
+        ``workbench inspect REC.rrd --recipe > r.toml`` gives back a recipe that re-runs it."""
+        from workbench.recipe import recipe_to_toml
+
+        self.log_text(RECIPE, "```toml\n" + recipe_to_toml(recipe) + "```\n", static=True)
+
     def log_text(self, path: str, text: str, static: bool = False) -> None:
         if self.rec is not None:
             self.rec.log(path, rr.TextDocument(text, media_type="text/markdown"), static=static)
@@ -323,7 +334,8 @@ def blueprint(kind: str, cameras: list[PinholeCamera], rollout_names: list[str] 
                                rrb.Spatial2DView(origin=f"{DENSITY}/predicted", name="density predicted")),
                 rrb.TimeSeriesView(origin=f"{METRICS}/plan", name="candidate costs (per iter)"),
                 rrb.TimeSeriesView(origin=f"{METRICS}/episode", name="episode"),
-                rrb.TextDocumentView(origin="summary", name="summary"),
+                rrb.Tabs(rrb.TextDocumentView(origin="summary", name="summary"),
+                         rrb.TextDocumentView(origin=RECIPE, name="recipe")),
             ),
             column_shares=[3, 2])
     else:
