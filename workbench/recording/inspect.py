@@ -80,9 +80,8 @@ class Recording:
         if not text:
             return None
         body = str(_first(text)).strip()
-        if body.startswith("```"):
-            body = body.split("\n", 1)[1] if "\n" in body else ""
-            body = body[: body.rfind("```")] if body.rstrip().endswith("```") else body
+        if body.startswith("```"):  # Recorder.log_recipe wraps the TOML in a markdown code fence
+            body = body.split("\n", 1)[-1].removesuffix("```")
         return body.strip() + "\n"
 
     def log_time_only(self) -> list[str]:
