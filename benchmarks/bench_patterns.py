@@ -63,16 +63,14 @@ def main() -> None:
     split = recipe.task.name == "split"
     if recipe.task.name not in ("redistribute", "split"):
         raise SystemExit(f"{args.results[0]} is a {recipe.task.name} result, not redistribute or split")
-    patterns = {}
-    missing = seeds if split else [s for s in seeds if not any(runs[d][s].get("regions") for d in runs)]
+    # a layout the trials name (the pattern of newer redistribute trials) is read; the others re-drawn
+    patterns = {} if split else {s: t["regions"][0] for r in runs.values() for s, t in r.items()
+                                 if s in seeds and t.get("regions")}
+    missing = [s for s in seeds if s not in patterns]
     if missing:
         with Scene(recipe.sim, recipe.cameras) as scene:
             layout = split_layout_of_seed if split else pattern_of_seed
-            patterns = {s: layout(scene, recipe, s) for s in missing}
-    for s in seeds if not split else ():
-        for d in runs:
-            if runs[d][s].get("regions"):
-                patterns[s] = runs[d][s]["regions"][0]
+            patterns.update({s: layout(scene, recipe, s) for s in missing})
     by = collections.defaultdict(list)
     for s in seeds:
         by[patterns[s]].append(s)
