@@ -15,6 +15,7 @@ from workbench.planning.config import PlanConfig
 from workbench.planning.density import (
     DensityField,
     GridDensityField,
+    balance_cost,
     density_cost,
     density_dense,
     density_slice_image,
@@ -22,6 +23,7 @@ from workbench.planning.density import (
     leak_cost,
     material_query_points,
     outside_weights,
+    target_cells,
 )
 from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
 from workbench.dynamics.analytic import SweepDynamics
@@ -649,6 +651,30 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
     assert mixed.sample_initial(z0, zt)[1] == ["transfer"] * 6 + ["rebalance"] * 6
 
 
+def test_rebalance_reach_starts_transfers_at_the_surplus_nearest_the_deficit():
+    """rebalance_reach > 0: the deficit is drawn first and the surplus nearest to it is pushed, so
+    the transfers from disc A to disc B start on A's side that faces B (and are shorter) where
+    independent draws (reach 0) start anywhere in A."""
+    a, b = (0.45, 0.0), (0.57, 0.0)
+    ga, gb = pile(40, centre=a, radius=0.02, seed=1), pile(40, centre=b, radius=0.02, seed=2)
+    zt = Gaussians(**{k: torch.cat([getattr(ga, k), getattr(gb, k)]) for k in
+                      ("means", "quats", "scales", "opacities", "colors")})
+    z0 = pile(80, centre=a, radius=0.025, seed=3)
+
+    def picked(reach: float, seed: int = 0) -> torch.Tensor:
+        cfg = PlanConfig(num_samples=32, init_mix=(0.0, 0.0, 0.0), init_rebalance=1.0, init_jitter=0.0,
+                         rebalance_reach=reach)
+        u, _ = GradientMPC(SweepDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN).sample_initial(
+            z0, zt, torch.Generator().manual_seed(seed))
+        s, e = u[:, 0, :2], u[:, 0, 2:]
+        return s + cfg.approach_distance * (e - s) / (e - s).norm(dim=1, keepdim=True)  # the pushed Gaussian
+
+    near, anywhere = picked(0.005), picked(0.0)
+    assert (near[:, 0] > a[0]).float().mean() >= 0.9  # on A's side facing B
+    assert (anywhere[:, 0] > a[0]).float().mean() < 0.8
+    assert near[:, 0].mean() > anywhere[:, 0].mean() + 0.01
+
+
 def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian():
     """init_nudge: one stray Gaussian 2 cm right of a target disc (every other Gaussian on the target):
     every nudge push starts 1.2-2 cm behind the stray one on the far side, at most 3 cm off along the
@@ -966,3 +992,56 @@ def test_mpc_with_the_contact_gate_still_solves_a_push_task():
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     assert float(mpc.contact(z0, r.actions[:1])) == pytest.approx(1.0)
     assert chamfer(r.rollout[-1].means, zt.means) < 0.003
+
+
+def _union(*gs: Gaussians) -> Gaussians:
+    return Gaussians(**{k: torch.cat([getattr(g, k) for g in gs]) for k in
+                        ("means", "quats", "scales", "opacities", "colors")})
+
+
+def test_target_cells_split_the_workspace_by_region():
+    """Two discs -> two cells (every query point in the nearer disc's), equal shares; a stray
+    target Gaussian is no region of its own; one region -> None (the balance term is off)."""
+    a, b = (0.44, 0.0), (0.58, 0.05)
+    stray = pile(1, centre=(0.5, -0.12), radius=0.0, seed=9)
+    zt = _union(pile(40, centre=a, radius=0.02, seed=1), pile(40, centre=b, radius=0.02, seed=2), stray)
+    mpc = GradientMPC(SweepDynamics(), PlanConfig(balance_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    f = mpc.field
+    labels, shares = target_cells(f.points64, f(zt)[0], mpc.cfg.query_spacing)
+    assert len(shares) == 2 and shares.sum().item() == pytest.approx(1.0)
+    assert shares.min().item() > 0.45
+    xy = f.points64[:, :2]
+    nearer_b = (xy - torch.tensor(b, dtype=xy.dtype)).norm(dim=1) < (xy - torch.tensor(a, dtype=xy.dtype)).norm(dim=1)
+    clear = ((xy - torch.tensor(a, dtype=xy.dtype)).norm(dim=1) - (xy - torch.tensor(b, dtype=xy.dtype)).norm(dim=1)).abs() > 0.03
+    la = labels[(xy - torch.tensor(a, dtype=xy.dtype)).norm(dim=1).argmin()]
+    assert torch.equal(labels[clear] != la, nearer_b[clear])
+    assert target_cells(f.points64, f(pile(40, centre=a, radius=0.02, seed=1))[0], mpc.cfg.query_spacing) is None
+
+
+def test_balance_term_charges_a_lopsided_split_and_pays_for_crossing_over():
+    """balance_weight: zero for the target itself; a state with all material at disc A costs more
+    than one with half of it at each disc; moving the material across the midline towards the short
+    disc lowers the term before it reaches that disc, and its gradient points that way. Off (0),
+    or with one target region, the cost is the former one."""
+    a, b = (0.42, 0.0), (0.60, 0.0)
+    zt = _union(pile(40, centre=a, radius=0.02, seed=1), pile(40, centre=b, radius=0.02, seed=2))
+    on = GradientMPC(SweepDynamics(), PlanConfig(balance_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    off = GradientMPC(SweepDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    dt = on.density(zt)[0]
+    assert float(on.cost(zt, dt)) == pytest.approx(float(off.cost(zt, dt)), abs=1e-9)  # the term is 0 there
+    lop = _union(pile(60, centre=a, radius=0.025, seed=3), pile(20, centre=b, radius=0.015, seed=4))
+    cells = on._cells(dt[: on.field.M])
+    mf = on.field.M
+    term = lambda z: float(balance_cost(on.density(z)[0][:mf], *cells))  # noqa: E731
+    crossing = lop.replace(means=lop.means + torch.tensor([0.10, 0.0, 0.0]) * (torch.arange(80) < 20)[:, None])
+    assert term(lop) > 0.05 and term(crossing) < 0.5 * term(lop)  # 20 of A's 60 now past the midline, not in B
+    assert float(on.cost(lop, dt)) > float(off.cost(lop, dt))
+    # the term's gradient lives at the cells' border: a Gaussian of A's (surplus) side 1 cm before the
+    # midline is pulled across it, deep inside A's cell the pull is nil
+    edge = _union(lop, pile(1, centre=(0.50, 0.0), radius=0.0, seed=5))
+    m = edge.means.clone().requires_grad_(True)
+    balance_cost(on.density(edge.replace(means=m))[0][:mf], *cells).backward()
+    assert m.grad[-1, 0] < 0 and m.grad[-1, 0].abs() > 100 * m.grad[:60, 0].abs().max()
+    one = pile(40, centre=a, radius=0.02, seed=1)
+    d1 = on.density(one)[0]
+    assert float(on.cost(lop, d1)) == float(off.cost(lop, d1))

@@ -39,6 +39,11 @@ class PlanConfig:
                           "most exceeds the target's to the target Gaussian where it falls most short, however "
                           "far apart: moves material between target regions (split, redistribute), which "
                           "nearby-target 'stray' pushes never do")
+    rebalance_reach: float = spec(
+        0.0, ge=0.0, help="> 0: a rebalance push first draws the target Gaussian that falls short, then the surplus "
+                          "material weighted by exp(-distance to it / rebalance_reach) (m), so the transfer starts "
+                          "at the surplus nearest the deficit and fits the push length; 0: surplus and deficit "
+                          "drawn independently")
     init_nudge: float = spec(
         0.0, ge=0.0, help="relative share (on init_mix's scale) of short 'nudge' pushes: the blade put down 1.2-2 cm "
                           "behind a stray Gaussian (farther than 5 mm from every target Gaussian), at a random "
@@ -77,6 +82,16 @@ class PlanConfig:
                            "density_min_scale from the target, so a split disc far from the pile exerts no pull and "
                            "the nearer one is overfilled. 0 = off (the paper's single-scale cost)")
     coarse_weight: float = spec(1.0, ge=0.0, help="weight of the coarse term relative to the fine one")
+    balance_weight: float = spec(
+        0.0, ge=0.0, help="> 0: add balance_weight * E_fine * sum_c (f_c - t_c)^2 where the target has two or more "
+                          "regions: the workspace is split into one cell per target region (nearest region), f_c / "
+                          "t_c the state's / target's fraction of the fine field's mass in cell c. Material pays "
+                          "as soon as it crosses into the short region's cell, so a transfer longer than one push "
+                          "can start; E_fine = mean square of the target's fine density. 0 = off")
+    balance_level: float = spec(0.2, gt=0.0, lt=1.0, help="a target region is where its fine density exceeds this "
+                                "fraction of its peak")
+    balance_min_share: float = spec(0.1, ge=0.0, lt=1.0, help="target regions with less of its mass than this are "
+                                    "not cells of the balance term (stray fitted Gaussians)")
     coarse_cutoff_sigmas: float = spec(3.0, gt=0.0, help="k of the coarse field")
 
     # -- sharp "leak" term (on by default): material just outside the target's support

@@ -581,6 +581,58 @@ def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: 
 # ---------------------------------------------------------------------------- display
 
 
+def target_cells(points: torch.Tensor, d_target: torch.Tensor, spacing: float, level: float = 0.2,
+                 min_share: float = 0.1) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Partition the query points by the target's regions, for the balance term.
+
+    The target's support (``d_target`` above ``level`` times its peak) is split into connected
+    components (query points closer than 1.5 ``spacing`` in xy are linked); components holding less
+    than ``min_share`` of the target's mass there are dropped. Every query point then belongs to the
+    cell of the nearest kept component (a Voronoi partition of the workspace by region). Returns
+    ``(labels (M,) long, shares (C,))``, shares = the target's fraction of its mass in each cell,
+    or None when fewer than two regions remain (the term is then constant)."""
+    pts = points.detach().to(torch.float64).cpu()
+    dt = d_target.detach().reshape(-1).to(torch.float64).cpu()
+    if dt.numel() != pts.shape[0]:
+        raise ValueError(f"d_target has {dt.numel()} values for {pts.shape[0]} points")
+    if dt.numel() == 0 or float(dt.max()) <= 0:
+        return None
+    sup = torch.nonzero(dt > level * float(dt.max())).reshape(-1)
+    xy = pts[sup, :2]
+    near = torch.cdist(xy, xy) < 1.5 * spacing
+    comp = torch.full((len(sup),), -1, dtype=torch.long)
+    n = 0
+    for i in range(len(sup)):  # flood fill over the support's links
+        if comp[i] >= 0:
+            continue
+        comp[i] = n
+        front = torch.tensor([i])
+        while len(front):
+            nb = torch.nonzero(near[front].any(0) & (comp < 0)).reshape(-1)
+            comp[nb] = n
+            front = nb
+        n += 1
+    mass = torch.zeros(n, dtype=torch.float64).index_add_(0, comp, dt[sup])
+    keep = torch.nonzero(mass >= min_share * mass.sum()).reshape(-1)
+    if len(keep) < 2:
+        return None
+    kept = torch.isin(comp, keep)
+    remap = torch.full((n,), -1, dtype=torch.long)
+    remap[keep] = torch.arange(len(keep))
+    labels = remap[comp[kept]][torch.cdist(pts[:, :2], xy[kept]).argmin(1)]
+    shares = torch.zeros(len(keep), dtype=torch.float64).index_add_(0, labels, dt)
+    return labels, shares / shares.sum()
+
+
+def balance_cost(d_pred: torch.Tensor, labels: torch.Tensor, shares: torch.Tensor) -> torch.Tensor:
+    """sum_c (f_c - t_c)^2: f_c the fraction of the state's density mass over the query points in
+    cell c of :func:`target_cells`, t_c the target's. (K, M) or (M,) -> (K,) or 0-d; differentiable."""
+    one_hot = torch.nn.functional.one_hot(labels.to(d_pred.device), len(shares)).to(d_pred.dtype)
+    m = d_pred @ one_hot
+    f = m / m.sum(-1, keepdim=True).clamp_min(1e-30)
+    return ((f - shares.to(d_pred.device, d_pred.dtype)) ** 2).sum(-1)
+
+
 def density_slice_image(g: Gaussians, bounds: Bounds, z: float = 0.005, pixel: float = 0.002,
                         scene: int = 0, min_scale: float = 0.004, cutoff_sigmas: float = 5.0) -> np.ndarray:
     """A top-down (H, W) float32 image of d at height ``z`` over ``bounds``, for display.

@@ -45,8 +45,8 @@ import torch
 
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
-from workbench.planning.density import (Bounds, GridDensityField, density_cost, grid_box_mean, leak_cost,
-                                       outside_weights)
+from workbench.planning.density import (Bounds, GridDensityField, balance_cost, density_cost, grid_box_mean,
+                                       leak_cost, outside_weights, target_cells)
 from workbench.threads import cpu_share, torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
@@ -234,6 +234,7 @@ class GradientMPC:
                                                 cutoff_sigmas=c.coarse_cutoff_sigmas)
         self.leak = None
         self._cap_key: tuple[torch.Tensor, torch.Tensor] | None = None  # (target leak density, its cap)
+        self._cells_key = None  # (target fine density, its balance cells)
         if c.leak_weight > 0:
             self.leak = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
                                               min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
@@ -283,6 +284,10 @@ class GradientMPC:
             ratio = e_fine / max(float((tc ** 2).mean()), 1e-30)
             cost = cost + c.coarse_weight * ratio * density_cost(d[..., at: at + self.coarse.M], tc)
             at += self.coarse.M
+        if c.balance_weight > 0:
+            cells = self._cells(d_target[:mf])
+            if cells is not None:
+                cost = cost + c.balance_weight * e_fine * balance_cost(d[..., :mf], *cells)
         if self.leak is not None:
             tl = d_target[at: at + self.leak.M]
             ref = tl ** 2 if c.leak_kind == "squared" else tl
@@ -291,6 +296,17 @@ class GradientMPC:
             cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level,
                                                             c.leak_kind, mass0, cap)
         return cost
+
+    def _cells(self, d_target_fine: torch.Tensor):
+        """The balance term's cells of the target (:func:`~workbench.planning.density.target_cells`),
+        kept for the last target seen."""
+        t = d_target_fine.detach()
+        key = self._cells_key
+        if key is None or key[0].shape != t.shape or not torch.equal(key[0], t):
+            c = self.cfg
+            self._cells_key = (t.clone(), target_cells(self.field.points64, t, c.query_spacing, c.balance_level,
+                                                       c.balance_min_share))
+        return self._cells_key[1]
 
     def _leak_cap(self, d_target_leak: torch.Tensor) -> torch.Tensor:
         """The capped leak term's cap: the target's leak-field density smoothed over a
@@ -516,13 +532,17 @@ class GradientMPC:
             gi = gi.clamp_min(0)
             diff = d_now.gather(1, gi) - d_t[gi]  # (K, N): current minus target at every Gaussian
             surplus = torch.where(ok & mat, diff.clamp_min(0), torch.zeros_like(diff))
-            a = xy[rows, pick(surplus)]
             ti = self.field.nearest_index(z_target.means.detach().to(dt))  # (Nt,)
             tok = ti >= 0
             ti = ti.clamp_min(0)
             short = (d_t[ti][None] - d_now[:, ti]).clamp_min(0) * tok.to(dt)  # (K, Nt)
             short = torch.where(short.sum(1, keepdim=True) > 0, short, torch.ones_like(short))
-            b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
+            if c.rebalance_reach > 0:  # the deficit first, then the surplus nearest to it
+                b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
+                a = xy[rows, pick(surplus * torch.exp(-(xy - b[:, None]).norm(dim=-1) / c.rebalance_reach))]
+            else:
+                a = xy[rows, pick(surplus)]
+                b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
             dv = b - a
             dist = dv.norm(dim=1, keepdim=True)
             dr = torch.where(dist > 1e-6, dv / dist.clamp_min(1e-9), rand_dir)
