@@ -706,12 +706,15 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
 
 def test_retry_rounds_only_for_targets_of_few_regions():
     """PlanConfig.for_regions: the retry rounds run on one-region targets (collect, redistribute) and are
-    dropped for split's two discs; retry_max_regions = 0 keeps them everywhere."""
+    dropped for split's two discs; retry_max_regions = 0 keeps them everywhere. The balance term is
+    dropped for one region (where it is constant) and kept for two."""
     cfg = PlanConfig()
-    assert cfg.retry_rounds == 2 and cfg.retry_max_regions == 1
-    assert cfg.for_regions(1) is cfg
+    assert cfg.retry_rounds == 2 and cfg.retry_max_regions == 1 and cfg.balance_weight == 2.0
+    one = cfg.for_regions(1)
+    assert one.retry_rounds == 2 and one.balance_weight == 0.0 and one.num_samples == cfg.num_samples
     two = cfg.for_regions(2)
     assert two.retry_rounds == 0 and two.num_samples == cfg.num_samples and cfg.retry_rounds == 2
+    assert two.balance_weight == 2.0 and PlanConfig(balance_weight=0.0).for_regions(1) == PlanConfig(balance_weight=0.0).for_regions(1)
     always = PlanConfig(retry_max_regions=0)
     assert always.for_regions(2).retry_rounds == 2
     assert PlanConfig(retry_rounds=0).for_regions(1).retry_rounds == 0
@@ -868,7 +871,8 @@ def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     balanced = _union(pile(37, a, 0.03, 13, dt), pile(23, b, 0.03, 16, dt))
     costs = {}
     for kind in ("mass", "capped", "mass+coarse"):
-        cfg = PlanConfig(leak_weight=1.0, leak_kind=kind.split("+")[0], coarse_scale=0.04 if "coarse" in kind else 0.0)
+        cfg = PlanConfig(leak_weight=1.0, leak_kind=kind.split("+")[0], coarse_scale=0.04 if "coarse" in kind else 0.0,
+                         balance_weight=0.0)  # the leak forms alone
         m = GradientMPC(SweepDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
         d_t = m.density(zt)[0]
         costs[kind] = [float(m.cost(s, d_t, m.leak_mass(over))[0]) for s in (zt, over, moved, balanced)]
@@ -1026,7 +1030,7 @@ def test_balance_term_charges_a_lopsided_split_and_pays_for_crossing_over():
     a, b = (0.42, 0.0), (0.60, 0.0)
     zt = _union(pile(40, centre=a, radius=0.02, seed=1), pile(40, centre=b, radius=0.02, seed=2))
     on = GradientMPC(SweepDynamics(), PlanConfig(balance_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
-    off = GradientMPC(SweepDynamics(), PlanConfig(), BOUNDS, MAX_LEN, MIN_LEN)
+    off = GradientMPC(SweepDynamics(), PlanConfig(balance_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     dt = on.density(zt)[0]
     assert float(on.cost(zt, dt)) == pytest.approx(float(off.cost(zt, dt)), abs=1e-9)  # the term is 0 there
     lop = _union(pile(60, centre=a, radius=0.025, seed=3), pile(20, centre=b, radius=0.015, seed=4))

@@ -83,11 +83,12 @@ class PlanConfig:
                            "the nearer one is overfilled. 0 = off (the paper's single-scale cost)")
     coarse_weight: float = spec(1.0, ge=0.0, help="weight of the coarse term relative to the fine one")
     balance_weight: float = spec(
-        0.0, ge=0.0, help="> 0: add balance_weight * E_fine * sum_c (f_c - t_c)^2 where the target has two or more "
+        2.0, ge=0.0, help="> 0: add balance_weight * E_fine * sum_c (f_c - t_c)^2 where the target has two or more "
                           "regions: the workspace is split into one cell per target region (nearest region), f_c / "
                           "t_c the state's / target's fraction of the fine field's mass in cell c. Material pays "
                           "as soon as it crosses into the short region's cell, so a transfer longer than one push "
-                          "can start; E_fine = mean square of the target's fine density. 0 = off")
+                          "can start; E_fine = mean square of the target's fine density. Split, 11 tuning seeds "
+                          "with the discs >= 18 cm apart: 7/11 vs 2/11 without, 1 vs 8 lopsided ends. 0 = off")
     balance_level: float = spec(0.2, gt=0.0, lt=1.0, help="a target region is where its fine density exceeds this "
                                 "fraction of its peak")
     balance_min_share: float = spec(0.1, ge=0.0, lt=1.0, help="target regions with less of its mass than this are "
@@ -177,10 +178,14 @@ class PlanConfig:
 
     def for_regions(self, num_regions: int) -> "PlanConfig":
         """This section as the planner runs it on a target of ``num_regions`` regions: the retry rounds
-        are dropped when there are more than ``retry_max_regions`` (> 0) of them."""
+        are dropped when there are more than ``retry_max_regions`` (> 0) of them, the balance term
+        when there is only one (it is constant there)."""
+        out = self
         if self.retry_rounds and 0 < self.retry_max_regions < num_regions:
-            return dataclasses.replace(self, retry_rounds=0)
-        return self
+            out = dataclasses.replace(out, retry_rounds=0)
+        if self.balance_weight and num_regions <= 1:
+            out = dataclasses.replace(out, balance_weight=0.0)
+        return out
 
     def check(self) -> str | None:
         if sum(self.init_mix) + self.init_rebalance + self.init_nudge <= 0:
