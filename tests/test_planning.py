@@ -651,30 +651,6 @@ def test_rebalance_samples_move_surplus_to_the_short_region():
     assert mixed.sample_initial(z0, zt)[1] == ["transfer"] * 6 + ["rebalance"] * 6
 
 
-def test_rebalance_reach_starts_transfers_at_the_surplus_nearest_the_deficit():
-    """rebalance_reach > 0: the deficit is drawn first and the surplus nearest to it is pushed, so
-    the transfers from disc A to disc B start on A's side that faces B (and are shorter) where
-    independent draws (reach 0) start anywhere in A."""
-    a, b = (0.45, 0.0), (0.57, 0.0)
-    ga, gb = pile(40, centre=a, radius=0.02, seed=1), pile(40, centre=b, radius=0.02, seed=2)
-    zt = Gaussians(**{k: torch.cat([getattr(ga, k), getattr(gb, k)]) for k in
-                      ("means", "quats", "scales", "opacities", "colors")})
-    z0 = pile(80, centre=a, radius=0.025, seed=3)
-
-    def picked(reach: float, seed: int = 0) -> torch.Tensor:
-        cfg = PlanConfig(num_samples=32, init_mix=(0.0, 0.0, 0.0), init_rebalance=1.0, init_jitter=0.0,
-                         rebalance_reach=reach)
-        u, _ = GradientMPC(SweepDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN).sample_initial(
-            z0, zt, torch.Generator().manual_seed(seed))
-        s, e = u[:, 0, :2], u[:, 0, 2:]
-        return s + cfg.approach_distance * (e - s) / (e - s).norm(dim=1, keepdim=True)  # the pushed Gaussian
-
-    near, anywhere = picked(0.005), picked(0.0)
-    assert (near[:, 0] > a[0]).float().mean() >= 0.9  # on A's side facing B
-    assert (anywhere[:, 0] > a[0]).float().mean() < 0.8
-    assert near[:, 0].mean() > anywhere[:, 0].mean() + 0.01
-
-
 def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian():
     """init_nudge: one stray Gaussian 2 cm right of a target disc (every other Gaussian on the target):
     every nudge push starts 1.2-2 cm behind the stray one on the far side, at most 3 cm off along the

@@ -39,11 +39,6 @@ class PlanConfig:
                           "most exceeds the target's to the target Gaussian where it falls most short, however "
                           "far apart: moves material between target regions (split, redistribute), which "
                           "nearby-target 'stray' pushes never do")
-    rebalance_reach: float = spec(
-        0.0, ge=0.0, help="> 0: a rebalance push first draws the target Gaussian that falls short, then the surplus "
-                          "material weighted by exp(-distance to it / rebalance_reach) (m), so the transfer starts "
-                          "at the surplus nearest the deficit and fits the push length; 0: surplus and deficit "
-                          "drawn independently")
     init_nudge: float = spec(
         0.0, ge=0.0, help="relative share (on init_mix's scale) of short 'nudge' pushes: the blade put down 1.2-2 cm "
                           "behind a stray Gaussian (farther than 5 mm from every target Gaussian), at a random "

@@ -537,12 +537,8 @@ class GradientMPC:
             ti = ti.clamp_min(0)
             short = (d_t[ti][None] - d_now[:, ti]).clamp_min(0) * tok.to(dt)  # (K, Nt)
             short = torch.where(short.sum(1, keepdim=True) > 0, short, torch.ones_like(short))
-            if c.rebalance_reach > 0:  # the deficit first, then the surplus nearest to it
-                b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
-                a = xy[rows, pick(surplus * torch.exp(-(xy - b[:, None]).norm(dim=-1) / c.rebalance_reach))]
-            else:
-                a = xy[rows, pick(surplus)]
-                b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
+            a = xy[rows, pick(surplus)]
+            b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
             dv = b - a
             dist = dv.norm(dim=1, keepdim=True)
             dr = torch.where(dist > 1e-6, dv / dist.clamp_min(1e-9), rand_dir)
