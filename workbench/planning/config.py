@@ -84,6 +84,10 @@ class PlanConfig:
                           "as soon as it crosses into the short region's cell, so a transfer longer than one push "
                           "can start; E_fine = mean square of the target's fine density. Split, 11 tuning seeds "
                           "with the discs >= 18 cm apart: 7/11 vs 2/11 without, 1 vs 8 lopsided ends. 0 = off")
+    balance_slack: float = spec(
+        -1.0, help=">= 0: the balance term charges only a cell's shortfall beyond this share, "
+                   "sum_c max(t_c - balance_slack - f_c, 0)^2, so it is silent once every region holds nearly its "
+                   "share and the end game is left to the other terms; < 0: the symmetric sum_c (f_c - t_c)^2")
     balance_level: float = spec(0.2, gt=0.0, lt=1.0, help="a target region is where its fine density exceeds this "
                                 "fraction of its peak")
     balance_min_share: float = spec(0.1, ge=0.0, lt=1.0, help="target regions with less of its mass than this are "

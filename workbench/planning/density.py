@@ -624,13 +624,18 @@ def target_cells(points: torch.Tensor, d_target: torch.Tensor, spacing: float, l
     return labels, shares / shares.sum()
 
 
-def balance_cost(d_pred: torch.Tensor, labels: torch.Tensor, shares: torch.Tensor) -> torch.Tensor:
+def balance_cost(d_pred: torch.Tensor, labels: torch.Tensor, shares: torch.Tensor,
+                 slack: float | None = None) -> torch.Tensor:
     """sum_c (f_c - t_c)^2: f_c the fraction of the state's density mass over the query points in
-    cell c of :func:`target_cells`, t_c the target's. (K, M) or (M,) -> (K,) or 0-d; differentiable."""
+    cell c of :func:`target_cells`, t_c the target's. With ``slack`` only shortfalls beyond it count:
+    sum_c max(t_c - slack - f_c, 0)^2. (K, M) or (M,) -> (K,) or 0-d; differentiable."""
     one_hot = torch.nn.functional.one_hot(labels.to(d_pred.device), len(shares)).to(d_pred.dtype)
     m = d_pred @ one_hot
     f = m / m.sum(-1, keepdim=True).clamp_min(1e-30)
-    return ((f - shares.to(d_pred.device, d_pred.dtype)) ** 2).sum(-1)
+    gap = shares.to(d_pred.device, d_pred.dtype) - f
+    if slack is not None:
+        gap = (gap - slack).clamp_min(0.0)
+    return (gap ** 2).sum(-1)
 
 
 def density_slice_image(g: Gaussians, bounds: Bounds, z: float = 0.005, pixel: float = 0.002,

@@ -287,7 +287,8 @@ class GradientMPC:
         if c.balance_weight > 0:
             cells = self._cells(d_target[:mf])
             if cells is not None:
-                cost = cost + c.balance_weight * e_fine * balance_cost(d[..., :mf], *cells)
+                slack = c.balance_slack if c.balance_slack >= 0 else None
+                cost = cost + c.balance_weight * e_fine * balance_cost(d[..., :mf], *cells, slack)
         if self.leak is not None:
             tl = d_target[at: at + self.leak.M]
             ref = tl ** 2 if c.leak_kind == "squared" else tl
