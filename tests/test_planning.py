@@ -1025,3 +1025,16 @@ def test_balance_term_charges_a_lopsided_split_and_pays_for_crossing_over():
     one = pile(40, centre=a, radius=0.02, seed=1)
     d1 = on.density(one)[0]
     assert float(on.cost(lop, d1)) == float(off.cost(lop, d1))
+
+
+def test_balance_slack_charges_only_shortfalls_beyond_it():
+    """balance_slack: a region within the slack of its share costs nothing (the end game is left to
+    the other terms); beyond it only the short region pays, quadratically in the excess shortfall."""
+    labels = torch.tensor([0, 0, 1, 1])
+    shares = torch.tensor([0.5, 0.5], dtype=torch.float64)
+    d = torch.tensor([[0.45, 0.0, 0.55, 0.0], [0.25, 0.0, 0.75, 0.0], [0.5, 0.0, 0.5, 0.0]], dtype=torch.float64)
+    sym = balance_cost(d, labels, shares)
+    assert sym.tolist() == pytest.approx([2 * 0.05 ** 2, 2 * 0.25 ** 2, 0.0])
+    hinge = balance_cost(d, labels, shares, slack=0.1)
+    assert hinge.tolist() == pytest.approx([0.0, 0.15 ** 2, 0.0])
+    assert balance_cost(d, labels, shares, slack=0.0).tolist() == pytest.approx([0.05 ** 2, 0.25 ** 2, 0.0])
