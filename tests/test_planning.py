@@ -685,12 +685,12 @@ def test_retry_rounds_only_for_targets_of_few_regions():
     dropped for split's two discs; retry_max_regions = 0 keeps them everywhere. The balance term is
     dropped for one region (where it is constant) and kept for two."""
     cfg = PlanConfig()
-    assert cfg.retry_rounds == 2 and cfg.retry_max_regions == 1 and cfg.balance_weight == 2.0
+    assert cfg.retry_rounds == 2 and cfg.retry_max_regions == 1 and cfg.balance_weight == 8.0
     one = cfg.for_regions(1)
     assert one.retry_rounds == 2 and one.balance_weight == 0.0 and one.num_samples == cfg.num_samples
     two = cfg.for_regions(2)
     assert two.retry_rounds == 0 and two.num_samples == cfg.num_samples and cfg.retry_rounds == 2
-    assert two.balance_weight == 2.0 and PlanConfig(balance_weight=0.0).for_regions(1) == PlanConfig(balance_weight=0.0).for_regions(1)
+    assert two.balance_weight == 8.0 and PlanConfig(balance_weight=0.0).for_regions(1) == PlanConfig(balance_weight=0.0).for_regions(1)
     always = PlanConfig(retry_max_regions=0)
     assert always.for_regions(2).retry_rounds == 2
     assert PlanConfig(retry_rounds=0).for_regions(1).retry_rounds == 0
@@ -1005,7 +1005,7 @@ def test_balance_term_charges_a_lopsided_split_and_pays_for_crossing_over():
     or with one target region, the cost is the former one."""
     a, b = (0.42, 0.0), (0.60, 0.0)
     zt = _union(pile(40, centre=a, radius=0.02, seed=1), pile(40, centre=b, radius=0.02, seed=2))
-    on = GradientMPC(SweepDynamics(), PlanConfig(balance_weight=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    on = GradientMPC(SweepDynamics(), PlanConfig(balance_weight=1.0, balance_slack=-1.0), BOUNDS, MAX_LEN, MIN_LEN)
     off = GradientMPC(SweepDynamics(), PlanConfig(balance_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     dt = on.density(zt)[0]
     assert float(on.cost(zt, dt)) == pytest.approx(float(off.cost(zt, dt)), abs=1e-9)  # the term is 0 there
