@@ -147,18 +147,37 @@ def test_cold_fit_reconstructs_views_and_centres(scene, cold_fit):
 
 
 def test_warm_start_tracks_a_moved_cube(scene, cold_fit):
+    """A ground cube slid 12 mm into free space: the warm-started fit puts Gaussians where it went
+    (none were there before) and takes them from where it was. The cube and direction are chosen so
+    that no other cube lies near the new place (an earlier version slid a cube towards its
+    neighbours and counted 2 or 3 Gaussians at the target depending on the CPU's rounding)."""
     z0, _, _ = cold_fit
-    gs = scene["gs"]
+    gs, centres = scene["gs"], scene["centres"]
+    size, step = 0.01, 0.012
+    dirs = [np.array([math.cos(a), math.sin(a), 0.0]) for a in np.linspace(0, 2 * math.pi, 16, endpoint=False)]
+    best = None
+    for i, c in enumerate(centres):
+        if c[2] > size or any(np.linalg.norm(o[:2] - c[:2]) < 1e-6 and o[2] > size for o in centres):
+            continue  # stacked, or carrying a stacked cube
+        others = np.delete(centres, i, axis=0)
+        for e in dirs:
+            clear = float(np.abs(others - (c + step * e)).max(1).min())  # Chebyshev, to the nearest other cube
+            if best is None or clear > best[0]:
+                best = (clear, i, e)
+    clear, i, e = best
+    assert clear >= 1.5 * size
     moved = gs.means.clone()
-    moved[:27] += torch.tensor([0.012, 0.0, 0.0])  # push the first cube 12 mm along x
+    moved[27 * i: 27 * (i + 1)] += torch.tensor(step * e, dtype=torch.float32)
     rgb, depth = observe(gs.replace(means=moved), scene["cams"], scene["bg"])
     cfg = SplatConfig()
     z1, m = fit_frame(rgb, depth, scene["cams"], cfg, BOUNDS, background=scene["bg"], init=z0)
     assert m["iters"] == cfg.iters_warm
     assert min(m["psnr"]) >= 30.0, m
-    new_c = scene["centres"][0] + np.array([0.012, 0, 0])
-    near_new = (z1.means - torch.tensor(new_c, dtype=torch.float32)).abs().amax(1) < 0.005
-    assert int(near_new.sum()) >= 3
+    new_c = torch.tensor(centres[i] + step * e, dtype=torch.float32)
+    old_c = torch.tensor(centres[i], dtype=torch.float32)
+    near = lambda z, c: int(((z.means - c).abs().amax(1) < 0.006).sum())  # noqa: E731  on or at the cube's faces
+    assert near(z0, new_c) == 0 and near(z1, new_c) >= 3
+    assert near(z1, old_c) < near(z0, old_c)
 
 
 def test_repeated_warm_fits_of_a_static_frame_do_not_inflate(scene, cold_fit):
