@@ -578,9 +578,6 @@ def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: 
     return mass0 - (d_pred * (1.0 - out)).mean(-1)
 
 
-# ---------------------------------------------------------------------------- display
-
-
 def target_cells(points: torch.Tensor, d_target: torch.Tensor, spacing: float, level: float = 0.2,
                  min_share: float = 0.1) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Partition the query points by the target's regions, for the balance term.
@@ -636,6 +633,9 @@ def balance_cost(d_pred: torch.Tensor, labels: torch.Tensor, shares: torch.Tenso
     if slack is not None:
         gap = (gap - slack).clamp_min(0.0)
     return (gap ** 2).sum(-1)
+
+
+# ---------------------------------------------------------------------------- display
 
 
 def density_slice_image(g: Gaussians, bounds: Bounds, z: float = 0.005, pixel: float = 0.002,

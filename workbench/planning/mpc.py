@@ -4,7 +4,9 @@
 all K out together through the dynamics f (one *batched* call per horizon step: the K candidates
 are the K scenes of one batched :class:`Gaussians`), scores c(Z_T, Z_target) with the density-field
 cost of :mod:`workbench.planning.density` (by default plus the *leak term*: the material of Z_0
-not predicted inside the target's sharp support, see ``PlanConfig.leak_weight``), and takes N Adam
+not predicted inside the target's sharp support, see ``PlanConfig.leak_weight``; on targets of
+several regions the *balance term*: each region's shortfall of mass share in its Voronoi cell, see
+``PlanConfig.balance_weight``), and takes N Adam
 steps on every sequence at once; the best (sequence, iterate) seen is returned. The K candidates
 are split into ``candidate_groups`` such batches (2 by default), optimised side by side on threads
 where the process has the CPUs for it: the candidates never interact, so this only changes float
@@ -533,12 +535,12 @@ class GradientMPC:
             gi = gi.clamp_min(0)
             diff = d_now.gather(1, gi) - d_t[gi]  # (K, N): current minus target at every Gaussian
             surplus = torch.where(ok & mat, diff.clamp_min(0), torch.zeros_like(diff))
+            a = xy[rows, pick(surplus)]
             ti = self.field.nearest_index(z_target.means.detach().to(dt))  # (Nt,)
             tok = ti >= 0
             ti = ti.clamp_min(0)
             short = (d_t[ti][None] - d_now[:, ti]).clamp_min(0) * tok.to(dt)  # (K, Nt)
             short = torch.where(short.sum(1, keepdim=True) > 0, short, torch.ones_like(short))
-            a = xy[rows, pick(surplus)]
             b = tgt[torch.multinomial(short, 1, generator=gen).squeeze(1)]
             dv = b - a
             dist = dv.norm(dim=1, keepdim=True)
