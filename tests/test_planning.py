@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -690,7 +691,8 @@ def test_retry_rounds_only_for_targets_of_few_regions():
     assert one.retry_rounds == 2 and one.balance_weight == 0.0 and one.num_samples == cfg.num_samples
     two = cfg.for_regions(2)
     assert two.retry_rounds == 0 and two.num_samples == cfg.num_samples and cfg.retry_rounds == 2
-    assert two.balance_weight == 8.0 and PlanConfig(balance_weight=0.0).for_regions(1) == PlanConfig(balance_weight=0.0).for_regions(1)
+    assert two.balance_weight == 8.0
+    assert dataclasses.replace(one, balance_weight=cfg.balance_weight) == cfg  # nothing else changes
     always = PlanConfig(retry_max_regions=0)
     assert always.for_regions(2).retry_rounds == 2
     assert PlanConfig(retry_rounds=0).for_regions(1).retry_rounds == 0
@@ -972,11 +974,6 @@ def test_mpc_with_the_contact_gate_still_solves_a_push_task():
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
     assert float(mpc.contact(z0, r.actions[:1])) == pytest.approx(1.0)
     assert chamfer(r.rollout[-1].means, zt.means) < 0.003
-
-
-def _union(*gs: Gaussians) -> Gaussians:
-    return Gaussians(**{k: torch.cat([getattr(g, k) for g in gs]) for k in
-                        ("means", "quats", "scales", "opacities", "colors")})
 
 
 def test_target_cells_split_the_workspace_by_region():

@@ -235,8 +235,7 @@ class GradientMPC:
                                                 c.query_margin, min_scale=c.coarse_scale,
                                                 cutoff_sigmas=c.coarse_cutoff_sigmas)
         self.leak = None
-        self._cap_key: tuple[torch.Tensor, torch.Tensor] | None = None  # (target leak density, its cap)
-        self._cells_key = None  # (target fine density, its balance cells)
+        self._target_cache: dict[str, tuple[torch.Tensor, object]] = {}  # slot -> (target density, derived)
         if c.leak_weight > 0:
             self.leak = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
                                               min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
@@ -300,25 +299,26 @@ class GradientMPC:
                                                             c.leak_kind, mass0, cap)
         return cost
 
-    def _cells(self, d_target_fine: torch.Tensor):
-        """The balance term's cells of the target (:func:`~workbench.planning.density.target_cells`),
-        kept for the last target seen."""
-        t = d_target_fine.detach()
-        key = self._cells_key
+    def _per_target(self, slot: str, t: torch.Tensor, make):
+        """``make(t)`` for the target density ``t``, kept in ``slot`` for the last target seen (it is
+        the same through a plan and an episode)."""
+        t = t.detach()
+        key = self._target_cache.get(slot)
         if key is None or key[0].shape != t.shape or not torch.equal(key[0], t):
-            c = self.cfg
-            self._cells_key = (t.clone(), target_cells(self.field.points64, t, c.query_spacing, c.balance_level,
-                                                       c.balance_min_share))
-        return self._cells_key[1]
+            key = self._target_cache[slot] = (t.clone(), make(t))
+        return key[1]
+
+    def _cells(self, d_target_fine: torch.Tensor):
+        """The balance term's cells of the target (:func:`~workbench.planning.density.target_cells`)."""
+        c = self.cfg
+        return self._per_target("cells", d_target_fine, lambda t: target_cells(
+            self.field.points64, t, c.query_spacing, c.balance_level, c.balance_min_share))
 
     def _leak_cap(self, d_target_leak: torch.Tensor) -> torch.Tensor:
         """The capped leak term's cap: the target's leak-field density smoothed over a
-        ``leak_cap_width`` box (kept for the last target seen: it is the same through a plan)."""
-        t = d_target_leak.detach()
-        key = self._cap_key
-        if key is None or key[0].shape != t.shape or not torch.equal(key[0], t):
-            self._cap_key = (t.clone(), grid_box_mean(t, self.leak, self.cfg.leak_cap_width))
-        return self._cap_key[1]
+        ``leak_cap_width`` box."""
+        return self._per_target("leak_cap", d_target_leak,
+                                lambda t: grid_box_mean(t, self.leak, self.cfg.leak_cap_width))
 
     def landing(self, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
         """(num_scenes,) soft count of Gaussians under the blade where push u (num_scenes, 4) puts it
