@@ -41,6 +41,17 @@ def checkpoint_id(path: Path) -> str:
     return f"{name}-{hashlib.sha256(f.read_bytes()).hexdigest()[:12]}"
 
 
+def policy_streams(task_seed: int, policy_seed: int = 0) -> tuple[np.random.Generator, torch.Generator]:
+    """The episode policy's random streams: numpy for the baselines, torch for the MPC's samples.
+    ``policy_seed = 0`` gives the streams every committed row was made with; any other value another
+    pair, independent of the task's own stream (pile and target come from ``make_task``)."""
+    if policy_seed == 0:
+        return np.random.default_rng([task_seed, 104729]), torch.Generator().manual_seed(int(task_seed))
+    torch_seed = int(np.random.SeedSequence([task_seed, 104729, policy_seed]).generate_state(1, np.uint64)[0])
+    return (np.random.default_rng([task_seed, 104729, policy_seed]),
+            torch.Generator().manual_seed(torch_seed & 0x7FFF_FFFF_FFFF_FFFF))
+
+
 def clip_push(u: np.ndarray, sim) -> np.ndarray:
     """Project a push onto the simulator's limits (workspace box, length range)."""
     x0, x1, y0, y1 = sim.workspace
@@ -140,8 +151,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         model, ckpt_meta = load_checkpoint(ckpt)
         model.eval()
         ckpt_id = checkpoint_id(ckpt)
-    rng = np.random.default_rng([tcfg.seed, 104729])
-    gen = torch.Generator().manual_seed(int(tcfg.seed))
+    rng, gen = policy_streams(tcfg.seed, ecfg.policy_seed)
     timings = {"splat_s": [], "plan_s": [], "sim_s": []}
     steps_log = []
     with Scene(sim, recipe.cameras) as scene:
@@ -276,6 +286,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "task": tcfg.name,
             "seed": tcfg.seed,
             "policy": policy,
+            "policy_seed": ecfg.policy_seed,
             "success": bool(metrics["success"]),
             "fraction_in_target": metrics["fraction_in_target"],
             "state_error": metrics["state_error"],
