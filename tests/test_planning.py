@@ -1035,3 +1035,21 @@ def test_balance_slack_charges_only_shortfalls_beyond_it():
     hinge = balance_cost(d, labels, shares, slack=0.1)
     assert hinge.tolist() == pytest.approx([0.0, 0.15 ** 2, 0.0])
     assert balance_cost(d, labels, shares, slack=0.0).tolist() == pytest.approx([0.05 ** 2, 0.25 ** 2, 0.0])
+
+
+def test_policy_streams_keep_seed_zero_and_redraw_otherwise():
+    from workbench.planning.episode import policy_streams
+
+    rng0, gen0 = policy_streams(1000003, 0)  # the streams of every committed row
+    assert np.array_equal(rng0.random(4), np.random.default_rng([1000003, 104729]).random(4))
+    assert torch.equal(torch.rand(4, generator=gen0), torch.rand(4, generator=torch.Generator().manual_seed(1000003)))
+    draws = {}
+    for ps in (0, 1, 2):
+        rng, gen = policy_streams(1000003, ps)
+        again_rng, again_gen = policy_streams(1000003, ps)
+        a, b = torch.rand(8, generator=gen), torch.rand(8, generator=again_gen)
+        assert torch.equal(a, b) and np.array_equal(rng.random(3), again_rng.random(3))  # reproducible
+        draws[ps] = a
+    assert not torch.equal(draws[0], draws[1]) and not torch.equal(draws[1], draws[2])
+    # another task seed with the same policy seed is another stream too
+    assert not torch.equal(draws[1], torch.rand(8, generator=policy_streams(1000004, 1)[1]))
