@@ -15,7 +15,7 @@ import pytest
 from workbench.errors import DataError
 from workbench.evaluation.eval import read_trials, summarize
 from workbench.evaluation.report import report
-from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
+from workbench.evaluation.stats import bootstrap_mean_interval, fisher_exact, mcnemar_exact, wilson_interval
 from workbench.planning.config import EpisodeConfig
 from workbench.recipe import load_recipe, recipe_to_toml
 
@@ -52,6 +52,27 @@ def test_wilson_edge_cases():
     assert wilson_interval(8, 10, 0.99)[0] < 0.4902  # wider at 99 %
     with pytest.raises(ValueError):
         wilson_interval(11, 10)
+
+
+def test_exact_tests_known_values():
+    # Fisher's tea-tasting table [[3, 1], [1, 3]]: two-sided p = 34 / 70
+    assert fisher_exact(3, 4, 1, 4) == pytest.approx(34 / 70)
+    assert fisher_exact(1, 4, 3, 4) == pytest.approx(34 / 70)  # symmetric in the samples
+    assert fisher_exact(4, 4, 0, 4) == pytest.approx(2 / 70)
+    assert fisher_exact(0, 5, 0, 7) == 1.0 and fisher_exact(3, 3, 2, 2) == 1.0
+    # brute force over every table of the same margins
+    from math import comb
+    k1, n1, k2, n2 = 27, 33, 18, 33
+    pm = [comb(45, x) * comb(21, 33 - x) / comb(66, 33) for x in range(12, 34)]
+    assert fisher_exact(k1, n1, k2, n2) == pytest.approx(sum(p for p in pm if p <= pm[k1 - 12] * (1 + 1e-9)))
+    # McNemar: 1 against 9 discordant seeds -> 2 * (1 + 10) / 2**10
+    assert mcnemar_exact(1, 9) == pytest.approx(22 / 1024) and mcnemar_exact(9, 1) == mcnemar_exact(1, 9)
+    assert mcnemar_exact(5, 5) == 1.0 and mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(0, 6) == pytest.approx(2 / 64)
+    with pytest.raises(ValueError):
+        fisher_exact(5, 4, 0, 4)
+    with pytest.raises(ValueError):
+        mcnemar_exact(-1, 2)
 
 
 def test_bootstrap_interval():

@@ -5,6 +5,9 @@
   for small ``n`` (20 trials).
 * :func:`bootstrap_mean_interval` — a percentile bootstrap interval of a mean (the state error,
   which is skewed and bounded below), seeded so the same trials always give the same interval.
+* :func:`mcnemar_exact` — whether two policies differ, from the seeds only one of them solved
+  (a paired comparison on the same seeds); :func:`fisher_exact` — whether two success rates differ
+  when the trials are not paired.
 """
 
 from __future__ import annotations
@@ -65,3 +68,37 @@ def bootstrap_mean_interval(values, confidence: float = 0.95, samples: int = 10_
     alpha = (1.0 - confidence) / 2
     lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
+
+
+def _binom_pmf(k: int, n: int, p: float) -> float:
+    return math.comb(n, k) * p ** k * (1.0 - p) ** (n - k)
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value of a paired comparison: ``only_a`` seeds solved by A alone,
+    ``only_b`` by B alone (the seeds both or neither solved carry no information). Under "A and B
+    are the same policy" each discordant seed goes either way with probability 1/2."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"discordant counts must be >= 0, got {only_a}, {only_b}")
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(_binom_pmf(k, n, 0.5) for k in range(min(only_a, only_b) + 1))
+    return min(1.0, 2.0 * tail)
+
+
+def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided Fisher exact p-value that ``k1 / n1`` and ``k2 / n2`` share one success rate (the
+    tables of the same margins no more likely than the observed one, summed)."""
+    if not (0 <= k1 <= n1 and 0 <= k2 <= n2):
+        raise ValueError(f"need 0 <= k <= n, got {k1}/{n1}, {k2}/{n2}")
+    k, n = k1 + k2, n1 + n2
+    if n1 == 0 or n2 == 0 or k == 0 or k == n:
+        return 1.0
+
+    def pmf(x: int) -> float:  # hypergeometric: x successes among the n1 of the first sample
+        return math.comb(k, x) * math.comb(n - k, n1 - x) / math.comb(n, n1)
+
+    observed = pmf(k1)
+    lo, hi = max(0, k - n2), min(k, n1)
+    return min(1.0, sum(p for p in (pmf(x) for x in range(lo, hi + 1)) if p <= observed * (1 + 1e-9)))
