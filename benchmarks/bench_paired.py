@@ -8,7 +8,9 @@ On the seeds both result directories ran (or the ``--seeds`` given), prints each
 the 2 x 2 table (both / only A / only B / neither), the exact McNemar p-value of the discordant
 seeds (:func:`workbench.evaluation.stats.mcnemar_exact`), Fisher's exact p-value of the two rates
 as if unpaired (:func:`workbench.evaluation.stats.fisher_exact`), the mean state errors and the
-paired difference B - A with a bootstrap interval, and the seeds each row solved alone.
+paired difference B - A with a bootstrap interval, both rows' pooled success rate with an interval
+that resamples seeds (the rate of one policy when A and B are two draws of it), and the seeds each
+row solved alone.
 
 Two rows of the same recipe that differ only in ``episode.policy_seed`` (the MPC's samples) measure
 how much of a trial's outcome is the draw: the share of seeds that flip is what a single trial per
@@ -73,6 +75,10 @@ def compare(a: dict[int, dict], b: dict[int, dict], seeds: list[int]) -> dict:
         "state_error_b": float(eb.mean()) if n else float("nan"),
         "state_error_diff": float((eb - ea).mean()) if n else float("nan"),
         "state_error_diff_ci": bootstrap_mean_interval(eb - ea) if n else (float("nan"), float("nan")),
+        # both rows as one sample of 2n trials: when they are two draws of one policy, the rate of
+        # that policy, with an interval that resamples seeds (a seed's two trials share its task)
+        "pooled_rate": float((sa.mean() + sb.mean()) / 2) if n else float("nan"),
+        "pooled_rate_ci": bootstrap_mean_interval((sa.astype(float) + sb) / 2) if n else (float("nan"), float("nan")),
     }
 
 
@@ -106,6 +112,9 @@ def main() -> None:
     print(f"  McNemar exact p = {r['mcnemar_p']:.3f} (paired); Fisher exact p = {r['fisher_p']:.3f} (as if unpaired)")
     lo, hi = r["state_error_diff_ci"]
     print(f"  state error B - A: {1000 * r['state_error_diff']:+.2f} mm [{1000 * lo:+.2f}, {1000 * hi:+.2f}]")
+    lo, hi = r["pooled_rate_ci"]
+    print(f"  pooled (if A and B are two draws of one policy): {r['a'] + r['b']}/{2 * n} = {r['pooled_rate']:.3f}"
+          f" [{lo:.3f}, {hi:.3f}] (bootstrap over seeds)")
     print(f"  only A: {r['only_a']}")
     print(f"  only B: {r['only_b']}")
 

@@ -64,3 +64,32 @@ def test_bench_landing_footprint_gap_is_the_true_rectangle_gap():
     pos = np.array([[0.5, 0.0, 0.005], [0.52, 0.0, 0.005]])
     u = np.array([0.488, 0.0, 0.53, 0.0])  # blade centred 12 mm behind the first cube, pushing +x
     assert math.isclose(m.blade_gap(u, pos, np.zeros(2), sim), 0.003, abs_tol=1e-9)
+
+
+def test_bench_paired_counts_the_seeds_each_row_solved_alone(tmp_path, monkeypatch, capsys):
+    import json
+
+    m = _load(BENCH_DIR / "bench_paired.py")
+    wins_a, wins_b = [True, True, False, False, True], [True, False, True, False, False]
+    for name, wins in (("a", wins_a), ("b", wins_b)):
+        d = tmp_path / name
+        d.mkdir()
+        rows = [{"seed": 10 + i, "success": w, "state_error": 0.01 + 0.001 * i + (0.002 if name == "b" else 0)}
+                for i, w in enumerate(wins)]
+        rows.append({"seed": 99, "error": "boom"})  # failed trials are not compared
+        (d / "trials.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n{\"cut")  # a cut last line
+    a, b = m.read_row(tmp_path / "a"), m.read_row(tmp_path / "b")
+    assert sorted(a) == [10, 11, 12, 13, 14]
+    r = m.compare(a, b, sorted(a))
+    assert (r["a"], r["b"], r["both"], r["neither"]) == (3, 2, 1, 1)
+    assert r["only_a"] == [11, 14] and r["only_b"] == [12] and r["flip_share"] == pytest.approx(0.6)
+    assert r["mcnemar_p"] == pytest.approx(1.0) and r["state_error_diff"] == pytest.approx(0.002)
+    assert r["pooled_rate"] == pytest.approx(0.5) and r["pooled_rate_ci"][0] <= 0.5 <= r["pooled_rate_ci"][1]
+    assert m.parse_seeds("10-12,14") == [10, 11, 12, 14]
+    monkeypatch.setattr(sys, "argv", ["bench_paired.py", str(tmp_path / "a"), str(tmp_path / "b"), "--seeds", "10-11,20"])
+    with pytest.raises(SystemExit) as exc:
+        m.main()
+    assert "not run by both rows: [20]" in str(exc.value.code)
+    monkeypatch.setattr(sys, "argv", ["bench_paired.py", str(tmp_path / "a"), str(tmp_path / "b")])
+    m.main()
+    assert "only A 2, only B 1" in capsys.readouterr().out
