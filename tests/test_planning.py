@@ -1053,3 +1053,18 @@ def test_policy_streams_keep_seed_zero_and_redraw_otherwise():
     assert not torch.equal(draws[0], draws[1]) and not torch.equal(draws[1], draws[2])
     # another task seed with the same policy seed is another stream too
     assert not torch.equal(draws[1], torch.rand(8, generator=policy_streams(1000004, 1)[1]))
+
+
+def test_policy_seed_redraws_an_episodes_pushes():
+    from workbench.planning.episode import run_episode
+    from workbench.recipe import load_recipe
+
+    first = {}
+    for ps in (0, 1):
+        r = load_recipe(overrides=["task.name=split", "sim.num_particles=12", "cameras.width=64", "cameras.height=64",
+                                   "cameras.num_views=2", "episode.policy=random", "episode.max_pushes=1",
+                                   f"episode.policy_seed={ps}", "splat.iters_cold=20", "splat.iters_warm=5"])
+        s = run_episode(r, progress=False)
+        assert s["policy_seed"] == ps and s["seed"] == r.task.seed
+        first[ps] = s["log"][0]["push"]
+    assert not np.allclose(first[0], first[1])
