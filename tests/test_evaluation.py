@@ -343,6 +343,15 @@ def test_report_rows_name_the_push_budget_when_it_differs(tmp_path):
     assert "| mpc (ck) | – | 0.75 [" in t1 and "pushes" not in t1
 
 
+def test_report_names_another_draw_of_a_policy():
+    from workbench.evaluation.report import method_label
+
+    base = {"policy": "mpc", "checkpoint": "ck", "label": ""}
+    assert method_label(base) == "mpc (ck)" == method_label({**base, "policy_seed": 0})
+    assert method_label({**base, "policy_seed": 2}) == "mpc (ck), policy seed 2"
+    assert method_label({**base, "policy_seed": 2, "label": "second draw"}) == "second draw"
+
+
 def test_report_bad_input(tmp_path):
     with pytest.raises(DataError, match="not found"):
         report([tmp_path / "missing"], tmp_path / "r")

@@ -272,6 +272,7 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
     s = {
         "task": recipe.task.name,
         "policy": recipe.episode.policy,
+        "policy_seed": recipe.episode.policy_seed,  # 0: the stream of the committed rows
         "checkpoint": ckpt_id,
         "label": cfg.label,
         "sweep": {"name": cfg.sweep_name, "value": cfg.sweep_value} if cfg.sweep_name else None,

@@ -312,7 +312,9 @@ def method_label(s: dict) -> str:
     if s.get("label"):
         return str(s["label"])
     ck = s.get("checkpoint")
-    return f"{s['policy']} ({ck})" if ck else str(s["policy"])
+    name = f"{s['policy']} ({ck})" if ck else str(s["policy"])
+    # another draw of the same policy's samples is another row, not the same method twice
+    return f"{name}, policy seed {s['policy_seed']}" if s.get("policy_seed") else name
 
 
 def _budget(s: dict):
