@@ -232,7 +232,8 @@ def test_oracle_episode(pipeline):
     root = pipeline["root"]
     out = root / "oracle.json"
     run_cli("episode", "--task", "collect", "--seed", 1, "--policy", "oracle", "--checkpoint", root / "runA",
-            *TINY, *SPLAT_TINY, *PLAN_TINY, "--set", "episode.max_pushes=1", "--summary", out)
+            *TINY, *SPLAT_TINY, *PLAN_TINY, "--set", "episode.max_pushes=1", "--summary", out,
+            "--record", root / "oracle.rrd")  # not the default runs/episodes/ of the checkout
     s = json.loads(out.read_text())
     assert s["policy"] == "oracle" and s["checkpoint"].startswith("runA-") and s["steps"] == 1
     o = s["log"][0]["oracle"]
