@@ -243,6 +243,8 @@ def test_oracle_episode(pipeline):
 def test_bad_inputs(pipeline, tmp_path):
     p = run_cli("episode", "--task", "fold", check=False)
     assert p.returncode == 2 and "task.name" in p.stderr and "Traceback" not in p.stderr
+    p = run_cli("eval", "--task", "split", "--policy-seed", -1, "--out", tmp_path / "ps", check=False)
+    assert p.returncode == 2 and "policy_seed" in p.stderr and "Traceback" not in p.stderr
     p = run_cli("splat", tmp_path / "missing", check=False)
     assert p.returncode == 2 and "not found" in p.stderr
     p = run_cli("compare", pipeline["root"] / "runA", tmp_path, "--data", pipeline["gs"], check=False)

@@ -186,6 +186,8 @@ def episode(
     seed: int = typer.Option(None, help="task.seed"),
     checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
     policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
+    policy_seed: int = typer.Option(None, "--policy-seed", help="episode.policy_seed (0 = the committed rows' draw "
+                                    "of the policy's samples; another value re-draws them for the same task)"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     record: Path = RecordOpt,
@@ -200,9 +202,10 @@ def episode(
 
     r = resolve(recipe, sets, "episode", task=dict(name=task, seed=seed),
                 episode=dict(checkpoint=str(checkpoint) if checkpoint else None, policy=policy,
-                             summary=str(summary) if summary else None),
+                             policy_seed=policy_seed, summary=str(summary) if summary else None),
                 record=dict(path=str(record) if record else None))
-    rec_path = r.record.path or f"runs/episodes/{r.task.name}-seed{r.task.seed}.rrd"
+    draw = f"-ps{r.episode.policy_seed}" if r.episode.policy_seed else ""  # another draw: not over seed 0's files
+    rec_path = r.record.path or f"runs/episodes/{r.task.name}-seed{r.task.seed}{draw}.rrd"
     sum_path = Path(r.episode.summary or Path(rec_path).with_suffix(".json"))
     with Recorder(rec_path, "episode", r.record, name=f"episode {r.task.name} seed {r.task.seed}",
                   cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
@@ -225,6 +228,8 @@ def eval_cmd(
                                             "--set 'eval.seeds=[...]' names the seeds instead)"),
     checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
     policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
+    policy_seed: int = typer.Option(None, "--policy-seed", help="episode.policy_seed (0 = the committed rows' draw "
+                                    "of the policy's samples; another value re-draws them for the same seeds)"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     workers: int = typer.Option(None, help="eval.workers (parallel trials)"),
@@ -236,7 +241,8 @@ def eval_cmd(
     from workbench.evaluation.eval import evaluate
 
     r = resolve(recipe, sets, "eval", task=dict(name=task),
-                episode=dict(checkpoint=str(checkpoint) if checkpoint else None, policy=policy),
+                episode=dict(checkpoint=str(checkpoint) if checkpoint else None, policy=policy,
+                             policy_seed=policy_seed),
                 eval=dict(trials=trials, workers=workers, resume=resume,
                           record_dir=str(record_dir) if record_dir else None, out=str(out) if out else None))
     s = evaluate(r, r.episode.checkpoint or None, r.episode.policy, r.eval.out, r.eval.trials, r.eval.workers,
