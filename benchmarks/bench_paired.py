@@ -25,23 +25,22 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.errors import WorkbenchError
+from workbench.evaluation.eval import TRIALS_FILE, read_trials
 from workbench.evaluation.stats import bootstrap_mean_interval, fisher_exact, mcnemar_exact
 
 
 def read_row(d: Path) -> dict[int, dict]:
-    path = d / "trials.jsonl"
+    """Seed -> trial record of result directory ``d``, read as `workbench eval --resume` reads it
+    (a cut last line dropped); trials that raised an error are left out."""
+    path = d / TRIALS_FILE
     if not path.is_file():
-        raise SystemExit(f"{d}: no trials.jsonl (not a `workbench eval` result directory)")
-    out = {}
-    for line in path.read_text().splitlines():
-        if line.strip():
-            try:
-                t = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by an interrupted eval; `workbench eval --resume` repairs it
-            if "error" not in t:
-                out[int(t["seed"])] = t
-    return out
+        raise SystemExit(f"{d}: no {TRIALS_FILE} (not a `workbench eval` result directory)")
+    try:
+        records, _ = read_trials(path)
+    except WorkbenchError as e:
+        raise SystemExit(str(e)) from None
+    return {int(t["seed"]): t for t in records if "error" not in t}
 
 
 def parse_seeds(text: str) -> list[int]:
