@@ -56,7 +56,9 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def compare(a: dict[int, dict], b: dict[int, dict], seeds: list[int]) -> dict:
-    """The paired comparison of rows ``a`` and ``b`` (seed -> trial) on ``seeds``."""
+    """The paired comparison of rows ``a`` and ``b`` (seed -> trial) on ``seeds`` (at least one)."""
+    if not seeds:
+        raise ValueError("no seeds to compare")
     sa = np.array([bool(a[s]["success"]) for s in seeds])
     sb = np.array([bool(b[s]["success"]) for s in seeds])
     ea = np.array([a[s]["state_error"] for s in seeds], dtype=np.float64)
@@ -67,17 +69,17 @@ def compare(a: dict[int, dict], b: dict[int, dict], seeds: list[int]) -> dict:
     return {
         "n": n, "a": int(sa.sum()), "b": int(sb.sum()), "both": int((sa & sb).sum()),
         "neither": int((~sa & ~sb).sum()), "only_a": only_a, "only_b": only_b,
-        "flip_share": (len(only_a) + len(only_b)) / n if n else float("nan"),
+        "flip_share": (len(only_a) + len(only_b)) / n,
         "mcnemar_p": mcnemar_exact(len(only_a), len(only_b)),
         "fisher_p": fisher_exact(int(sa.sum()), n, int(sb.sum()), n),
-        "state_error_a": float(ea.mean()) if n else float("nan"),
-        "state_error_b": float(eb.mean()) if n else float("nan"),
-        "state_error_diff": float((eb - ea).mean()) if n else float("nan"),
-        "state_error_diff_ci": bootstrap_mean_interval(eb - ea) if n else (float("nan"), float("nan")),
+        "state_error_a": float(ea.mean()),
+        "state_error_b": float(eb.mean()),
+        "state_error_diff": float((eb - ea).mean()),
+        "state_error_diff_ci": bootstrap_mean_interval(eb - ea),
         # both rows as one sample of 2n trials: when they are two draws of one policy, the rate of
         # that policy, with an interval that resamples seeds (a seed's two trials share its task)
-        "pooled_rate": float((sa.mean() + sb.mean()) / 2) if n else float("nan"),
-        "pooled_rate_ci": bootstrap_mean_interval((sa.astype(float) + sb) / 2) if n else (float("nan"), float("nan")),
+        "pooled_rate": float((sa.mean() + sb.mean()) / 2),
+        "pooled_rate_ci": bootstrap_mean_interval((sa.astype(float) + sb) / 2),
     }
 
 

@@ -86,6 +86,8 @@ def test_bench_paired_counts_the_seeds_each_row_solved_alone(tmp_path, monkeypat
     assert r["mcnemar_p"] == pytest.approx(1.0) and r["state_error_diff"] == pytest.approx(0.002)
     assert r["pooled_rate"] == pytest.approx(0.5) and r["pooled_rate_ci"][0] <= 0.5 <= r["pooled_rate_ci"][1]
     assert m.parse_seeds("10-12,14") == [10, 11, 12, 14]
+    with pytest.raises(ValueError):
+        m.compare(a, b, [])
     monkeypatch.setattr(sys, "argv", ["bench_paired.py", str(tmp_path / "a"), str(tmp_path / "b"), "--seeds", "10-11,20"])
     with pytest.raises(SystemExit) as exc:
         m.main()

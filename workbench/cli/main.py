@@ -12,7 +12,7 @@ from pathlib import Path
 
 import typer
 
-from workbench.cli.common import RecipeOpt, RecordOpt, SetOpt, echo_kv, raise_missing, resolve, stage
+from workbench.cli.common import PolicySeedOpt, RecipeOpt, RecordOpt, SetOpt, echo_kv, raise_missing, resolve, stage
 
 app = typer.Typer(
     name="workbench",
@@ -186,8 +186,7 @@ def episode(
     seed: int = typer.Option(None, help="task.seed"),
     checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
     policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
-    policy_seed: int = typer.Option(None, "--policy-seed", help="episode.policy_seed (0 = the committed rows' draw "
-                                    "of the policy's samples; another value re-draws them for the same task)"),
+    policy_seed: int = PolicySeedOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     record: Path = RecordOpt,
@@ -228,8 +227,7 @@ def eval_cmd(
                                             "--set 'eval.seeds=[...]' names the seeds instead)"),
     checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
     policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
-    policy_seed: int = typer.Option(None, "--policy-seed", help="episode.policy_seed (0 = the committed rows' draw "
-                                    "of the policy's samples; another value re-draws them for the same seeds)"),
+    policy_seed: int = PolicySeedOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     workers: int = typer.Option(None, help="eval.workers (parallel trials)"),

@@ -70,10 +70,6 @@ def bootstrap_mean_interval(values, confidence: float = 0.95, samples: int = 10_
     return float(lo), float(hi)
 
 
-def _binom_pmf(k: int, n: int, p: float) -> float:
-    return math.comb(n, k) * p ** k * (1.0 - p) ** (n - k)
-
-
 def mcnemar_exact(only_a: int, only_b: int) -> float:
     """Two-sided exact McNemar p-value of a paired comparison: ``only_a`` seeds solved by A alone,
     ``only_b`` by B alone (the seeds both or neither solved carry no information). Under "A and B
@@ -83,7 +79,7 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     n = only_a + only_b
     if n == 0:
         return 1.0
-    tail = sum(_binom_pmf(k, n, 0.5) for k in range(min(only_a, only_b) + 1))
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2 ** n  # Binomial(n, 1/2)
     return min(1.0, 2.0 * tail)
 
 
