@@ -204,6 +204,24 @@ def test_mpc_eval_resume(pipeline):
     assert p.returncode != 0 and "cannot --resume" in p.stderr
 
 
+def test_eval_config_names_the_shipped_checkpoint_portably(tmp_path):
+    """With the shipped checkpoint, config.toml says checkpoint = '' (not this clone's absolute
+    path), and a config written by a clone elsewhere (its absolute path to the shipped file, as
+    results made before 2026-12-18 have) still resumes here."""
+    d = tmp_path / "shipped"
+    args = ["eval", "--task", "collect", "--policy", "mpc", *TINY, *SPLAT_TINY, *PLAN_TINY,
+            "--set", "episode.max_pushes=1", "--trials", 1, "--out", d]
+    run_cli(*args)
+    cfg = (d / "config.toml").read_text()
+    assert 'checkpoint = ""' in cfg and "default-model.safetensors" not in cfg
+    (d / "config.toml").write_text(cfg.replace('checkpoint = ""', 'checkpoint = "/elsewhere/clone/workbench/assets/'
+                                                                  'default-model.safetensors"'))
+    n = len((d / "trials.jsonl").read_text().splitlines())
+    run_cli("eval", "--recipe", d / "config.toml", "--resume", "--trials", 1)  # nothing to run: re-summarises
+    assert len((d / "trials.jsonl").read_text().splitlines()) == n == 1
+    assert 'checkpoint = ""' in (d / "config.toml").read_text()
+
+
 @pytest.mark.parametrize("policy", ["random", "heuristic"])
 def test_baseline_episode(pipeline, policy):
     root = pipeline["root"]

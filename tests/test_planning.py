@@ -1068,3 +1068,21 @@ def test_policy_seed_redraws_an_episodes_pushes():
         assert s["policy_seed"] == ps and s["seed"] == r.task.seed
         first[ps] = s["log"][0]["push"]
     assert not np.allclose(first[0], first[1])
+
+
+def test_checkpoint_field_names_the_shipped_checkpoint_as_empty(tmp_path):
+    from workbench.planning.episode import DEFAULT_CHECKPOINT, checkpoint_field
+
+    assert checkpoint_field("") == "" and checkpoint_field(None) == ""
+    assert checkpoint_field(DEFAULT_CHECKPOINT) == "" and checkpoint_field(str(DEFAULT_CHECKPOINT.resolve())) == ""
+    # the shipped file of a clone that is not here (absolute paths in configs written before 2026-12-18)
+    assert checkpoint_field("/elsewhere/clone/workbench/assets/default-model.safetensors") == ""
+    other = tmp_path / "model.safetensors"
+    other.write_bytes(DEFAULT_CHECKPOINT.read_bytes())
+    assert checkpoint_field(other) == str(other)  # a copy elsewhere is a checkpoint of its own
+    # a real file that happens to sit under such a path is kept
+    mine = tmp_path / "workbench" / "assets" / "default-model.safetensors"
+    mine.parent.mkdir(parents=True)
+    mine.write_bytes(b"x")
+    assert checkpoint_field(mine) == str(mine)
+    assert checkpoint_field("results/models/none.safetensors") == "results/models/none.safetensors"

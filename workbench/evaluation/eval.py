@@ -144,6 +144,7 @@ def _rewrite_trials(path: Path, records: list[dict]) -> None:
 
 def _signature(recipe) -> dict:
     """The parts of a recipe that change what a trial does (not where it is written or how fast)."""
+    from workbench.planning.episode import checkpoint_field
     from workbench.sim.tasks import num_target_regions
 
     d = recipe_to_dict(recipe)
@@ -158,7 +159,8 @@ def _signature(recipe) -> dict:
         "splat": _splat_signature(d),
         # the baselines do not plan: their trials do not depend on [plan]
         "plan": d["plan"] if d["episode"]["policy"] in PLANNING_POLICIES else None,
-        "episode": {k: v for k, v in d["episode"].items() if k != "summary"},
+        "episode": {k: (checkpoint_field(v) if k == "checkpoint" else v)
+                    for k, v in d["episode"].items() if k != "summary"},
         "eval": {"seed_offset": d["eval"]["seed_offset"]},
     }
 
@@ -324,8 +326,9 @@ def _resolve_checkpoint(checkpoint, policy: str, sim) -> tuple[str, str | None, 
     if policy not in MODEL_POLICIES:
         return "", None, {}
     from workbench.dynamics.train import load_checkpoint
-    from workbench.planning.episode import DEFAULT_CHECKPOINT, checkpoint_id
+    from workbench.planning.episode import DEFAULT_CHECKPOINT, checkpoint_field, checkpoint_id
 
+    checkpoint = checkpoint_field(checkpoint)  # '' for the shipped one: config.toml runs from any clone
     ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
     if not ckpt.exists():
         what = "the checkpoint shipped with the package" if not checkpoint else "checkpoint"
@@ -333,7 +336,7 @@ def _resolve_checkpoint(checkpoint, policy: str, sim) -> tuple[str, str | None, 
     _, meta = load_checkpoint(ckpt)
     # the id every trial record carries (run_episode): name + hash of the weights, so that a
     # --resume with re-trained weights under the same name is refused
-    return str(ckpt), checkpoint_id(ckpt), dict(meta.get("model_config") or {})
+    return checkpoint, checkpoint_id(ckpt), dict(meta.get("model_config") or {})
 
 
 def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials: int | None = None,

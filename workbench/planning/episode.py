@@ -29,7 +29,22 @@ if TYPE_CHECKING:
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 DEFAULT_CHECKPOINT = ASSETS / "default-model.safetensors"
+SHIPPED_PARTS = ("workbench", "assets", "default-model.safetensors")
 MOVED_DISTANCE = 0.001  # m: a particle moved by a push (settling jitter of an untouched pile is ~0.3 mm)
+
+
+def checkpoint_field(checkpoint) -> str:
+    """The ``episode.checkpoint`` value that names ``checkpoint``: '' for the checkpoint shipped with
+    the package, else the path as given. A path to the shipped file of this checkout is '' too, and so
+    is one to the shipped file of a checkout that is not here (configs written before 2026-12-18
+    recorded the absolute path of theirs): a saved ``config.toml`` then runs, and resumes, from any
+    clone. (An evaluation's resume still compares the weights' hash with its trials'.)"""
+    if not checkpoint:
+        return ""
+    p = Path(checkpoint)
+    if p.exists():
+        return "" if p.resolve() == DEFAULT_CHECKPOINT.resolve() else str(checkpoint)
+    return "" if p.parts[-3:] == SHIPPED_PARTS else str(checkpoint)
 
 
 def checkpoint_id(path: Path) -> str:
@@ -145,6 +160,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         model = SweepDynamics.for_sim(sim)
         ckpt_id = model.describe()
     elif policy in MODEL_POLICIES:
+        checkpoint = checkpoint_field(checkpoint)
         ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not ckpt.is_file():
             raise DataError(f"the checkpoint shipped with the package is missing: {ckpt}")
