@@ -15,6 +15,11 @@ it prints
   (:func:`workbench.sim.tasks.oracle_score`) is kept, up to ``--finish-steps`` steps. It knows the
   ring's geometry, so it is an existence proof that the end state can be finished with this pusher,
   not a policy;
+* with ``--pushes`` (instead of the finisher): where the hole's cubes come from. Every logged push
+  of the trials, by whether the blade is put down over the hole and by how close its front comes to
+  the ring's centre at the end of the push (the blade's nearest point, minus the inner radius:
+  < 0 = it stops short of the hole), with the cubes it carried into / out of the hole and beyond
+  the band. ``--all`` takes every ring trial, solved or not;
 * with ``--rank``, at the end state: how the planner ranks the finisher's first-step candidates. The
   model's predicted cost (without the landing penalty), the planner's own cost on a fit of each
   candidate's true outcome, and the true score; Spearman rank correlations between them, and how many
@@ -73,6 +78,50 @@ def finisher_candidates(pos, centre, r_in, r_out, sim) -> np.ndarray:
     return np.asarray(cands).reshape(-1, 4)
 
 
+def blade_depth(point, direction, centre, r_in, length) -> float:
+    """How far the blade (a segment of ``length`` through ``point``, perpendicular to ``direction``)
+    reaches into the hole: inner radius minus the segment's distance to the centre (> 0: over it)."""
+    d = np.asarray(direction, dtype=np.float64)
+    n = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-12)
+    w = np.clip((centre - point) @ n, -length / 2, length / 2)
+    return float(r_in - np.linalg.norm(point + w * n - centre))
+
+
+PUSH_BINS = (-np.inf, -0.03, -0.02, -0.01, 0.0, 0.01, 0.02, np.inf)
+
+
+def push_table(rows: list[dict]) -> str:
+    """Per (blade put down over the hole?, end depth bin): pushes, cubes into / out of the hole and
+    beyond the band."""
+    out = ["put down | front at the end, vs the hole's edge | pushes | hole +in -out | beyond +in -out"]
+    for over in (False, True):
+        for lo, hi in zip(PUSH_BINS[:-1], PUSH_BINS[1:]):
+            sel = [r for r in rows if r["over"] == over and lo <= r["depth"] < hi]
+            if not sel:
+                continue
+            span = (f"< {hi * 100:+.0f} cm" if lo == -np.inf else f">= {lo * 100:+.0f} cm" if hi == np.inf
+                    else f"{lo * 100:+.0f} to {hi * 100:+.0f} cm")
+            tot = lambda k, sign: sum(max(sign * r[k], 0) for r in sel)  # noqa: E731
+            out.append(f"{'over the hole' if over else 'clear of it':>13} | {span:>16} | {len(sel):6d} | "
+                       f"+{tot('dh', 1):3d} -{tot('dh', -1):3d} | +{tot('db', 1):3d} -{tot('db', -1):3d}")
+    return "\n".join(out)
+
+
+def push_rows(trial: dict, task, trace: list[tuple[int, int]], length: float) -> list[dict]:
+    """One row per logged push: put down over the hole, end depth, change of the hole / beyond counts."""
+    centre, r_in, r_out = ring_of(task)
+    prev = counts(task.init_positions, centre, r_in, r_out)
+    rows = []
+    for e, now in zip(trial["log"], trace):
+        u = np.asarray(e["push"], dtype=np.float64)
+        d = u[2:] - u[:2]
+        rows.append({"over": blade_depth(u[:2], d, centre, r_in, length) > 0,
+                     "depth": blade_depth(u[2:], d, centre, r_in, length),
+                     "dh": now[0] - prev[0], "db": now[1] - prev[1]})
+        prev = now
+    return rows
+
+
 def spearman(a, b) -> float:
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
@@ -128,12 +177,29 @@ def main() -> None:
     ap.add_argument("--finish-steps", type=int, default=6)
     ap.add_argument("--rank", action="store_true", help="also rank the finisher's first candidates by the model")
     ap.add_argument("--checkpoint", default=None, help="the model for --rank (default: the shipped one)")
+    ap.add_argument("--pushes", action="store_true", help="only the table of where the hole's cubes come from")
+    ap.add_argument("--all", action="store_true", help="every ring trial, solved or not (default: the failed ones)")
     args = ap.parse_args()
     trials = [json.loads(x) for x in (args.results / "trials.jsonl").read_text().splitlines() if x.strip()]
     if args.seeds:
         picked = [t for t in trials if t["seed"] in set(args.seeds)]
     else:
-        picked = [t for t in trials if t.get("regions") == ["ring"] and not t["success"] and "error" not in t]
+        picked = [t for t in trials if t.get("regions") == ["ring"] and (args.all or not t["success"])
+                  and "error" not in t]
+    if args.pushes:
+        rows = []
+        for t in picked:
+            r = load_recipe(args.results / "config.toml")
+            r.task.seed = t["seed"]
+            trace = []
+            scene, task = replay(r, t, lambda sc, tk: trace.append(counts(sc.particle_states()[0], *ring_of(tk))))
+            scene.close()
+            rows += push_rows(t, task, trace, r.sim.pusher_length)
+            print(f"seed {t['seed']} ({'solved' if t['success'] else 'failed'}): hole / beyond "
+                  f"{'/'.join(map(str, counts(task.init_positions, *ring_of(task))))} at the start, then "
+                  + " ".join(f"{h}/{b}" for h, b in trace), flush=True)
+        print(f"{len(picked)} ring trials, {len(rows)} pushes:\n{push_table(rows)}")
+        return
     model = None
     if args.rank:
         model, _ = load_checkpoint(Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT)

@@ -10,6 +10,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCH_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -95,3 +96,21 @@ def test_bench_paired_counts_the_seeds_each_row_solved_alone(tmp_path, monkeypat
     monkeypatch.setattr(sys, "argv", ["bench_paired.py", str(tmp_path / "a"), str(tmp_path / "b")])
     m.main()
     assert "only A 2, only B 1" in capsys.readouterr().out
+
+
+def test_bench_ring_blade_depth_and_push_table():
+    """bench_ring --pushes: how far the blade reaches into the hole, and the table it sums up."""
+    ring = _load(BENCH_DIR / "bench_ring.py")
+    c, r_in, L = np.zeros(2), 0.045, 0.10
+    # a blade across the centre reaches r_in into the hole; one stopped 6 cm out along x is 1.5 cm short
+    assert ring.blade_depth(np.zeros(2), [1.0, 0.0], c, r_in, L) == pytest.approx(0.045)
+    assert ring.blade_depth(np.array([0.06, 0.0]), [1.0, 0.0], c, r_in, L) == pytest.approx(-0.015)
+    # pushed along the blade's own line's normal, offset 8 cm sideways: its end (5 cm from its middle) is nearest
+    assert ring.blade_depth(np.array([0.0, 0.08]), [0.0, 1.0], c, r_in, L) == pytest.approx(r_in - 0.08)
+    assert ring.blade_depth(np.array([0.08, 0.0]), [0.0, 1.0], c, r_in, L) == pytest.approx(r_in - 0.03)
+    rows = [{"over": False, "depth": -0.025, "dh": 3, "db": -4}, {"over": False, "depth": -0.021, "dh": -1, "db": 0},
+            {"over": True, "depth": 0.005, "dh": -5, "db": 2}]
+    table = ring.push_table(rows).splitlines()
+    assert len(table) == 3
+    assert "-3 to -2 cm" in table[1] and "|      2 |" in table[1] and "+  3 -  1" in table[1] and "+  0 -  4" in table[1]
+    assert table[2].strip().startswith("over the hole") and "+  0 -  5" in table[2] and "+  2 -  0" in table[2]
