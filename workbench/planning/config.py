@@ -122,6 +122,14 @@ class PlanConfig:
                                      "each Gaussian then visits ~2.5x fewer grid points")
     leak_level: float = spec(0.05, gt=0.0, lt=1.0, help="fraction of the target's sharp peak density below which "
                              "a leak-grid point is outside the target")
+    hole_weight: float = spec(0.0, ge=0.0, help="> 0: charge material in the target's holes (its outside points on "
+                              "the leak grid that no path of outside points joins to the grid's edge: a ring's "
+                              "hole) this much more, as the leak term charges material outside, on top of it: a "
+                              "one-push planner otherwise trades cubes carried into a hole, which the blade can "
+                              "hardly reach again, for cubes brought in from beyond. 0 = off; no effect on "
+                              "targets without a hole")
+    hole_seal: float = spec(0.01, ge=0.0, help="the target's support is closed by a box of this half-width (m) "
+                            "before its holes are found, so a hole is not lost through a narrow break in the band")
 
     candidate_groups: int = spec(
         2, ge=1, le=64, help="the K candidates are optimised as this many independent batches (K split evenly), "

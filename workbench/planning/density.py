@@ -543,6 +543,36 @@ def grid_box_mean(values: torch.Tensor, field: "GridDensityField", width: float)
     return out[:, 0].permute(1, 2, 0).reshape(-1)
 
 
+def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float, seal: float = 0.0) -> torch.Tensor:
+    """(M,) bool: the target's holes on the full grid ``field`` -- grid columns outside its support
+    (:func:`outside_mask` at every height) that no chain of such columns joins to the grid's edge
+    (8-connected flood fill from the edge). ``seal`` > 0 first closes the support (dilation, then
+    erosion) by a box of that half-width, so a narrow break does not open a hole to the outside."""
+    inside = (~outside_mask(d_target, level)).reshape(field.nx, field.ny, field.nz).any(-1).to(torch.float64)
+    if seal > 0:
+        cols = _Cols(field)
+        inside = (grid_box_mean((grid_box_mean(inside.reshape(-1), cols, 2 * seal) > 1e-9).to(torch.float64),
+                                cols, 2 * seal) > 1 - 1e-9).reshape(field.nx, field.ny).to(torch.float64)
+    free = inside < 0.5  # (nx, ny) columns outside the support
+    reach = torch.zeros_like(free)
+    reach[0, :], reach[-1, :], reach[:, 0], reach[:, -1] = free[0, :], free[-1, :], free[:, 0], free[:, -1]
+    while True:
+        grown = torch.nn.functional.max_pool2d(reach[None, None].to(torch.float64), 3, stride=1, padding=1)[0, 0] > 0
+        grown &= free
+        if torch.equal(grown, reach):
+            break
+        reach = grown
+    hole = free & ~reach
+    return hole[..., None].expand(field.nx, field.ny, field.nz).reshape(-1)
+
+
+class _Cols:
+    """The columns of a full grid as a one-height grid (for :func:`grid_box_mean`)."""
+
+    def __init__(self, field: "GridDensityField"):
+        self.nx, self.ny, self.nz, self.hx, self.hy, self.col_map = field.nx, field.ny, 1, field.hx, field.hy, None
+
+
 def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: str = "mass",
               mass0: torch.Tensor | float | None = None, cap: torch.Tensor | None = None) -> torch.Tensor:
     """Material outside the target: at the points where the target's density is below ``level``

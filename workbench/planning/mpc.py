@@ -48,7 +48,7 @@ import torch
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
 from workbench.planning.density import (Bounds, GridDensityField, balance_cost, density_cost, grid_box_mean,
-                                       leak_cost, outside_weights, target_cells)
+                                       leak_cost, outside_weights, target_cells, target_holes)
 from workbench.threads import cpu_share, torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
@@ -236,7 +236,7 @@ class GradientMPC:
                                                 cutoff_sigmas=c.coarse_cutoff_sigmas)
         self.leak = None
         self._target_cache: dict[str, tuple[torch.Tensor, object]] = {}  # slot -> (target density, derived)
-        if c.leak_weight > 0:
+        if c.leak_weight > 0 or c.hole_weight > 0:
             self.leak = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
                                               min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
 
@@ -295,8 +295,14 @@ class GradientMPC:
             ref = tl ** 2 if c.leak_kind == "squared" else tl
             ratio = e_fine / max(float(ref.mean()), 1e-30)
             cap = self._leak_cap(tl) if c.leak_kind == "capped" else None
-            cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level,
-                                                            c.leak_kind, mass0, cap)
+            if c.leak_weight > 0:
+                cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level,
+                                                                c.leak_kind, mass0, cap)
+            if c.hole_weight > 0:  # material in the target's holes, in the units of the mass leak form
+                hole = self._per_target("holes", tl, lambda t: target_holes(t, self.leak, c.leak_level, c.hole_seal))
+                if bool(hole.any()):
+                    r_mass = e_fine / max(float(tl.mean()), 1e-30)
+                    cost = cost + c.hole_weight * r_mass * (d[..., at: at + self.leak.M] * hole.to(d.dtype)).mean(-1)
         return cost
 
     def _per_target(self, slot: str, t: torch.Tensor, make):
