@@ -1086,3 +1086,52 @@ def test_checkpoint_field_names_the_shipped_checkpoint_as_empty(tmp_path):
     mine.write_bytes(b"x")
     assert checkpoint_field(mine) == str(mine)
     assert checkpoint_field("results/models/none.safetensors") == "results/models/none.safetensors"
+
+
+def _ring_of_points(centre=(0.5, 0.0), radii=(0.05, 0.06, 0.07), arc=0.012, dtype=torch.float64) -> Gaussians:
+    """Small isotropic Gaussians on three circles of a ring's band (4.5-7.5 cm), ~1.2 cm apart."""
+    pts = []
+    for r in radii:
+        n = int(round(2 * math.pi * r / arc))
+        pts += [(centre[0] + r * math.cos(2 * math.pi * k / n), centre[1] + r * math.sin(2 * math.pi * k / n), 0.005)
+                for k in range(n)]
+    n = len(pts)
+    return Gaussians(torch.tensor(pts, dtype=dtype), torch.tensor([[1.0, 0, 0, 0]] * n, dtype=dtype),
+                     torch.full((n, 3), 0.003, dtype=dtype), torch.full((n,), 0.9, dtype=dtype),
+                     torch.full((n, 3), 0.5, dtype=dtype))
+
+
+def test_target_holes_find_a_rings_hole_and_nothing_in_a_disc():
+    from workbench.planning.density import target_holes
+
+    m = GradientMPC(SweepDynamics(), PlanConfig(hole_weight=1.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    f = m.leak
+    r = (f.points64[:, :2] - torch.tensor([0.5, 0.0], dtype=torch.float64)).norm(dim=1)
+    holes = target_holes(m.leak(_ring_of_points())[0], f, m.cfg.leak_level, m.cfg.hole_seal)
+    assert bool(holes[r < 0.03].all()) and not bool(holes[r > 0.045].any())  # the hole, nothing of the band or beyond
+    assert not bool(target_holes(m.leak(pile(60, radius=0.04, dtype=torch.float64))[0], f, 0.05, 0.01).any())
+    # a break in the band wider than the seal opens the hole to the outside; a narrow one is sealed
+    ring = _ring_of_points()
+    ang = torch.atan2(ring.means[:, 1], ring.means[:, 0] - 0.5).abs()
+    for half_gap, has_hole in ((0.004, True), (0.05, False)):
+        keep = ang > half_gap / 0.06
+        cut = ring.index(keep)
+        got = target_holes(m.leak(cut)[0], f, m.cfg.leak_level, m.cfg.hole_seal)
+        assert bool(got[r < 0.03].all()) == has_hole, half_gap
+
+
+def test_hole_term_charges_material_in_the_hole_only():
+    """hole_weight: a Gaussian moved from the band into the ring's hole costs more than without the
+    term; one moved beyond the band costs the same either way; the target itself costs the same."""
+    zt = _ring_of_points()
+    into, beyond = zt.means.clone(), zt.means.clone()
+    into[0, :2] = torch.tensor([0.51, 0.0], dtype=torch.float64)  # 1 cm from the centre
+    beyond[0, :2] = torch.tensor([0.60, 0.0], dtype=torch.float64)  # 10 cm out, the band ends at 7.5
+    costs = {}
+    for w in (0.0, 2.0):
+        m = GradientMPC(SweepDynamics(), PlanConfig(hole_weight=w, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+        d_t = m.density(zt)[0]
+        costs[w] = [float(m.cost(zt.replace(means=x), d_t)[0]) for x in (zt.means, into, beyond)]
+    assert costs[2.0][0] == pytest.approx(costs[0.0][0], abs=1e-12)
+    assert costs[2.0][1] > costs[0.0][1] + 0.5 * (costs[0.0][1] - costs[0.0][0])
+    assert costs[2.0][2] == pytest.approx(costs[0.0][2], rel=1e-9)

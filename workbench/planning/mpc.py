@@ -298,11 +298,13 @@ class GradientMPC:
             if c.leak_weight > 0:
                 cost = cost + c.leak_weight * ratio * leak_cost(d[..., at: at + self.leak.M], tl, c.leak_level,
                                                                 c.leak_kind, mass0, cap)
-            if c.hole_weight > 0:  # material in the target's holes, in the units of the mass leak form
+            if c.hole_weight > 0:  # material in the target's holes beyond the target's own fringe there,
+                # in the units of the mass leak form (zero for the target itself)
                 hole = self._per_target("holes", tl, lambda t: target_holes(t, self.leak, c.leak_level, c.hole_seal))
                 if bool(hole.any()):
                     r_mass = e_fine / max(float(tl.mean()), 1e-30)
-                    cost = cost + c.hole_weight * r_mass * (d[..., at: at + self.leak.M] * hole.to(d.dtype)).mean(-1)
+                    extra = (d[..., at: at + self.leak.M] - tl).clamp_min(0.0) * hole.to(d.dtype)
+                    cost = cost + c.hole_weight * r_mass * extra.mean(-1)
         return cost
 
     def _per_target(self, slot: str, t: torch.Tensor, make):
