@@ -19,7 +19,12 @@ it prints
   of the trials, by whether the blade is put down over the hole and by how close its front comes to
   the ring's centre at the end of the push (the blade's nearest point, minus the inner radius:
   < 0 = it stops short of the hole), with the cubes it carried into / out of the hole and beyond
-  the band. ``--all`` takes every ring trial, solved or not;
+  the band. ``--all`` takes every ring trial, solved or not. With ``--predict`` too, the episode's
+  chain of fits is repeated and every push is also predicted by the model (``--checkpoint``) from
+  the fit it was planned on: the Gaussian mass (opacity-weighted count, scaled to 50 cubes) the model
+  puts into the hole against what the next fit shows, and how often the planner's logged predicted
+  and observed costs fell for the pushes that filled the hole -- whether the model misses those
+  cubes, or the cost accepts them;
 * with ``--rank``, at the end state: how the planner ranks the finisher's first-step candidates. The
   model's predicted cost (without the landing penalty), the planner's own cost on a fit of each
   candidate's true outcome, and the true score; Spearman rank correlations between them, and how many
@@ -44,12 +49,13 @@ from bench_endgame import replay  # noqa: E402
 
 from workbench.dynamics.dataset import carried_targets  # noqa: E402
 from workbench.dynamics.train import load_checkpoint  # noqa: E402
-from workbench.perception.fitting import fit_frame  # noqa: E402
+from workbench.perception.fitting import fit_frame, warm_start  # noqa: E402
 from workbench.perception.gaussians import Gaussians  # noqa: E402
 from workbench.planning.episode import DEFAULT_CHECKPOINT, clip_push, oracle_select  # noqa: E402
 from workbench.planning.mpc import GradientMPC  # noqa: E402
 from workbench.recipe import load_recipe  # noqa: E402
-from workbench.sim.tasks import oracle_score, task_metrics  # noqa: E402
+from workbench.sim.scene import Scene  # noqa: E402
+from workbench.sim.tasks import make_task, oracle_score, task_metrics  # noqa: E402
 
 
 def ring_of(task):
@@ -122,6 +128,61 @@ def push_rows(trial: dict, task, trace: list[tuple[int, int]], length: float) ->
     return rows
 
 
+def hole_predictions(recipe, trial: dict, model) -> list[dict]:
+    """Replay ``trial`` with the episode's chain of fits (cold on frame 0, then warm-started); per
+    push: true hole counts before / after, hole mass of the fit it was planned on, of the model's
+    prediction and of the next fit, and the logged costs."""
+    sim = recipe.sim
+    with Scene(sim, recipe.cameras) as scene:
+        task = make_task(scene, recipe.task, trial["seed"])
+        centre, r_in, r_out = ring_of(task)
+        pl = GradientMPC.for_sim(model, recipe.plan.for_regions(1), sim)
+        bg = scene.render_background()
+
+        def fit(obs, frame, prev):
+            return fit_frame(obs.rgb, obs.depth, scene.cameras, recipe.splat, sim.workspace,
+                             background=(bg.rgb, bg.depth), init=warm_start(recipe.splat, frame, prev))[0]
+
+        def hole_mass(z) -> float:
+            xy = z.means.detach()[:, :2].double().numpy()
+            o = z.opacities.detach().double().numpy().reshape(-1)
+            inside = np.linalg.norm(xy - centre, axis=1) < r_in
+            return float((o * inside).sum() / max(o.sum(), 1e-9) * sim.num_particles)
+
+        z = fit(scene.render(), 0, None)
+        h0 = counts(scene.particle_states()[0], centre, r_in, r_out)[0]
+        rows = []
+        for i, e in enumerate(trial["log"]):
+            u = np.asarray(e["push"], dtype=np.float64)
+            with torch.no_grad():
+                zp = pl.step(z.repeat(1), torch.tensor(u[None], dtype=z.means.dtype))
+            scene.push(u)
+            z1 = fit(scene.render(), i + 1, z)
+            h1 = counts(scene.particle_states()[0], centre, r_in, r_out)[0]
+            rows.append({"true": h1 - h0, "pred": hole_mass(zp) - hole_mass(z), "seen": hole_mass(z1) - hole_mass(z),
+                         "cost_before": e["cost_before"], "predicted": e["predicted_cost"], "after": e["cost_after"]})
+            z, h0 = z1, h1
+    return rows
+
+
+def prediction_table(rows: list[dict]) -> str:
+    out = []
+    for name, sel in (("into the hole", [r for r in rows if r["true"] > 0]),
+                      ("out of the hole", [r for r in rows if r["true"] < 0]),
+                      ("no change", [r for r in rows if r["true"] == 0])):
+        if sel:
+            out.append(f"{name}: {len(sel)} pushes, cubes {sum(r['true'] for r in sel):+d}; Gaussian mass predicted "
+                       f"{sum(r['pred'] for r in sel):+.0f}, next fit {sum(r['seen'] for r in sel):+.0f}; predicted "
+                       f"cost below the cost before on {sum(r['predicted'] < r['cost_before'] for r in sel)}, "
+                       f"observed on {sum(r['after'] < r['cost_before'] for r in sel)}")
+    a = np.array([r["pred"] for r in rows])
+    b = np.array([r["seen"] for r in rows])
+    if len(rows) > 2 and a.std() > 0 and b.std() > 0:
+        out.append(f"all {len(rows)} pushes: correlation of the predicted and the next fit's change of the hole's "
+                   f"mass {np.corrcoef(a, b)[0, 1]:+.2f}")
+    return "\n".join(out)
+
+
 def spearman(a, b) -> float:
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     return float(np.corrcoef(ra, rb)[0, 1])
@@ -179,6 +240,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="the model for --rank (default: the shipped one)")
     ap.add_argument("--pushes", action="store_true", help="only the table of where the hole's cubes come from")
     ap.add_argument("--all", action="store_true", help="every ring trial, solved or not (default: the failed ones)")
+    ap.add_argument("--predict", action="store_true", help="with --pushes: also the model's prediction of the "
+                    "hole's mass for every push, from the episode's own fits (slow: re-fits every frame)")
     args = ap.parse_args()
     trials = [json.loads(x) for x in (args.results / "trials.jsonl").read_text().splitlines() if x.strip()]
     if args.seeds:
@@ -199,6 +262,18 @@ def main() -> None:
                   f"{'/'.join(map(str, counts(task.init_positions, *ring_of(task))))} at the start, then "
                   + " ".join(f"{h}/{b}" for h, b in trace), flush=True)
         print(f"{len(picked)} ring trials, {len(rows)} pushes:\n{push_table(rows)}")
+        if args.predict:
+            model, _ = load_checkpoint(Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT)
+            model.eval()
+            pred = []
+            for t in picked:
+                r = load_recipe(args.results / "config.toml")
+                r.task.seed = t["seed"]
+                pred += hole_predictions(r, t, model)
+                print(f"seed {t['seed']}: hole cubes (true change / predicted / next fit) "
+                      + " ".join(f"{x['true']:+d}/{x['pred']:+.0f}/{x['seen']:+.0f}" for x in pred[-len(t['log']):]),
+                      flush=True)
+            print(prediction_table(pred))
         return
     model = None
     if args.rank:
