@@ -128,10 +128,11 @@ def push_rows(trial: dict, task, trace: list[tuple[int, int]], length: float) ->
     return rows
 
 
-def hole_predictions(recipe, trial: dict, model) -> list[dict]:
-    """Replay ``trial`` with the episode's chain of fits (cold on frame 0, then warm-started); per
-    push: true hole counts before / after, hole mass of the fit it was planned on, of the model's
-    prediction and of the next fit, and the logged costs."""
+def hole_predictions(recipe, trial: dict, model):
+    """Replay ``trial`` with the episode's chain of fits (cold on frame 0, then warm-started), as
+    :func:`replay` does; per push: the change of the true hole count, of the hole's mass in the
+    model's prediction and in the next fit (both from the fit it was planned on), and the logged
+    costs. Returns (rows, the hole / beyond counts after every push, the task)."""
     sim = recipe.sim
     with Scene(sim, recipe.cameras) as scene:
         task = make_task(scene, recipe.task, trial["seed"])
@@ -151,18 +152,19 @@ def hole_predictions(recipe, trial: dict, model) -> list[dict]:
 
         z = fit(scene.render(), 0, None)
         h0 = counts(scene.particle_states()[0], centre, r_in, r_out)[0]
-        rows = []
+        rows, trace = [], []
         for i, e in enumerate(trial["log"]):
             u = np.asarray(e["push"], dtype=np.float64)
             with torch.no_grad():
                 zp = pl.step(z.repeat(1), torch.tensor(u[None], dtype=z.means.dtype))
             scene.push(u)
             z1 = fit(scene.render(), i + 1, z)
-            h1 = counts(scene.particle_states()[0], centre, r_in, r_out)[0]
+            trace.append(counts(scene.particle_states()[0], centre, r_in, r_out))
+            h1 = trace[-1][0]
             rows.append({"true": h1 - h0, "pred": hole_mass(zp) - hole_mass(z), "seen": hole_mass(z1) - hole_mass(z),
                          "cost_before": e["cost_before"], "predicted": e["predicted_cost"], "after": e["cost_after"]})
             z, h0 = z1, h1
-    return rows
+    return rows, trace, task
 
 
 def prediction_table(rows: list[dict]) -> str:
@@ -250,29 +252,30 @@ def main() -> None:
         picked = [t for t in trials if t.get("regions") == ["ring"] and (args.all or not t["success"])
                   and "error" not in t]
     if args.pushes:
-        rows = []
+        model = None
+        if args.predict:
+            model, _ = load_checkpoint(Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT)
+            model.eval()
+        rows, pred = [], []
         for t in picked:
             r = load_recipe(args.results / "config.toml")
             r.task.seed = t["seed"]
-            trace = []
-            scene, task = replay(r, t, lambda sc, tk: trace.append(counts(sc.particle_states()[0], *ring_of(tk))))
-            scene.close()
+            if model is not None:  # one replay, with the episode's fits, gives the trace too
+                p, trace, task = hole_predictions(r, t, model)
+                pred += p
+            else:
+                trace = []
+                scene, task = replay(r, t, lambda sc, tk: trace.append(counts(sc.particle_states()[0], *ring_of(tk))))
+                scene.close()
             rows += push_rows(t, task, trace, r.sim.pusher_length)
             print(f"seed {t['seed']} ({'solved' if t['success'] else 'failed'}): hole / beyond "
                   f"{'/'.join(map(str, counts(task.init_positions, *ring_of(task))))} at the start, then "
                   + " ".join(f"{h}/{b}" for h, b in trace), flush=True)
+            if model is not None:
+                print(f"  hole cubes (true change / predicted / next fit) "
+                      + " ".join(f"{x['true']:+d}/{x['pred']:+.0f}/{x['seen']:+.0f}" for x in p), flush=True)
         print(f"{len(picked)} ring trials, {len(rows)} pushes:\n{push_table(rows)}")
-        if args.predict:
-            model, _ = load_checkpoint(Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT)
-            model.eval()
-            pred = []
-            for t in picked:
-                r = load_recipe(args.results / "config.toml")
-                r.task.seed = t["seed"]
-                pred += hole_predictions(r, t, model)
-                print(f"seed {t['seed']}: hole cubes (true change / predicted / next fit) "
-                      + " ".join(f"{x['true']:+d}/{x['pred']:+.0f}/{x['seen']:+.0f}" for x in pred[-len(t['log']):]),
-                      flush=True)
+        if pred:
             print(prediction_table(pred))
         return
     model = None
