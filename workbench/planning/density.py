@@ -535,12 +535,17 @@ def grid_box_mean(values: torch.Tensor, field: "GridDensityField", width: float)
     around each point, at each height (the box is cut at the grid's edges). (M,) -> (M,)."""
     if field.col_map is not None:
         raise ValueError("grid_box_mean needs a full grid (no keep mask)")
-    v = values.reshape(field.nx, field.ny, field.nz).permute(2, 0, 1)[:, None]  # (nz, 1, nx, ny)
-    kx = 2 * int(round(0.5 * width / field.hx)) + 1
-    ky = 2 * int(round(0.5 * width / field.hy)) + 1
-    out = torch.nn.functional.avg_pool2d(v, (kx, ky), stride=1, padding=(kx // 2, ky // 2),
-                                         count_include_pad=False)
-    return out[:, 0].permute(1, 2, 0).reshape(-1)
+    v = values.reshape(field.nx, field.ny, field.nz).permute(2, 0, 1)  # (nz, nx, ny)
+    return _box_mean(v, field.hx, field.hy, width).permute(1, 2, 0).reshape(-1)
+
+
+def _box_mean(v: torch.Tensor, hx: float, hy: float, width: float) -> torch.Tensor:
+    """(B, nx, ny) maps of pitch hx x hy averaged over a ``width`` box of 2 round(width / 2h) + 1
+    cells around each cell (cut at the edges)."""
+    kx = 2 * int(round(0.5 * width / hx)) + 1
+    ky = 2 * int(round(0.5 * width / hy)) + 1
+    return torch.nn.functional.avg_pool2d(v[:, None], (kx, ky), stride=1, padding=(kx // 2, ky // 2),
+                                          count_include_pad=False)[:, 0]
 
 
 def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float, seal: float = 0.0) -> torch.Tensor:
@@ -550,9 +555,8 @@ def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float
     erosion) by a box of that half-width, so a narrow break does not open a hole to the outside."""
     inside = (~outside_mask(d_target, level)).reshape(field.nx, field.ny, field.nz).any(-1).to(torch.float64)
     if seal > 0:
-        cols = _Cols(field)
-        inside = (grid_box_mean((grid_box_mean(inside.reshape(-1), cols, 2 * seal) > 1e-9).to(torch.float64),
-                                cols, 2 * seal) > 1 - 1e-9).reshape(field.nx, field.ny).to(torch.float64)
+        box = lambda a: _box_mean(a[None], field.hx, field.hy, 2 * seal)[0]  # noqa: E731
+        inside = (box((box(inside) > 1e-9).to(torch.float64)) > 1 - 1e-9).to(torch.float64)
     free = inside < 0.5  # (nx, ny) columns outside the support
     reach = torch.zeros_like(free)
     reach[0, :], reach[-1, :], reach[:, 0], reach[:, -1] = free[0, :], free[-1, :], free[:, 0], free[:, -1]
@@ -564,13 +568,6 @@ def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float
         reach = grown
     hole = free & ~reach
     return hole[..., None].expand(field.nx, field.ny, field.nz).reshape(-1)
-
-
-class _Cols:
-    """The columns of a full grid as a one-height grid (for :func:`grid_box_mean`)."""
-
-    def __init__(self, field: "GridDensityField"):
-        self.nx, self.ny, self.nz, self.hx, self.hy, self.col_map = field.nx, field.ny, 1, field.hx, field.hy, None
 
 
 def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: str = "mass",
