@@ -98,6 +98,7 @@ def test_episode_smoke(pipeline):
     assert all((e["moved_count"] == 0) == (e["moved_max"] <= 0.001) for e in s["log"])
     assert s["pushes_moving_nothing"] == sum(e["moved_count"] == 0 for e in s["log"])
     assert s["regions"] == ["target_a", "target_b"] and len(s["region_fractions"]) == 2
+    assert s["target_hole"] is False  # two discs: the hole term and hole-only nudges stay idle
     assert all(len(e["region_fractions"]) == 2 for e in s["log"])  # how the split went, push by push
     # every particle left outside is listed (none when all are in), farthest from the target first
     assert len(s["outside"]) == round((1 - s["fraction_in_target"]) * 12)

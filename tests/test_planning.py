@@ -1120,6 +1120,26 @@ def test_target_holes_find_a_rings_hole_and_nothing_in_a_disc():
         assert bool(got[r < 0.03].all()) == has_hole, half_gap
 
 
+def test_nudge_where_holes_draws_nudges_only_for_a_target_with_a_hole():
+    """init_nudge_where = 'holes': a disc target draws exactly the samples of init_nudge = 0 (same kinds,
+    same pushes from the same generator), a ring target draws the nudge share; the check works on a
+    planner without a leak field and leaves its cost's fields alone."""
+    disc, ring = pile(60, radius=0.04, dtype=torch.float64), _ring_of_points()
+    z0 = pile(60, centre=(0.45, 0.05), radius=0.03, seed=4, dtype=torch.float64)
+    base = dict(num_samples=8, init_mix=(1.0, 1.0, 1.0), coarse_scale=0.0)
+    for leak in (1.0, 0.0):
+        off = GradientMPC(SweepDynamics(), PlanConfig(**base, leak_weight=leak), BOUNDS, MAX_LEN, MIN_LEN)
+        on = GradientMPC(SweepDynamics(), PlanConfig(**base, leak_weight=leak, init_nudge=1.0,
+                                                     init_nudge_where="holes"), BOUNDS, MAX_LEN, MIN_LEN)
+        u0, k0 = off.sample_initial(z0, disc, torch.Generator().manual_seed(3))
+        u1, k1 = on.sample_initial(z0, disc, torch.Generator().manual_seed(3))
+        assert k1 == k0 and "nudge" not in k1 and torch.equal(u1, u0)
+        assert on.sample_initial(z0, ring, torch.Generator().manual_seed(3))[1].count("nudge") == 2
+        assert (on.leak is None) == (leak == 0) and on.density(z0).shape == off.density(z0).shape
+    always = GradientMPC(SweepDynamics(), PlanConfig(**base, init_nudge=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    assert always.sample_initial(z0, disc)[1].count("nudge") == 2
+
+
 def test_hole_term_charges_material_in_the_hole_only():
     """hole_weight: a Gaussian moved from the band into the ring's hole costs more than without the
     term; one moved beyond the band costs the same either way; the target itself costs the same."""

@@ -44,6 +44,10 @@ class PlanConfig:
                           "behind a stray Gaussian (farther than 5 mm from every target Gaussian), at a random "
                           "offset along its length, carrying it onto the nearest target Gaussian (the end game: "
                           "the last cubes just outside a region)")
+    init_nudge_where: Literal["always", "holes"] = spec(
+        "always", help="which targets get the nudge share: 'always', or 'holes' = only targets with a hole (see "
+                       "hole_weight; a ring), so that every other target draws exactly the samples it draws with "
+                       "init_nudge = 0")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "

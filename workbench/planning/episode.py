@@ -308,6 +308,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "state_error": metrics["state_error"],
             "region_fractions": metrics["region_fractions"],
             "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
+            # the fitted target has a hole (plan.hole_weight, plan.init_nudge_where = "holes" act on it)
+            "target_hole": planner.target_has_hole(z_target),
             "outside": outside,
             "steps": len([s for s in steps_log if "error" not in s]),
             "pushes_moving_nothing": sum(1 for s in steps_log if s.get("moved_count", 1) == 0),

@@ -300,7 +300,7 @@ class GradientMPC:
                                                                 c.leak_kind, mass0, cap)
             if c.hole_weight > 0:  # material in the target's holes beyond the target's own fringe there,
                 # in the units of the mass leak form (zero for the target itself)
-                hole = self._per_target("holes", tl, lambda t: target_holes(t, self.leak, c.leak_level, c.hole_seal))
+                hole = self._holes(tl)
                 if bool(hole.any()):
                     r_mass = e_fine / max(float(tl.mean()), 1e-30)
                     extra = (d[..., at: at + self.leak.M] - tl).clamp_min(0.0) * hole.to(d.dtype)
@@ -315,6 +315,23 @@ class GradientMPC:
         if key is None or key[0].shape != t.shape or not torch.equal(key[0], t):
             key = self._target_cache[slot] = (t.clone(), make(t))
         return key[1]
+
+    def _holes(self, d_target_leak: torch.Tensor, field=None) -> torch.Tensor:
+        """(M_leak,) bool: the target's holes on the leak grid (:func:`~workbench.planning.density.target_holes`)."""
+        c = self.cfg
+        return self._per_target("holes", d_target_leak,
+                                lambda t: target_holes(t, field or self.leak, c.leak_level, c.hole_seal))
+
+    def target_has_hole(self, z_target: Gaussians) -> bool:
+        """Whether the target has a hole on the leak grid (a grid of the leak field's settings is built
+        for this when the cost has no leak field: it must not join the cost's fields)."""
+        field = self.leak
+        if field is None:
+            c = self.cfg
+            field = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
+                                          min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
+        with torch.no_grad():
+            return bool(self._holes(field(z_target.detach())[0], field).any())
 
     def _cells(self, d_target_fine: torch.Tensor):
         """The balance term's cells of the target (:func:`~workbench.planning.density.target_cells`)."""
@@ -446,7 +463,10 @@ class GradientMPC:
         """
         c = self.cfg
         K, T = c.num_samples, c.horizon
-        counts = _split_counts(K, (*c.init_mix, c.init_rebalance, c.init_nudge))
+        nudge = c.init_nudge
+        if nudge > 0 and c.init_nudge_where == "holes" and not self.target_has_hole(z_target):
+            nudge = 0.0
+        counts = _split_counts(K, (*c.init_mix, c.init_rebalance, nudge))
         kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)]).to(z0.device)
         u = z0.means.new_zeros(K, T, 4)
         z = z0.repeat(K)
