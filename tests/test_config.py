@@ -88,6 +88,20 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
         old.write_text(tomli_w.dumps(data))
         got = load_recipe(old).plan
         assert (got.candidate_groups, got.retry_max_regions) == (1, 0) and r.plan.candidate_groups == 2
+    # schema 1-3 outputs ran without the hole term, and their nudge samples (if any) on every target
+    assert (r.plan.hole_weight, r.plan.init_nudge_where) == (2.0, "holes") and r.plan.init_nudge > 0
+    for k in ("hole_weight", "init_nudge", "init_nudge_where"):
+        del data["plan"][k]
+    for v in (1, 2, 3):
+        data["schema"] = v
+        old.write_text(tomli_w.dumps(data))
+        got = load_recipe(old).plan
+        assert (got.hole_weight, got.init_nudge, got.init_nudge_where) == (0.0, 0.0, "always")
+    data["schema"] = 3
+    data["plan"]["init_nudge"] = 0.5  # an old row with nudges: they ran on every target
+    old.write_text(tomli_w.dumps(data))
+    assert (load_recipe(old).plan.init_nudge, load_recipe(old).plan.init_nudge_where) == (0.5, "always")
+    del data["plan"]["init_nudge"]
     data["schema"] = 1
     old.write_text(tomli_w.dumps(data))
     # an explicit value in an old file is kept; a hand-written recipe (no schema) gets today's default

@@ -296,7 +296,7 @@ def test_mpc_recovers_a_known_push(toy_problem):
 
     # the hidden push starts inside the pile, which the toy model allows: no landing penalty here;
     # the paper's cost (no leak term), whose optimum is c = 0 -- with the leak term see below
-    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0, leak_weight=0.0, coarse_scale=0.0,
+    cfg = PlanConfig(num_samples=16, num_iters=20, horizon=1, landing_weight=0.0, leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0,
                      candidate_groups=1)
     mpc = GradientMPC(counted, cfg, BOUNDS, MAX_LEN, MIN_LEN)
     r = mpc.plan(z0, zt, torch.Generator().manual_seed(0))
@@ -374,7 +374,7 @@ def test_length_penalty_charges_only_the_excess_and_shortens_long_pushes():
     long_ = torch.tensor([[[0.375, 0.0, 0.515, 0.0]]], dtype=torch.float64)  # 14 cm
     with torch.no_grad():
         zt = dyn(z0, short[:, 0])
-    base = dict(landing_weight=0.0, leak_weight=0.0, coarse_scale=0.0)
+    base = dict(landing_weight=0.0, leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0)
     off = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
     on = GradientMPC(dyn, PlanConfig(length_penalty=0.2, length_free=0.08, **base), BOUNDS, MAX_LEN, MIN_LEN)
     excess = float(on.length_excess(long_[:, 0])[0])
@@ -401,8 +401,8 @@ def test_coarse_term_sees_material_far_from_the_target():
     offset = torch.tensor([0.14, 0.15, 0.0], dtype=torch.float64)
     zt = z.replace(means=z.means + offset)
     toward = offset / offset.norm()
-    fine = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    both = GradientMPC(SweepDynamics(), PlanConfig(coarse_scale=0.04, leak_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    fine = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    both = GradientMPC(SweepDynamics(), PlanConfig(coarse_scale=0.04, leak_weight=0.0, hole_weight=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     assert both.density(z).shape[-1] == fine.density(z).shape[-1] + both.coarse.M
 
     def slope(mpc):
@@ -426,8 +426,8 @@ def test_outside_weight_counts_stray_material_more():
     still cost 0, a uniform weight gives the plain mean, and a Gaussian left 6 cm outside the
     target raises the cost relative to a shape difference inside it."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
-    heavy = GradientMPC(SweepDynamics(), PlanConfig(outside_weight=3.0, leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    heavy = GradientMPC(SweepDynamics(), PlanConfig(outside_weight=3.0, leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_t = plain.density(zt)[0]
     w = outside_weights(d_t, 3.0, 0.05)
     assert set(torch.unique(w).tolist()) == {1.0, 4.0}
@@ -451,7 +451,7 @@ def test_leak_term_sees_material_just_outside_the_target():
     material of Z_0 not inside the target, so losing, lifting or spreading material outside changes
     nothing (the "squared" form rewards spreading it); leak_weight = 0 leaves the paper's cost."""
     zt = pile(60, centre=(0.5, 0.0), radius=0.03, seed=2, dtype=torch.float64)
-    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     leak = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     both = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=1.0, coarse_scale=0.04), BOUNDS, MAX_LEN, MIN_LEN)
     assert plain.leak is None and leak.density(zt).shape[-1] == plain.field.M + leak.leak.M
@@ -515,7 +515,7 @@ def test_leak_term_sees_material_just_outside_the_target():
         assert float(leak.cost(g, d_tp, mass0)[0]) == pytest.approx(c0 - fine_drop, rel=1e-6)
         assert float(leak.cost(g, d_tp)[0]) < c0 - fine_drop  # without mass0, vanishing would pay
     assert float(leak.cost(moved(0.5), d_tp, mass0)[0]) < c0
-    off = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    off = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_tp = plain.density(zt)[0]
     assert float(off.cost(moved(0.55), d_tp)[0]) == float(density_cost(plain.field(moved(0.55)), d_tp)[0])
 
@@ -662,7 +662,8 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
     z0 = Gaussians(**{k: torch.cat([getattr(zt, k), getattr(zt, k)[:1]]) for k in
                       ("means", "quats", "scales", "opacities", "colors")})
     z0.means = torch.cat([zt.means, stray])
-    cfg = PlanConfig(num_samples=8, init_mix=(0.0, 0.0, 0.0), init_nudge=1.0, init_jitter=0.0)
+    cfg = PlanConfig(num_samples=8, init_mix=(0.0, 0.0, 0.0), init_nudge=1.0, init_nudge_where="always",
+                     init_jitter=0.0)
     mpc = GradientMPC(SweepDynamics(), cfg, BOUNDS, MAX_LEN, MIN_LEN)
     u, kinds = mpc.sample_initial(z0, zt, torch.Generator().manual_seed(0))
     assert kinds == ["nudge"] * 8 and pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
@@ -677,7 +678,7 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
     d = end - start
     assert torch.allclose(d / d.norm(dim=1, keepdim=True), dn.expand(8, 2), atol=1e-5)
     assert torch.allclose((end - a) @ dn, ((b - a).norm() - 0.009).expand(8), atol=1e-5)
-    none = GradientMPC(SweepDynamics(), PlanConfig(num_samples=8), BOUNDS, MAX_LEN, MIN_LEN)
+    none = GradientMPC(SweepDynamics(), PlanConfig(num_samples=8, init_nudge=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     assert "nudge" not in none.sample_initial(z0, zt)[1]
 
 
@@ -757,7 +758,10 @@ def test_plan_config_fields_from_recipe_tables():
     cfg = from_dict(PlanConfig, {"num_samples": 8, "query_heights": [0.005], "init_mix": [1, 0, 0]})
     assert cfg.query_heights == (0.005,) and cfg.init_mix == (1.0, 0.0, 0.0)
     with pytest.raises(ConfigError):
-        from_dict(PlanConfig, {"init_mix": [0, 0, 0]})
+        from_dict(PlanConfig, {"init_mix": [0, 0, 0]})  # the default nudges come only on targets with a hole
+    with pytest.raises(ConfigError):
+        from_dict(PlanConfig, {"init_mix": [0, 0, 0], "init_nudge": 0.0})
+    assert from_dict(PlanConfig, {"init_mix": [0, 0, 0], "init_nudge_where": "always"}).init_nudge > 0
     with pytest.raises(ConfigError):
         from_dict(PlanConfig, {"lr": 0})
 
@@ -871,7 +875,7 @@ def test_capped_leak_term_lets_surplus_leave_an_overfilled_region():
     far = _union(pile(37, a, 0.03, 13, dt), pile(23, (0.57, 0.12), 0.01, 16, dt))
     m = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=1.0, leak_kind="capped", coarse_scale=0.0), BOUNDS,
                     MAX_LEN, MIN_LEN)
-    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    plain = GradientMPC(SweepDynamics(), PlanConfig(leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     d_t, d_p = m.density(zt)[0], plain.density(zt)[0]
     extra = lambda s: float(m.cost(s, d_t)[0] - plain.cost(s, d_p)[0])  # noqa: E731
     assert extra(far) > extra(balanced) + 0.1
@@ -1126,9 +1130,11 @@ def test_nudge_where_holes_draws_nudges_only_for_a_target_with_a_hole():
     planner without a leak field and leaves its cost's fields alone."""
     disc, ring = pile(60, radius=0.04, dtype=torch.float64), _ring_of_points()
     z0 = pile(60, centre=(0.45, 0.05), radius=0.03, seed=4, dtype=torch.float64)
-    base = dict(num_samples=8, init_mix=(1.0, 1.0, 1.0), coarse_scale=0.0)
+    base = dict(num_samples=8, init_mix=(1.0, 1.0, 1.0), coarse_scale=0.0, hole_weight=0.0)
+    assert PlanConfig().init_nudge_where == "holes" and PlanConfig().init_nudge > 0  # the defaults
     for leak in (1.0, 0.0):
-        off = GradientMPC(SweepDynamics(), PlanConfig(**base, leak_weight=leak), BOUNDS, MAX_LEN, MIN_LEN)
+        off = GradientMPC(SweepDynamics(), PlanConfig(**base, leak_weight=leak, init_nudge=0.0), BOUNDS, MAX_LEN,
+                          MIN_LEN)
         on = GradientMPC(SweepDynamics(), PlanConfig(**base, leak_weight=leak, init_nudge=1.0,
                                                      init_nudge_where="holes"), BOUNDS, MAX_LEN, MIN_LEN)
         u0, k0 = off.sample_initial(z0, disc, torch.Generator().manual_seed(3))
@@ -1136,7 +1142,8 @@ def test_nudge_where_holes_draws_nudges_only_for_a_target_with_a_hole():
         assert k1 == k0 and "nudge" not in k1 and torch.equal(u1, u0)
         assert on.sample_initial(z0, ring, torch.Generator().manual_seed(3))[1].count("nudge") == 2
         assert (on.leak is None) == (leak == 0) and on.density(z0).shape == off.density(z0).shape
-    always = GradientMPC(SweepDynamics(), PlanConfig(**base, init_nudge=1.0), BOUNDS, MAX_LEN, MIN_LEN)
+    always = GradientMPC(SweepDynamics(), PlanConfig(**base, init_nudge=1.0, init_nudge_where="always"), BOUNDS,
+                         MAX_LEN, MIN_LEN)
     assert always.sample_initial(z0, disc)[1].count("nudge") == 2
 
 

@@ -36,7 +36,7 @@ from workbench.sim.config import CameraConfig, CollectConfig, SimConfig, TaskCon
 
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Layout version of the resolved configs that :func:`save_resolved` writes. Bump it whenever a new
 field's default is not what older outputs did, and add the step to :data:`MIGRATIONS`."""
 
@@ -55,7 +55,16 @@ def _v2_to_v3(data: dict) -> None:
     plan.setdefault("retry_max_regions", 0)
 
 
-MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3}
+def _v3_to_v4(data: dict) -> None:
+    # schema 4 turns the hole term and the nudge samples on by default, the nudges only for targets with a
+    # hole (a ring); every output before it ran without the hole term, and its nudges (if any) on every target
+    plan = data.setdefault("plan", {})
+    plan.setdefault("hole_weight", 0.0)
+    plan.setdefault("init_nudge", 0.0)
+    plan.setdefault("init_nudge_where", "always")
+
+
+MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4}
 """``MIGRATIONS[v]`` turns a resolved config of schema v into one of schema v + 1 (in place)."""
 
 

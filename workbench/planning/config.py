@@ -40,14 +40,16 @@ class PlanConfig:
                           "far apart: moves material between target regions (split, redistribute), which "
                           "nearby-target 'stray' pushes never do")
     init_nudge: float = spec(
-        0.0, ge=0.0, help="relative share (on init_mix's scale) of short 'nudge' pushes: the blade put down 1.2-2 cm "
+        0.5, ge=0.0, help="relative share (on init_mix's scale) of short 'nudge' pushes: the blade put down 1.2-2 cm "
                           "behind a stray Gaussian (farther than 5 mm from every target Gaussian), at a random "
                           "offset along its length, carrying it onto the nearest target Gaussian (the end game: "
                           "the last cubes just outside a region)")
     init_nudge_where: Literal["always", "holes"] = spec(
-        "always", help="which targets get the nudge share: 'always', or 'holes' = only targets with a hole (see "
-                       "hole_weight; a ring), so that every other target draws exactly the samples it draws with "
-                       "init_nudge = 0")
+        "holes", help="which targets get the nudge share: 'always', or 'holes' = only targets with a hole (see "
+                      "hole_weight; a ring), so that every other target draws exactly the samples it draws with "
+                      "init_nudge = 0. With hole_weight = 2 the 29 rings of redistribute seeds 0-99 give 4/29 "
+                      "against 0/29; on the lines and corners of seeds 0-39 nudges on every target solved 24/30 "
+                      "against 23/30 without (the same machine)")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "
@@ -126,7 +128,7 @@ class PlanConfig:
                                      "each Gaussian then visits ~2.5x fewer grid points")
     leak_level: float = spec(0.05, gt=0.0, lt=1.0, help="fraction of the target's sharp peak density below which "
                              "a leak-grid point is outside the target")
-    hole_weight: float = spec(0.0, ge=0.0, help="> 0: charge material in the target's holes (its outside points on "
+    hole_weight: float = spec(2.0, ge=0.0, help="> 0: charge material in the target's holes (its outside points on "
                               "the leak grid that no path of outside points joins to the grid's edge: a ring's "
                               "hole) this much more, as the leak term charges material outside, on top of it: a "
                               "one-push planner otherwise trades cubes carried into a hole, which the blade can "
@@ -201,8 +203,10 @@ class PlanConfig:
         return out
 
     def check(self) -> str | None:
-        if sum(self.init_mix) + self.init_rebalance + self.init_nudge <= 0:
-            return "init_mix needs a positive share"
+        always = self.init_nudge if self.init_nudge_where == "always" else 0.0
+        if sum(self.init_mix) + self.init_rebalance + always <= 0:
+            return ("init_mix needs a positive share" + (" (the nudge share alone applies only to targets with a "
+                                                          "hole)" if self.init_nudge > 0 else ""))
         if not self.query_heights:
             return "query_heights needs at least one height"
         return None
