@@ -237,8 +237,8 @@ class GradientMPC:
         self.leak = None
         self._target_cache: dict[str, tuple[torch.Tensor, object]] = {}  # slot -> (target density, derived)
         if c.leak_weight > 0 or c.hole_weight > 0:
-            self.leak = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
-                                              min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
+            self.leak = self._leak_grid()
+        self._hole_grid = self.leak  # the grid that target_has_hole looks on (built on first use without a leak term)
 
     # -------------------------------------------------------------- pieces
     def project(self, u: torch.Tensor) -> torch.Tensor:
@@ -319,19 +319,21 @@ class GradientMPC:
     def _holes(self, d_target_leak: torch.Tensor, field=None) -> torch.Tensor:
         """(M_leak,) bool: the target's holes on the leak grid (:func:`~workbench.planning.density.target_holes`)."""
         c = self.cfg
-        return self._per_target("holes", d_target_leak,
-                                lambda t: target_holes(t, field or self.leak, c.leak_level, c.hole_seal))
+        grid = self.leak if field is None else field
+        return self._per_target("holes", d_target_leak, lambda t: target_holes(t, grid, c.leak_level, c.hole_seal))
+
+    def _leak_grid(self) -> GridDensityField:
+        c = self.cfg
+        return GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
+                                     min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
 
     def target_has_hole(self, z_target: Gaussians) -> bool:
         """Whether the target has a hole on the leak grid (a grid of the leak field's settings is built
         for this when the cost has no leak field: it must not join the cost's fields)."""
-        field = self.leak
-        if field is None:
-            c = self.cfg
-            field = GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
-                                          min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
+        if self._hole_grid is None:
+            self._hole_grid = self._leak_grid()
         with torch.no_grad():
-            return bool(self._holes(field(z_target.detach())[0], field).any())
+            return bool(self._holes(self._hole_grid(z_target.detach())[0], self._hole_grid).any())
 
     def _cells(self, d_target_fine: torch.Tensor):
         """The balance term's cells of the target (:func:`~workbench.planning.density.target_cells`)."""
