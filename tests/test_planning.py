@@ -907,6 +907,10 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("collect", "plan.retry_rounds=0") == sig("collect", "plan.retry_rounds=0", "plan.retry_max_regions=0")
     assert sig("collect") == sig("collect", "plan.retry_max_regions=0")  # one region: the rounds run either way
     assert sig("split") != sig("split", "plan.retry_max_regions=0") and "retry_max_regions" not in sig("split")
+    # without nudges, where they would go is no part of the experiment (a row made before the field resumes)
+    off = ("plan.init_nudge=0", "plan.hole_weight=0")
+    assert sig("redistribute", *off) == sig("redistribute", *off, "plan.init_nudge_where=always")
+    assert sig("redistribute") != sig("redistribute", "plan.init_nudge_where=always")
 
 
 def test_contact_gate_counts_material_in_the_swept_rectangle():

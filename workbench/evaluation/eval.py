@@ -152,6 +152,8 @@ def _signature(recipe) -> dict:
     d["plan"] = recipe_to_dict(recipe.plan.for_regions(num_target_regions(recipe.task)))
     d["plan"].pop("group_threads", None)  # where the candidate batches run never changes a result
     d["plan"].pop("retry_max_regions", None)  # for_regions has applied it: retry_rounds holds its effect
+    if not d["plan"].get("init_nudge"):  # where nudges go means nothing when there are none
+        d["plan"].pop("init_nudge_where", None)
     return {
         "sim": d["sim"],
         "cameras": d["cameras"],
