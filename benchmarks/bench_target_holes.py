@@ -10,7 +10,7 @@ row made without them holds for them too -- on the targets this benchmark finds 
 
 For each result directory of ``workbench eval`` (its ``config.toml``: task, cameras, fitting and
 planner settings), every trial's task is built in the simulator and its target observation fitted
-exactly as the episode does (no pushes: about 3-6 s per seed on 2 cores), and the hole finder runs on
+exactly as the episode does (no pushes: about 7 s per seed with two runs side by side on 2 cores), and the hole finder runs on
 it. Prints per directory and target layout (the trials' ``regions``) how many targets have a hole,
 and the seeds of those that do. Trials made since the episode summary records ``target_hole``
 are checked against it.
