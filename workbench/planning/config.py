@@ -48,8 +48,9 @@ class PlanConfig:
         "holes", help="which targets get the nudge share: 'always', or 'holes' = only targets with a hole (see "
                       "hole_weight; a ring), so that every other target draws exactly the samples it draws with "
                       "init_nudge = 0. With hole_weight = 2 the 29 rings of redistribute seeds 0-99 give 4/29 "
-                      "against 0/29 (a second draw of the samples: 0/29, but fewer stray cubes than without); on the lines and corners of seeds 0-39 nudges on every target solved 24/30 "
-                      "against 23/30 without (the same machine)")
+                      "against 0/29 (a second draw of the samples: 0/29, but fewer stray cubes than without); on "
+                      "the lines and corners of seeds 0-39 nudges on every target solved 24/30 against 23/30 "
+                      "without (the same machine)")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "

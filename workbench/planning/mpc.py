@@ -316,11 +316,12 @@ class GradientMPC:
             key = self._target_cache[slot] = (t.clone(), make(t))
         return key[1]
 
-    def _holes(self, d_target_leak: torch.Tensor, field=None) -> torch.Tensor:
-        """(M_leak,) bool: the target's holes on the leak grid (:func:`~workbench.planning.density.target_holes`)."""
+    def _holes(self, d_target_leak: torch.Tensor) -> torch.Tensor:
+        """(M_leak,) bool: the target's holes on the leak grid (:func:`~workbench.planning.density.target_holes`);
+        ``d_target_leak`` is the target's density on ``self._hole_grid`` (the leak field, where the cost has one)."""
         c = self.cfg
-        grid = self.leak if field is None else field
-        return self._per_target("holes", d_target_leak, lambda t: target_holes(t, grid, c.leak_level, c.hole_seal))
+        return self._per_target("holes", d_target_leak,
+                                lambda t: target_holes(t, self._hole_grid, c.leak_level, c.hole_seal))
 
     def _leak_grid(self) -> GridDensityField:
         c = self.cfg
@@ -333,7 +334,7 @@ class GradientMPC:
         if self._hole_grid is None:
             self._hole_grid = self._leak_grid()
         with torch.no_grad():
-            return bool(self._holes(self._hole_grid(z_target.detach())[0], self._hole_grid).any())
+            return bool(self._holes(self._hole_grid(z_target.detach())[0]).any())
 
     def _cells(self, d_target_fine: torch.Tensor):
         """The balance term's cells of the target (:func:`~workbench.planning.density.target_cells`)."""
