@@ -682,6 +682,43 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
     assert "nudge" not in none.sample_initial(z0, zt)[1]
 
 
+def test_nudge_tries_keep_the_draw_whose_blade_lands_on_the_least_material():
+    """nudge_tries: a stray Gaussian 2 cm right of a target disc, and a wall of target Gaussians 2.6 cm
+    behind it where the plain nudge's blade is put down (across the push, 10 cm long). Every candidate
+    keeps, of its draws, one with at most as many Gaussians under the blade as its plain (first) draw,
+    fewer on the whole; its direction turns by at most nudge_max_turn_deg and it still carries the stray
+    Gaussian towards the disc. One try draws exactly the plain nudges."""
+    disc = pile(40, centre=(0.5, 0.0), radius=0.02, seed=1)
+    wall_xy = torch.stack([torch.full((21,), 0.566), torch.linspace(-0.05, 0.05, 21)], 1)
+    wall = Gaussians(means=torch.cat([wall_xy, torch.full((21, 1), 0.005)], 1), quats=disc.quats[:21],
+                     scales=disc.scales[:21], opacities=disc.opacities[:21], colors=disc.colors[:21])
+    keys = ("means", "quats", "scales", "opacities", "colors")
+    zt = Gaussians(**{k: torch.cat([getattr(disc, k), getattr(wall, k)]) for k in keys})
+    z0 = Gaussians(**{k: torch.cat([getattr(zt, k), getattr(zt, k)[:1]]) for k in keys})
+    z0.means = torch.cat([zt.means, torch.tensor([[0.54, 0.0, 0.005]])])
+    base = dict(num_samples=16, init_mix=(0.0, 0.0, 0.0), init_nudge=1.0, init_nudge_where="always", init_jitter=0.0)
+
+    def draw(**kw):
+        mpc = GradientMPC(SweepDynamics(), PlanConfig(**base, **kw), BOUNDS, MAX_LEN, MIN_LEN)
+        u = mpc.sample_initial(z0, zt, torch.Generator().manual_seed(0))[0][:, 0]
+        return mpc, u
+
+    mpc, plain = draw()
+    assert torch.equal(draw(nudge_tries=1)[1], plain)
+    _, tried = draw(nudge_tries=8, nudge_max_turn_deg=40.0)
+    assert pushes_feasible(tried[:, None], BOUNDS, MAX_LEN, MIN_LEN)
+    means, opac = z0.means[None].expand(16, -1, -1), z0.opacities[None].expand(16, -1)
+    n_plain, n_tried = mpc._under_blade(means, opac, plain), mpc._under_blade(means, opac, tried)
+    assert (n_tried <= n_plain + 1e-9).all() and n_tried.sum() < 0.5 * n_plain.sum() and (n_plain > 0).sum() >= 12
+    a = z0.means[-1, :2]
+    b = zt.means[torch.cdist(a[None], zt.means[:, :2]).argmin(), :2]
+    assert b[0] < 0.52  # the nudge heads for the disc, not for the wall
+    d = tried[:, 2:] - tried[:, :2]
+    cos = (d / d.norm(dim=1, keepdim=True)) @ ((b - a) / (b - a).norm())
+    assert (cos >= math.cos(math.radians(40.0)) - 1e-5).all()
+    assert (((a - tried[:, :2]) * d / d.norm(dim=1, keepdim=True)).sum(1) > 0.005).all()  # the blade put down behind it: it is carried
+
+
 def test_retry_rounds_only_for_targets_of_few_regions():
     """PlanConfig.for_regions: the retry rounds run on one-region targets (collect, redistribute) and are
     dropped for split's two discs; retry_max_regions = 0 keeps them everywhere. The balance term is

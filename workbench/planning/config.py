@@ -51,6 +51,14 @@ class PlanConfig:
                       "against 0/29 (a second draw of the samples: 0/29, but fewer stray cubes than without); on "
                       "the lines and corners of seeds 0-39 nudges on every target solved 24/30 against 23/30 "
                       "without (the same machine)")
+    nudge_tries: int = spec(
+        1, ge=1, le=64, help="each nudge sample is drawn this many times (its blade offset, its distance behind the "
+                             "Gaussian and its direction turned by up to nudge_max_turn_deg) and the one whose "
+                             "put-down blade covers the fewest Gaussians is kept (ties: the first, the unturned "
+                             "draw), so that a nudge out of a ring's hole lands on a gap of the band instead of on "
+                             "band cubes. 1 = the plain nudge, with no extra random numbers")
+    nudge_max_turn_deg: float = spec(40.0, ge=0.0, le=80.0,
+                                     help="the largest turn of a retried nudge's direction (degrees)")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "

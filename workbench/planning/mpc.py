@@ -589,19 +589,50 @@ class GradientMPC:
             dv = b - a
             dist = dv.norm(dim=1, keepdim=True)
             dn = torch.where(dist > 1e-6, dv / dist.clamp_min(1e-9), rand_dir)
-            side = torch.stack([-dn[:, 1], dn[:, 0]], 1)
-            back = 0.012 + 0.008 * rnd(K)
-            off = (2 * rnd(K) - 1) * 0.3 * self.pusher_length
-            s = a - back[:, None] * dn + off[:, None] * side
-            # the blade's face and half a cube lie ~9 mm ahead of its centre line
-            L = (back + dist[:, 0] - 0.009).clamp_min(lmin)
-            u_n = torch.cat([s, s + L[:, None] * dn], 1)
+            u_n = self._nudge(a, dn, dist[:, 0], rnd(K), rnd(K), lmin)
+            if c.nudge_tries > 1:  # more draws of each nudge; keep the one whose blade lands on the least
+                R = c.nudge_tries - 1
+                turn = math.radians(c.nudge_max_turn_deg) * (2 * rnd(R, K) - 1)
+                cs, sn = torch.cos(turn), torch.sin(turn)
+                dr = torch.stack([cs * dn[:, 0] - sn * dn[:, 1], sn * dn[:, 0] + cs * dn[:, 1]], -1)  # (R, K, 2)
+                tries = torch.stack([u_n] + [self._nudge(a, dr[r], dist[:, 0], rnd(K), rnd(K), lmin)
+                                             for r in range(R)])  # (1 + R, K, 4)
+                under = torch.stack([self._under_blade(means, opac * mat.to(dt), tr) for tr in tries])
+                best = torch.argmin(under, 0)  # the first of equal counts: the unturned draw where it is clear
+                u_n = tries[best, rows]
 
         u = torch.where((kinds == 0)[:, None], u_t, torch.where((kinds == 1)[:, None], u_g,
                         torch.where((kinds == 2)[:, None], u_c, torch.where((kinds == 3)[:, None], u_r, u_n))))
         if c.init_jitter > 0:
             u = u + c.init_jitter * nrm(K, 4)
         return u
+
+    def _nudge(self, a: torch.Tensor, dn: torch.Tensor, dist: torch.Tensor, r_back: torch.Tensor,
+               r_off: torch.Tensor, lmin: float) -> torch.Tensor:
+        """(K, 4) nudge pushes carrying the Gaussians at ``a`` (K, 2) by ``dist`` (K,) along the unit
+        directions ``dn`` (K, 2): the blade put down 1.2-2 cm behind (``r_back`` in [0, 1)) at an offset
+        of up to 30 % of its length along itself (``r_off`` in [0, 1))."""
+        side = torch.stack([-dn[:, 1], dn[:, 0]], 1)
+        back = 0.012 + 0.008 * r_back
+        off = (2 * r_off - 1) * 0.3 * self.pusher_length
+        s = a - back[:, None] * dn + off[:, None] * side
+        # the blade's face and half a cube lie ~9 mm ahead of its centre line
+        L = (back + dist - 0.009).clamp_min(lmin)
+        return torch.cat([s, s + L[:, None] * dn], 1)
+
+    def _under_blade(self, means: torch.Tensor, weight: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """(K,) weighted count of the padded scenes' Gaussian centres (K, N, 3) under the blade put down
+        at the start of push u (K, 4), grown by ``cfg.landing_margin`` (the landing penalty's rectangle,
+        hard-edged); padding has weight 0."""
+        d = u[:, 2:] - u[:, :2]
+        t = d / d.norm(dim=1, keepdim=True).clamp_min(1e-9)
+        n = torch.stack([-t[:, 1], t[:, 0]], 1)
+        rel = means[..., :2] - u[:, None, :2]
+        along = (rel * t[:, None]).sum(-1).abs()
+        across = (rel * n[:, None]).sum(-1).abs()
+        m = self.cfg.landing_margin
+        inside = (along <= 0.5 * self.pusher_thickness + m) & (across <= 0.5 * self.pusher_length + m)
+        return (inside.to(weight.dtype) * weight).sum(1)
 
     # -------------------------------------------------------------- Algorithm 1
     def plan(self, z0: Gaussians, z_target: Gaussians, generator: torch.Generator | None = None,
