@@ -93,6 +93,9 @@ def test_episode_smoke(pipeline):
 
     assert s["plan"]["batches"] == 2 and s["plan"]["batch_threads"] == min(2, available_cpus())
     assert all(e["plan_rounds"] == 1 and e["plan_fallback"] is False for e in s["log"])
+    from workbench.planning.mpc import INIT_KINDS
+
+    assert all(e["plan_kind"] in INIT_KINDS + ("warm",) for e in s["log"])  # which sampler kind seeded the push
     # each push says how far it truly moved the particles; the summary counts those that moved none
     assert all(e["moved_max"] >= 0.0 and 0 <= e["moved_count"] <= 12 for e in s["log"])
     assert all((e["moved_count"] == 0) == (e["moved_max"] <= 0.001) for e in s["log"])

@@ -284,6 +284,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
                 entry["plan_rounds"] = int(plan.timings.get("rounds", 1))
                 entry["plan_fallback"] = bool(plan.timings.get("fallback", 0))
+                entry["plan_kind"] = plan.init_kinds[plan.best_index]  # the sampler kind that seeded the push
             if oracle is not None:  # which candidate the simulator preferred, and where the MPC's choice ranked
                 entry["oracle"] = oracle
             steps_log.append(entry)
