@@ -656,7 +656,8 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
     """init_nudge: one stray Gaussian 2 cm right of a target disc (every other Gaussian on the target):
     every nudge push starts 1.2-2 cm behind the stray one on the far side, at most 3 cm off along the
     blade, points at the nearest target Gaussian and ends ~9 mm short of it (the blade face and half a
-    cube ahead of the blade's centre line deliver the cube there); a zero share draws none."""
+    cube ahead of the blade's centre line deliver the cube there), or nudge_overshoot farther; a zero
+    share draws none."""
     zt = pile(40, centre=(0.5, 0.0), radius=0.02, seed=1)
     stray = torch.tensor([[0.54, 0.0, 0.005]])
     z0 = Gaussians(**{k: torch.cat([getattr(zt, k), getattr(zt, k)[:1]]) for k in
@@ -678,6 +679,9 @@ def test_nudge_samples_carry_a_stray_gaussian_onto_the_nearest_target_gaussian()
     d = end - start
     assert torch.allclose(d / d.norm(dim=1, keepdim=True), dn.expand(8, 2), atol=1e-5)
     assert torch.allclose((end - a) @ dn, ((b - a).norm() - 0.009).expand(8), atol=1e-5)
+    deeper = GradientMPC(SweepDynamics(), dataclasses.replace(cfg, nudge_overshoot=0.005), BOUNDS, MAX_LEN, MIN_LEN)
+    u5 = deeper.sample_initial(z0, zt, torch.Generator().manual_seed(0))[0][:, 0].double()
+    assert torch.allclose(u5[:, :2], start) and torch.allclose((u5[:, 2:] - a) @ dn, ((end - a) @ dn) + 0.005, atol=1e-5)
     none = GradientMPC(SweepDynamics(), PlanConfig(num_samples=8, init_nudge=0.0), BOUNDS, MAX_LEN, MIN_LEN)
     assert "nudge" not in none.sample_initial(z0, zt)[1]
 

@@ -59,6 +59,10 @@ class PlanConfig:
                              "band cubes. 1 = the plain nudge, with no extra random numbers")
     nudge_max_turn_deg: float = spec(40.0, ge=0.0, le=80.0,
                                      help="the largest turn of a retried nudge's direction (degrees)")
+    nudge_overshoot: float = spec(0.0, ge=0.0, le=0.03,
+                                  help="a nudge carries its stray Gaussian this much (m) past the nearest target "
+                                       "Gaussian, deeper into the target (a cube delivered onto a target Gaussian at "
+                                       "the region's edge is as likely to stop just outside). 0 = onto it")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "

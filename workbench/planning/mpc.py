@@ -609,15 +609,16 @@ class GradientMPC:
 
     def _nudge(self, a: torch.Tensor, dn: torch.Tensor, dist: torch.Tensor, r_back: torch.Tensor,
                r_off: torch.Tensor, lmin: float) -> torch.Tensor:
-        """(K, 4) nudge pushes carrying the Gaussians at ``a`` (K, 2) by ``dist`` (K,) along the unit
-        directions ``dn`` (K, 2): the blade put down 1.2-2 cm behind (``r_back`` in [0, 1)) at an offset
-        of up to 30 % of its length along itself (``r_off`` in [0, 1))."""
+        """(K, 4) nudge pushes carrying the Gaussians at ``a`` (K, 2) by ``dist`` (K,) plus
+        ``cfg.nudge_overshoot`` along the unit directions ``dn`` (K, 2): the blade put down 1.2-2 cm
+        behind (``r_back`` in [0, 1)) at an offset of up to 30 % of its length along itself (``r_off``
+        in [0, 1))."""
         side = torch.stack([-dn[:, 1], dn[:, 0]], 1)
         back = 0.012 + 0.008 * r_back
         off = (2 * r_off - 1) * 0.3 * self.pusher_length
         s = a - back[:, None] * dn + off[:, None] * side
         # the blade's face and half a cube lie ~9 mm ahead of its centre line
-        L = (back + dist - 0.009).clamp_min(lmin)
+        L = (back + dist - 0.009 + self.cfg.nudge_overshoot).clamp_min(lmin)
         return torch.cat([s, s + L[:, None] * dn], 1)
 
     def _under_blade(self, means: torch.Tensor, weight: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
