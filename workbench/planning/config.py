@@ -56,13 +56,16 @@ class PlanConfig:
                              "Gaussian and its direction turned by up to nudge_max_turn_deg) and the one whose "
                              "put-down blade covers the fewest Gaussians is kept (ties: the first, the unturned "
                              "draw), so that a nudge out of a ring's hole lands on a gap of the band instead of on "
-                             "band cubes. 1 = the plain nudge, with no extra random numbers")
+                             "band cubes. 1 = the plain nudge, with no extra random numbers. 8 on the 29 rings of redistribute seeds "
+                             "0-99: 3/29 solved, 144 stray cubes (the plain nudge's first draw: 4/29, 143; its second: 0/29, 235)")
     nudge_max_turn_deg: float = spec(40.0, ge=0.0, le=80.0,
                                      help="the largest turn of a retried nudge's direction (degrees)")
     nudge_overshoot: float = spec(0.0, ge=0.0, le=0.03,
                                   help="a nudge carries its stray Gaussian this much (m) past the nearest target "
                                        "Gaussian, deeper into the target (a cube delivered onto a target Gaussian at "
-                                       "the region's edge is as likely to stop just outside). 0 = onto it")
+                                       "the region's edge is as likely to stop just outside). 0 = onto it. 6 mm on "
+                                       "the 29 rings of redistribute seeds 0-99: 2/29 solved, 186 stray cubes (0: "
+                                       "4/29, 143)")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "
