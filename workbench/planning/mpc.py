@@ -597,7 +597,8 @@ class GradientMPC:
                 dr = torch.stack([cs * dn[:, 0] - sn * dn[:, 1], sn * dn[:, 0] + cs * dn[:, 1]], -1)  # (R, K, 2)
                 tries = torch.stack([u_n] + [self._nudge(a, dr[r], dist[:, 0], rnd(K), rnd(K), lmin)
                                              for r in range(R)])  # (1 + R, K, 4)
-                under = torch.stack([self._under_blade(means, opac * mat.to(dt), tr) for tr in tries])
+                w_mat = opac * wm  # material's opacity; padding and faint Gaussians weigh 0
+                under = torch.stack([self._under_blade(means, w_mat, tr) for tr in tries])
                 best = torch.argmin(under, 0)  # the first of equal counts: the unturned draw where it is clear
                 u_n = tries[best, rows]
 
