@@ -386,8 +386,13 @@ def test_failure_stats_counts_near_misses(tmp_path):
     assert f["within"] == {2.0: 1, 5.0: 2, 10.0: 2}
     assert f["outside_median"] == 1.5 and f["particles"] == 5 and f["unseen"] == 1
     md = "\n".join(_failure_section([s]))
-    assert "| 4 / 5 | 1 | 2 | 2 | 0 | 1 | 1.5 | 1 / 5 |" in md
-    assert f["region_short"] == 0  # not a split result
+    assert "| 4 / 5 | 1 | 2 | 2 | 0 | 1 | 1.5 | 1 / 5 | – |" in md  # these records predate in_hole
+    assert f["region_short"] == 0 and f["in_hole"] is None  # not a split result
+    # episodes now say whether each particle left out lies in a ring's hole
+    holed = [dict(r, outside=[dict(o, in_hole=o["distance"] < 0.002) for o in r["outside"]]) if "outside" in r else r
+             for r in recs]
+    (tmp_path / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in holed))
+    assert failure_stats(s)["in_hole"] == 3 and "| 1 / 5 | 3 / 5 |" in "\n".join(_failure_section([s]))
 
     # split: a region below task.split_min_fraction (0.3 here, from the directory's config.toml)
     from workbench.recipe import save_resolved

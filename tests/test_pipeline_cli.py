@@ -107,6 +107,7 @@ def test_episode_smoke(pipeline):
     assert len(s["outside"]) == round((1 - s["fraction_in_target"]) * 12)
     d = [o["distance"] for o in s["outside"]]
     assert d == sorted(d, reverse=True) and all(x > 0 for x in d)
+    assert all(o["in_hole"] is False and len(o["xy"]) == 2 for o in s["outside"])  # discs have no hole
     assert "num_samples = 3" in (root / "ep.config.toml").read_text()  # the resolved recipe beside the output
     assert_rrd_verifies(rrd)
     r = read_rrd(rrd)

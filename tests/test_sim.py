@@ -104,6 +104,12 @@ def test_region_shapes():
     line = Region([Shape(kind="polyline", points=[(0, 0), (0.1, 0)], width=0.02)], np.array([0.4, 0.0]))
     assert list(line.contains(np.array([[0.45, 0.005], [0.45, 0.02]]))) == [True, False]
     assert ring.area() == pytest.approx(np.pi * (0.05**2 - 0.03**2), rel=0.05)
+    # outside the ring: in its hole (the centre, 2.9 cm out) or beyond it (5.1 cm out); in the band neither
+    assert list(ring.in_hole(np.array([[0.5, 0.0], [0.529, 0.0], [0.54, 0.0], [0.551, 0.0]]))) == [True, True, False, False]
+    assert not rect.in_hole(np.array([[0.5, 0.0], [0.7, 0.0]])).any()  # shapes without a hole have none
+    dot = Region([Shape(kind="disc", radius=0.01)], np.array([0.5, 0.0]))  # a second region inside the hole
+    task = _toy_task([ring, dot], np.zeros((1, 3)))
+    assert list(task.in_hole(np.array([[0.5, 0.0], [0.515, 0.0], [0.6, 0.0]]))) == [False, True, False]
 
 
 def test_region_distance_matches_geometry():

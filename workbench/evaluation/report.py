@@ -268,6 +268,8 @@ def failure_stats(s: dict) -> dict | None:
         "outside_median": float(statistics.median([len(t["outside"]) for t in failed])) if failed else 0.0,
         "particles": len(parts),
         "unseen": sum(1 for o in parts if o["nearest_gaussian"] > 0.01),
+        # in a ring's hole rather than beyond the target (None: trials made before episodes recorded it)
+        "in_hole": sum(1 for o in parts if o["in_hole"]) if parts and all("in_hole" in o for o in parts) else None,
     }
 
 
@@ -291,17 +293,19 @@ def _failure_section(main: list[dict]) -> list[str]:
         rows.append([name(s), TASK_TITLES.get(s["task"], s["task"]), f"{f['failed']} / {f['n']}",
                      *[str(f["within"][mm]) for mm in NEAR_MISS_MM], str(f["region_short"]), str(f["split_only"]),
                      _num(f["outside_median"]),
-                     f"{f['unseen']} / {f['particles']}"])
+                     f"{f['unseen']} / {f['particles']}",
+                     "–" if f["in_hole"] is None else f"{f['in_hole']} / {f['particles']}"])
     if not rows:
         return []
     head = ["Method", "Task", "failed", *[f"all out ≤ {_num(mm)} mm" for mm in NEAR_MISS_MM],
-            "a region short", "all in, uneven split", "median left out", "left out and unseen"]
+            "a region short", "all in, uneven split", "median left out", "left out and unseen", "left out in a hole"]
     return ["## Why trials failed", "",
             "Failed trials by the distance of their farthest particle outside the target region(s) (cumulative "
             "columns); *a region short*: a split region holds fewer than task.split_min_fraction of the particles "
             "(with or without particles left outside); *uneven split* trials have every particle inside but a region "
             "with too few; *unseen* "
-            "particles had no Gaussian of the last fit within 1 cm. Only results whose episodes record the "
+            "particles had no Gaussian of the last fit within 1 cm; *in a hole*: inside a ring's hole rather than "
+            "beyond the target (– where the episodes predate that record). Only results whose episodes record the "
             "particles left outside.", "", _table(head, rows), ""]
 
 

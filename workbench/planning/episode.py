@@ -86,7 +86,8 @@ def clip_push(u: np.ndarray, sim) -> np.ndarray:
 
 def _outside_report(pos: np.ndarray, task, z) -> list[dict]:
     """The particles left outside the target at the end, farthest first: their index, distance (m) to
-    the nearest target region, and distance (m) to the nearest Gaussian of the last fit ("was it seen")."""
+    the nearest target region, distance (m) to the nearest Gaussian of the last fit ("was it seen"),
+    table-plane position ``xy`` (m) and ``in_hole`` (inside a ring's hole rather than beyond the target)."""
     idx = np.flatnonzero(~task.contains(pos[:, :2]))
     if len(idx) == 0:
         return []
@@ -94,8 +95,10 @@ def _outside_report(pos: np.ndarray, task, z) -> list[dict]:
     g = z.means.detach().cpu().numpy().astype(np.float64)
     seen = (np.linalg.norm(pos[idx, None, :] - g[None], axis=-1).min(1) if len(g)
             else np.full(len(idx), np.inf))
+    hole = task.in_hole(pos[idx, :2])
     order = np.argsort(-dist)
-    return [{"particle": int(idx[i]), "distance": float(dist[i]), "nearest_gaussian": float(seen[i])} for i in order]
+    return [{"particle": int(idx[i]), "distance": float(dist[i]), "nearest_gaussian": float(seen[i]),
+             "xy": [float(pos[idx[i], 0]), float(pos[idx[i], 1])], "in_hole": bool(hole[i])} for i in order]
 
 
 def oracle_select(scene, candidates: np.ndarray, task, tcfg) -> tuple[int, PushResult, list[float]]:

@@ -70,6 +70,16 @@ class Region:
             return mid
         return ins[np.argmin(np.linalg.norm(ins - mid, axis=1))]
 
+    def in_hole(self, xy: np.ndarray) -> np.ndarray:
+        """Whether each point lies outside the region in the hole of one of its ring shapes (closer
+        to the ring's centre than its inner radius), the hole a blade must reach into."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))[:, :2] - self.anchor
+        hole = np.zeros(len(xy), bool)
+        for s in self.shapes:
+            if s.kind == "ring":
+                hole |= np.linalg.norm(xy - np.asarray(s.center), axis=1) < s.inner_radius
+        return hole & ~self.contains(xy + self.anchor)
+
     def distance(self, xy: np.ndarray) -> np.ndarray:
         """Table-plane distance (m) from each point to the region: 0 inside, else the exact
         distance to the nearest of its shapes (:func:`shape_distance`)."""
@@ -187,6 +197,10 @@ class TaskInstance:
     def distance(self, xy: np.ndarray) -> np.ndarray:
         """Distance (m) from each table-plane point to the nearest target region (0 inside)."""
         return np.min([r.distance(xy) for r in self.regions], axis=0)
+
+    def in_hole(self, xy: np.ndarray) -> np.ndarray:
+        """Whether each point lies outside every region and in the hole of a ring shape (:meth:`Region.in_hole`)."""
+        return np.any([r.in_hole(xy) for r in self.regions], axis=0) & ~self.contains(xy)
 
 
 def task_regions(cfg: TaskConfig, sim: SimConfig, rng: np.random.Generator, avoid_xy: np.ndarray | None = None
