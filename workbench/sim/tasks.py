@@ -73,12 +73,13 @@ class Region:
     def in_hole(self, xy: np.ndarray) -> np.ndarray:
         """Whether each point lies outside the region in the hole of one of its ring shapes (closer
         to the ring's centre than its inner radius), the hole a blade must reach into."""
-        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))[:, :2] - self.anchor
-        hole = np.zeros(len(xy), bool)
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))[:, :2]
+        p = xy - self.anchor
+        hole = np.zeros(len(p), bool)
         for s in self.shapes:
             if s.kind == "ring":
-                hole |= np.linalg.norm(xy - np.asarray(s.center), axis=1) < s.inner_radius
-        return hole & ~self.contains(xy + self.anchor)
+                hole |= np.linalg.norm(p - np.asarray(s.center), axis=1) < s.inner_radius
+        return hole & ~self.contains(xy)
 
     def distance(self, xy: np.ndarray) -> np.ndarray:
         """Table-plane distance (m) from each point to the region: 0 inside, else the exact
