@@ -1207,3 +1207,45 @@ def test_hole_term_charges_material_in_the_hole_only():
     assert costs[2.0][0] == pytest.approx(costs[0.0][0], abs=1e-12)
     assert costs[2.0][1] > costs[0.0][1] + 0.5 * (costs[0.0][1] - costs[0.0][0])
     assert costs[2.0][2] == pytest.approx(costs[0.0][2], rel=1e-9)
+
+
+def test_chord_samples_carry_a_gaussian_in_a_hole_out_sideways():
+    """init_chord: a ring target (band 4.5-7.5 cm around (0.5, 0)) and one stray Gaussian 3.5 cm from the
+    centre, in the hole. Every chord push lays the blade along the line from the hole's centre through
+    the stray Gaussian (the push runs across it), covers the Gaussian, starts 1.2-2 cm behind it and carries
+    it to the nearest target Gaussian's distance from the centre plus 3 mm; the hole found is centred on the
+    ring. A disc target (no hole) draws none, and a zero share draws exactly the samples it drew before."""
+    zt = _ring_of_points()
+    keys = ("means", "quats", "scales", "opacities", "colors")
+    z0 = Gaussians(**{k: torch.cat([getattr(zt, k), getattr(zt, k)[:1]]) for k in keys})
+    ang = 0.7
+    a = torch.tensor([0.5 + 0.035 * math.cos(ang), 0.035 * math.sin(ang)], dtype=torch.float64)
+    z0.means = torch.cat([zt.means, torch.cat([a, a.new_tensor([0.005])])[None]])
+    cfg = PlanConfig(num_samples=8, init_mix=(0.0, 0.0, 0.0), init_nudge=0.0, init_chord=1.0, init_jitter=0.0,
+                     init_nudge_where="always")
+    mpc = GradientMPC(SweepDynamics(), dataclasses.replace(cfg, init_mix=(1e-9, 0.0, 0.0)), BOUNDS, MAX_LEN, MIN_LEN)
+    u, kinds = mpc.sample_initial(z0, zt, torch.Generator().manual_seed(0))
+    assert kinds == ["chord"] * 8 and pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
+    holes = mpc._hole_parts(zt)
+    assert len(holes["centre"]) == 1 and torch.allclose(holes["centre"][0], a.new_tensor([0.5, 0.0]), atol=2e-3)
+    reach = float((zt.means[:, :2] - a.new_tensor([0.5, 0.0])).norm(dim=1).min()) + 0.003
+    assert abs(float(holes["reach"][0]) - reach) < 2e-3
+    e_r = (a - a.new_tensor([0.5, 0.0])) / 0.035
+    start, end = u[:, 0, :2].double(), u[:, 0, 2:].double()
+    d = (end - start) / (end - start).norm(dim=1, keepdim=True)
+    assert (d @ e_r).abs().max() < 1e-5  # moves across the radial line: the blade lies along it
+    back = ((a - start) * d).sum(1)
+    assert ((back > 0.012 - 1e-6) & (back < 0.02 + 1e-6)).all()
+    along = (start - a) @ e_r  # the Gaussian's place along the blade: covered, at least 5 mm from its end
+    assert (along.abs() <= 0.045 + 1e-6).all() and (((start - a.new_tensor([0.5, 0.0])) @ e_r) <= 1e-6).all()
+    carried = a + ((end - a) * d).sum(1, keepdim=True) * d + 0.009 * d  # the cube ahead of the blade's face
+    assert torch.allclose((carried - a.new_tensor([0.5, 0.0])).norm(dim=1), torch.full((8,), float(holes["reach"][0]),
+                                                                                      dtype=torch.float64), atol=1e-4)
+    assert {int(s) for s in torch.sign(d @ torch.stack([-e_r[1], e_r[0]]))} == {-1, 1}  # either way round
+    disc = pile(60, radius=0.04, dtype=torch.float64)
+    assert "chord" not in mpc.sample_initial(z0, disc, torch.Generator().manual_seed(0))[1]
+    off = GradientMPC(SweepDynamics(), PlanConfig(num_samples=8), BOUNDS, MAX_LEN, MIN_LEN)
+    with_zero = GradientMPC(SweepDynamics(), PlanConfig(num_samples=8, init_chord=0.0), BOUNDS, MAX_LEN, MIN_LEN)
+    u0, k0 = off.sample_initial(z0, zt, torch.Generator().manual_seed(5))
+    u1, k1 = with_zero.sample_initial(z0, zt, torch.Generator().manual_seed(5))
+    assert k0 == k1 and torch.equal(u0, u1)

@@ -66,6 +66,14 @@ class PlanConfig:
                                        "the region's edge is as likely to stop just outside). 0 = onto it. 6 mm on "
                                        "the 29 rings of redistribute seeds 0-99: 2/29 solved, 186 stray cubes (0: "
                                        "4/29, 143)")
+    init_chord: float = spec(
+        0.0, ge=0.0, help="relative share (on init_mix's scale) of 'chord' pushes, only on targets with a hole (a "
+                          "ring): a Gaussian lying in the hole is carried out sideways -- the blade laid along the "
+                          "line from the hole's centre through it (a chord of the hole, as near a diameter as still "
+                          "covers the Gaussian) and moved across that line until the Gaussian has crossed the "
+                          "hole's edge -- so a straight blade longer than the hole is wide reaches into the band "
+                          "only at its two ends and moves band material along the band, not out of it. Scenes "
+                          "with nothing in the hole get a nudge instead. 0 = none (no extra random numbers)")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "

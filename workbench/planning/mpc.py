@@ -54,7 +54,7 @@ from workbench.threads import cpu_share, torch_threads
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
 
 LIMIT_MARGIN = 1e-5  # metres: projected pushes stay this far inside the simulator's limits
-INIT_KINDS = ("transfer", "through_gaussian", "through_centroid", "rebalance", "nudge")
+INIT_KINDS = ("transfer", "through_gaussian", "through_centroid", "rebalance", "nudge", "chord")
 
 
 # ---------------------------------------------------------------------------- limits
@@ -466,28 +466,32 @@ class GradientMPC:
         """
         c = self.cfg
         K, T = c.num_samples, c.horizon
-        nudge = c.init_nudge
-        if nudge > 0 and c.init_nudge_where == "holes" and not self.target_has_hole(z_target):
-            nudge = 0.0
-        counts = _split_counts(K, (*c.init_mix, c.init_rebalance, nudge))
+        nudge, chord = c.init_nudge, c.init_chord
+        if (nudge > 0 and c.init_nudge_where == "holes") or chord > 0:
+            if not self.target_has_hole(z_target):
+                nudge, chord = (0.0 if c.init_nudge_where == "holes" else nudge), 0.0
+        counts = _split_counts(K, (*c.init_mix, c.init_rebalance, nudge, chord))
         kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)]).to(z0.device)
         u = z0.means.new_zeros(K, T, 4)
         z = z0.repeat(K)
         d_t = self.field(z_target)[0] if counts[3] else None
+        holes = self._hole_parts(z_target) if counts[5] else None
         for t in range(T):
             means, opac, valid = _padded(z)
             d_now = None
             if d_t is not None:  # the scenes' densities (all equal to z0's at t = 0)
                 d_now = self.field(z0).expand(K, -1) if t == 0 else self.field(z)
-            u[:, t] = self.project(self._sample_step(means, opac, valid, z_target, kinds, generator, d_now, d_t))
+            u[:, t] = self.project(self._sample_step(means, opac, valid, z_target, kinds, generator, d_now, d_t,
+                                                     holes))
             if t + 1 < T:
                 z = self.step(z, u[:, t]).detach()
         return u, [INIT_KINDS[int(k)] for k in kinds]
 
-    def _sample_step(self, means, opac, valid, z_target: Gaussians, kinds, gen, d_now=None, d_t=None
+    def _sample_step(self, means, opac, valid, z_target: Gaussians, kinds, gen, d_now=None, d_t=None, holes=None
                      ) -> torch.Tensor:
         """One push per scene (K, 4) from padded scene tensors (K, N, 3)/(K, N); ``d_now`` (K, M) and
-        ``d_t`` (M,) are the fine field of the scenes and of the target (for the rebalance kind)."""
+        ``d_t`` (M,) are the fine field of the scenes and of the target (for the rebalance kind), ``holes``
+        the target's holes (:meth:`_hole_parts`, for the chord kind)."""
         c = self.cfg
         K = means.shape[0]
         dev, dt = means.device, means.dtype
@@ -580,7 +584,7 @@ class GradientMPC:
 
         # nudge: a short push that carries a stray Gaussian onto the nearest target Gaussian
         u_n = u_c
-        if len(tgt) and bool((kinds == 4).any()):
+        if len(tgt) and bool(((kinds == 4) | (kinds == 5)).any()):
             d_all = torch.cdist(xy, tgt[None].expand(K, -1, -1))  # (K, N, Nt)
             d_near, j_near = d_all.min(2)
             a_i = pick((d_near - 0.005).clamp_min(0) * wm)
@@ -602,8 +606,14 @@ class GradientMPC:
                 best = torch.argmin(under, 0)  # the first of equal counts: the unturned draw where it is clear
                 u_n = tries[best, rows]
 
+        # chord: a Gaussian in a hole carried out sideways, the blade along the line through the hole's centre
+        u_h = u_n
+        if holes is not None and bool((kinds == 5).any()):
+            u_h = self._chord(xy, wm, holes, u_n, rnd(K), rnd(K), rnd(K), pick, lmin)
+
         u = torch.where((kinds == 0)[:, None], u_t, torch.where((kinds == 1)[:, None], u_g,
-                        torch.where((kinds == 2)[:, None], u_c, torch.where((kinds == 3)[:, None], u_r, u_n))))
+                        torch.where((kinds == 2)[:, None], u_c, torch.where((kinds == 3)[:, None], u_r,
+                                    torch.where((kinds == 4)[:, None], u_n, u_h)))))
         if c.init_jitter > 0:
             u = u + c.init_jitter * nrm(K, 4)
         return u
@@ -621,6 +631,83 @@ class GradientMPC:
         # the blade's face and half a cube lie ~9 mm ahead of its centre line
         L = (back + dist - 0.009 + self.cfg.nudge_overshoot).clamp_min(lmin)
         return torch.cat([s, s + L[:, None] * dn], 1)
+
+    def _hole_parts(self, z_target: Gaussians) -> dict:
+        """The target's holes on the leak grid, one entry per 8-connected part: ``label`` (nx, ny) long
+        (-1 outside every hole), ``centre`` (H, 2) the centroid of each part's columns and ``reach`` (H,)
+        how far from that centre a Gaussian is carried to leave the hole: the nearest target Gaussian
+        (opacity >= 0.05) plus 3 mm. Kept for the last target seen."""
+        if self._hole_grid is None:
+            self._hole_grid = self._leak_grid()
+        g = self._hole_grid
+        with torch.no_grad():
+            d = self._hole_grid(z_target.detach())[0]
+
+        def make(t: torch.Tensor) -> dict:
+            hole = self._holes(t).reshape(g.nx, g.ny, g.nz)[..., 0].cpu()
+            label = torch.full(hole.shape, -1, dtype=torch.long)
+            X, Y = torch.meshgrid(g.xs, g.ys, indexing="ij")
+            tm = z_target.means.detach()[:, :2].to(torch.float64).cpu()
+            tm = tm[(z_target.opacities.detach().reshape(-1).cpu() >= 0.05)] if len(tm) else tm
+            centres, reach = [], []
+            while bool((hole & (label < 0)).any()):
+                seed = torch.nonzero(hole & (label < 0))[0]
+                part = torch.zeros_like(hole)
+                part[seed[0], seed[1]] = True
+                while True:
+                    grown = torch.nn.functional.max_pool2d(part[None, None].to(torch.float64), 3, stride=1,
+                                                           padding=1)[0, 0] > 0
+                    grown &= hole
+                    if torch.equal(grown, part):
+                        break
+                    part = grown
+                label[part] = len(centres)
+                c = torch.stack([X[part].mean(), Y[part].mean()])
+                centres.append(c)
+                reach.append((tm - c).norm(dim=1).min() + 0.003 if len(tm) else torch.tensor(0.0, dtype=torch.float64))
+            return {"label": label, "centre": torch.stack(centres) if centres else torch.zeros(0, 2, dtype=torch.float64),
+                    "reach": torch.stack(reach) if reach else torch.zeros(0, dtype=torch.float64)}
+
+        return self._per_target("hole_parts", d, make)
+
+    def _chord(self, xy: torch.Tensor, wm: torch.Tensor, holes: dict, fallback: torch.Tensor, r_sign: torch.Tensor,
+               r_off: torch.Tensor, r_back: torch.Tensor, pick, lmin: float) -> torch.Tensor:
+        """(K, 4) chord pushes (``cfg.init_chord``): in each scene a Gaussian of the material ``wm`` (K, N) whose
+        column lies in a hole of the target (``holes``: :meth:`_hole_parts`) is picked; with e_r the unit vector
+        from the hole's centre to it at distance rho, the blade is laid along e_r -- its centre between the hole's
+        centre and the point that leaves the Gaussian 5 mm from the blade's outer end (``r_off``) -- put down
+        1.2-2 cm behind the Gaussian across e_r (``r_back``; either side, ``r_sign``) and moved across e_r until
+        the Gaussian is ``reach`` from the centre (plus ``nudge_overshoot``). Scenes with nothing in a hole keep
+        ``fallback`` (K, 4)."""
+        g, dev, dt = self._hole_grid, xy.device, xy.dtype
+        ix = ((xy[..., 0].detach().cpu().double() - float(g.xs[0])) / g.hx).round().long()
+        iy = ((xy[..., 1].detach().cpu().double() - float(g.ys[0])) / g.hy).round().long()
+        on = (ix >= 0) & (ix < g.nx) & (iy >= 0) & (iy < g.ny)
+        lab = holes["label"][ix.clamp(0, g.nx - 1), iy.clamp(0, g.ny - 1)]
+        lab = torch.where(on, lab, torch.full_like(lab, -1)).to(dev)  # (K, N)
+        w = wm * (lab >= 0).to(dt)
+        any_in = w.sum(1) > 0
+        if not bool(any_in.any()):
+            return fallback
+        rows = torch.arange(len(xy), device=dev)
+        i = pick(w)
+        p = xy[rows, i]
+        part = lab[rows, i].clamp_min(0)
+        c = holes["centre"].to(dev, dt)[part]
+        reach = holes["reach"].to(dev, dt)[part]
+        v = p - c
+        rho = v.norm(dim=1)
+        e_r = torch.where((rho > 1e-6)[:, None], v / rho.clamp_min(1e-9)[:, None], torch.ones_like(v) * math.sqrt(0.5))
+        sign = torch.where(r_sign < 0.5, -1.0, 1.0).to(dt)
+        e_t = sign[:, None] * torch.stack([-e_r[:, 1], e_r[:, 0]], 1)
+        lo = rho - 0.5 * self.pusher_length + 0.005  # the blade's centre that leaves the Gaussian 5 mm from its end
+        rho_c = torch.where(lo < 0, lo * r_off, lo)
+        back = 0.012 + 0.008 * r_back
+        s = c + rho_c[:, None] * e_r - back[:, None] * e_t
+        t_exit = (reach ** 2 - rho ** 2).clamp_min(0.0).sqrt()
+        L = (back - 0.009 + t_exit + self.cfg.nudge_overshoot).clamp_min(lmin)
+        u = torch.cat([s, s + L[:, None] * e_t], 1)
+        return torch.where(any_in[:, None], u, fallback)
 
     def _under_blade(self, means: torch.Tensor, weight: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """(K,) weighted count of the padded scenes' Gaussian centres (K, N, 3) under the blade put down
