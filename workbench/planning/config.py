@@ -73,7 +73,9 @@ class PlanConfig:
                           "covers the Gaussian) and moved across that line until the Gaussian has crossed the "
                           "hole's edge -- so a straight blade longer than the hole is wide reaches into the band "
                           "only at its two ends and moves band material along the band, not out of it. Scenes "
-                          "with nothing in the hole get a nudge instead. 0 = none (no extra random numbers)")
+                          "with nothing in the hole get a nudge instead. 0 = none (no extra random numbers). 0.5 on the 29 rings of "
+                          "redistribute seeds 0-99: 1/29 solved, 119 stray cubes (default: 4/29, 143; its second "
+                          "draw 0/29, 235)")
     fallback_coarse_scale: float = spec(
         0.0, ge=0.0, help="> 0: when no candidate is predicted better than not pushing, optimise one more round "
                           "of K fresh samples on the cost plus a coarse term at this scale (m; see coarse_scale) "
