@@ -7,7 +7,10 @@ well above 0. This script measures that floor: per task it draws regions with th
 (``task_regions``, default recipe; placement seeds of its own -- the floor depends on the regions'
 size and shape, not on where they are), two arrangements of the same regions with the packing code
 of ``make_task`` and reports the Chamfer distance (the ``state_error`` metric) between them
-(unsettled centres; settling moves them by a few mm at most).
+(unsettled centres; settling moves them by a few mm at most). It also reports how many of the 50
+particles the packing stacks on others (centre above 1.5 particle sizes: the random sequential
+placement, each centre at least 0.75 sizes inside the region, fills the first layer before the
+region is full) and the floor in the table plane alone (the Chamfer distance of the centres' x, y).
 
 Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset]
 """
@@ -27,7 +30,7 @@ def run(trials: int, seed_offset: int) -> None:
         sim = r.sim
         size = sim.particle_size
         z0 = 0.5 * size
-        errs = []
+        errs, errs_xy, stacked = [], [], []
         for i in range(trials):
             rng = np.random.default_rng([seed_offset + i, 7919])
             # a pile centre as make_task draws it, for the regions' "avoid the pile" rule
@@ -38,8 +41,12 @@ def run(trials: int, seed_offset: int) -> None:
             a = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 2]), z0)
             b = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 3]), z0)
             errs.append(chamfer_np(a, b))
-        e = np.array(errs)
-        print(f"  {task:13s} mean {e.mean() * 1000:.1f} mm  (min {e.min() * 1000:.1f}, max {e.max() * 1000:.1f})")
+            errs_xy.append(chamfer_np(a[:, :2], b[:, :2]))
+            stacked += [int((x[:, 2] > z0 + size).sum()) for x in (a, b)]
+        e, exy, st = np.array(errs), np.array(errs_xy), np.array(stacked)
+        print(f"  {task:13s} mean {e.mean() * 1000:.1f} mm  (min {e.min() * 1000:.1f}, max {e.max() * 1000:.1f});"
+              f"  in the table plane {exy.mean() * 1000:.1f} mm;  stacked particles per arrangement: median "
+              f"{np.median(st):.0f} (min {st.min()}, max {st.max()})")
 
 
 def main() -> None:
