@@ -548,6 +548,18 @@ def _box_mean(v: torch.Tensor, hx: float, hy: float, width: float) -> torch.Tens
                                           count_include_pad=False)[:, 0]
 
 
+def flood_fill(seed: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """(nx, ny) bool: the cells of ``free`` (nx, ny) bool that an 8-connected chain of free cells joins to
+    ``seed`` (nx, ny) bool (seed cells that are not free are dropped)."""
+    reach = seed & free
+    while True:
+        grown = torch.nn.functional.max_pool2d(reach[None, None].to(torch.float64), 3, stride=1, padding=1)[0, 0] > 0
+        grown &= free
+        if torch.equal(grown, reach):
+            return reach
+        reach = grown
+
+
 def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float, seal: float = 0.0) -> torch.Tensor:
     """(M,) bool: the target's holes on the full grid ``field`` -- grid columns outside its support
     (:func:`outside_mask` at every height) that no chain of such columns joins to the grid's edge
@@ -558,15 +570,9 @@ def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float
         box = lambda a: _box_mean(a[None], field.hx, field.hy, 2 * seal)[0]  # noqa: E731
         inside = (box((box(inside) > 1e-9).to(torch.float64)) > 1 - 1e-9).to(torch.float64)
     free = inside < 0.5  # (nx, ny) columns outside the support
-    reach = torch.zeros_like(free)
-    reach[0, :], reach[-1, :], reach[:, 0], reach[:, -1] = free[0, :], free[-1, :], free[:, 0], free[:, -1]
-    while True:
-        grown = torch.nn.functional.max_pool2d(reach[None, None].to(torch.float64), 3, stride=1, padding=1)[0, 0] > 0
-        grown &= free
-        if torch.equal(grown, reach):
-            break
-        reach = grown
-    hole = free & ~reach
+    edge = torch.zeros_like(free)
+    edge[0, :], edge[-1, :], edge[:, 0], edge[:, -1] = True, True, True, True
+    hole = free & ~flood_fill(edge, free)
     return hole[..., None].expand(field.nx, field.ny, field.nz).reshape(-1)
 
 

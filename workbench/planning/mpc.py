@@ -47,8 +47,8 @@ import torch
 
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
-from workbench.planning.density import (Bounds, GridDensityField, balance_cost, density_cost, grid_box_mean,
-                                       leak_cost, outside_weights, target_cells, target_holes)
+from workbench.planning.density import (Bounds, GridDensityField, balance_cost, density_cost, flood_fill,
+                                       grid_box_mean, leak_cost, outside_weights, target_cells, target_holes)
 from workbench.threads import cpu_share, torch_threads
 
 Dynamics = Callable[[Gaussians, torch.Tensor], Gaussians]
@@ -654,13 +654,7 @@ class GradientMPC:
                 seed = torch.nonzero(hole & (label < 0))[0]
                 part = torch.zeros_like(hole)
                 part[seed[0], seed[1]] = True
-                while True:
-                    grown = torch.nn.functional.max_pool2d(part[None, None].to(torch.float64), 3, stride=1,
-                                                           padding=1)[0, 0] > 0
-                    grown &= hole
-                    if torch.equal(grown, part):
-                        break
-                    part = grown
+                part = flood_fill(part, hole)
                 label[part] = len(centres)
                 c = torch.stack([X[part].mean(), Y[part].mean()])
                 centres.append(c)
