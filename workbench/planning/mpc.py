@@ -467,15 +467,16 @@ class GradientMPC:
         c = self.cfg
         K, T = c.num_samples, c.horizon
         nudge, chord = c.init_nudge, c.init_chord
+        holes = self._hole_parts(z_target) if chord > 0 else None  # its parts also say whether there is a hole
         if (nudge > 0 and c.init_nudge_where == "holes") or chord > 0:
-            if not self.target_has_hole(z_target):
+            if not (len(holes["centre"]) > 0 if holes is not None else self.target_has_hole(z_target)):
                 nudge, chord = (0.0 if c.init_nudge_where == "holes" else nudge), 0.0
         counts = _split_counts(K, (*c.init_mix, c.init_rebalance, nudge, chord))
         kinds = torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(counts)]).to(z0.device)
         u = z0.means.new_zeros(K, T, 4)
         z = z0.repeat(K)
         d_t = self.field(z_target)[0] if counts[3] else None
-        holes = self._hole_parts(z_target) if counts[5] else None
+        holes = holes if counts[5] else None
         for t in range(T):
             means, opac, valid = _padded(z)
             d_now = None
@@ -609,7 +610,7 @@ class GradientMPC:
         # chord: a Gaussian in a hole carried out sideways, the blade along the line through the hole's centre
         u_h = u_n
         if holes is not None and bool((kinds == 5).any()):
-            u_h = self._chord(xy, wm, holes, u_n, rnd(K), rnd(K), rnd(K), pick, lmin)
+            u_h = self._chord(means, wm, holes, u_n, rnd(K), rnd(K), rnd(K), pick, lmin)
 
         u = torch.where((kinds == 0)[:, None], u_t, torch.where((kinds == 1)[:, None], u_g,
                         torch.where((kinds == 2)[:, None], u_c, torch.where((kinds == 3)[:, None], u_r,
@@ -633,8 +634,8 @@ class GradientMPC:
         return torch.cat([s, s + L[:, None] * dn], 1)
 
     def _hole_parts(self, z_target: Gaussians) -> dict:
-        """The target's holes on the leak grid, one entry per 8-connected part: ``label`` (nx, ny) long
-        (-1 outside every hole), ``centre`` (H, 2) the centroid of each part's columns and ``reach`` (H,)
+        """The target's holes on the leak grid, one entry per 8-connected part: ``label`` (M_leak,) long, the
+        part of each grid point's column (-1 outside every hole), ``centre`` (H, 2) the centroid of each part's columns and ``reach`` (H,)
         how far from that centre a Gaussian is carried to leave the hole: the nearest target Gaussian
         (opacity >= 0.05) plus 3 mm. Kept for the last target seen."""
         if self._hole_grid is None:
@@ -659,26 +660,24 @@ class GradientMPC:
                 c = torch.stack([X[part].mean(), Y[part].mean()])
                 centres.append(c)
                 reach.append((tm - c).norm(dim=1).min() + 0.003 if len(tm) else torch.tensor(0.0, dtype=torch.float64))
-            return {"label": label, "centre": torch.stack(centres) if centres else torch.zeros(0, 2, dtype=torch.float64),
+            return {"label": label[..., None].expand(g.nx, g.ny, g.nz).reshape(-1), "centre": torch.stack(centres) if centres else torch.zeros(0, 2, dtype=torch.float64),
                     "reach": torch.stack(reach) if reach else torch.zeros(0, dtype=torch.float64)}
 
         return self._per_target("hole_parts", d, make)
 
-    def _chord(self, xy: torch.Tensor, wm: torch.Tensor, holes: dict, fallback: torch.Tensor, r_sign: torch.Tensor,
-               r_off: torch.Tensor, r_back: torch.Tensor, pick, lmin: float) -> torch.Tensor:
-        """(K, 4) chord pushes (``cfg.init_chord``): in each scene a Gaussian of the material ``wm`` (K, N) whose
-        column lies in a hole of the target (``holes``: :meth:`_hole_parts`) is picked; with e_r the unit vector
-        from the hole's centre to it at distance rho, the blade is laid along e_r -- its centre between the hole's
+    def _chord(self, means: torch.Tensor, wm: torch.Tensor, holes: dict, fallback: torch.Tensor,
+               r_sign: torch.Tensor, r_off: torch.Tensor, r_back: torch.Tensor, pick, lmin: float) -> torch.Tensor:
+        """(K, 4) chord pushes (``cfg.init_chord``): in each padded scene (``means`` (K, N, 3)) a Gaussian of the
+        material ``wm`` (K, N) whose column lies in a hole of the target (``holes``: :meth:`_hole_parts`) is
+        picked; with e_r the unit vector from the hole's centre to it at distance rho, the blade is laid along e_r -- its centre between the hole's
         centre and the point that leaves the Gaussian 5 mm from the blade's outer end (``r_off``) -- put down
         1.2-2 cm behind the Gaussian across e_r (``r_back``; either side, ``r_sign``) and moved across e_r until
         the Gaussian is ``reach`` from the centre (plus ``nudge_overshoot``). Scenes with nothing in a hole keep
         ``fallback`` (K, 4)."""
-        g, dev, dt = self._hole_grid, xy.device, xy.dtype
-        ix = ((xy[..., 0].detach().cpu().double() - float(g.xs[0])) / g.hx).round().long()
-        iy = ((xy[..., 1].detach().cpu().double() - float(g.ys[0])) / g.hy).round().long()
-        on = (ix >= 0) & (ix < g.nx) & (iy >= 0) & (iy < g.ny)
-        lab = holes["label"][ix.clamp(0, g.nx - 1), iy.clamp(0, g.ny - 1)]
-        lab = torch.where(on, lab, torch.full_like(lab, -1)).to(dev)  # (K, N)
+        xy, dev, dt = means[..., :2], means.device, means.dtype
+        # off the grid clamps to an edge column, never part of a hole (holes do not reach the edge)
+        gi = self._hole_grid.nearest_index(means).cpu()
+        lab = torch.where(gi >= 0, holes["label"][gi.clamp_min(0)], torch.full_like(gi, -1)).to(dev)  # (K, N)
         w = wm * (lab >= 0).to(dt)
         any_in = w.sum(1) > 0
         if not bool(any_in.any()):
