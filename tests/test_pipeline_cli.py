@@ -263,6 +263,24 @@ def test_oracle_episode(pipeline):
     assert 0 <= o["index"] <= 3 and 0 <= o["mpc_rank"] <= 3 and o["score"] <= o["mpc_score"]
 
 
+def test_finisher_episode(pipeline):
+    """With plan.finish_stray on, the episode estimates the objects from the fit, simulates the MPC's push
+    and the finishing candidates on them, logs the choice in the summary and both in the recording."""
+    root = pipeline["root"]
+    out, rrd = root / "finish.json", root / "finish.rrd"
+    run_cli("episode", "--task", "collect", "--seed", 1, "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+            *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
+            "--set", "plan.finish_candidates=2", "--summary", out, "--record", rrd)
+    s = json.loads(out.read_text())
+    f = s["log"][0]["finish"]
+    assert 1 <= f["stray"] <= 12 and f["engaged"] and f["num_candidates"] == 2  # the pile starts off the target
+    assert 0 <= f["index"] <= 2 and f["score"] <= f["mpc_score"] and f["finish_s"] > 0
+    assert "objects" not in f and "candidates" not in f  # arrays go to the recording only
+    r = read_rrd(rrd)
+    assert r.has("world/plan/finisher/objects", "Boxes3D") and r.has("world/plan/finisher/candidates", "Arrows3D")
+    assert_rrd_verifies(rrd)
+
+
 def test_bad_inputs(pipeline, tmp_path):
     p = run_cli("episode", "--task", "fold", check=False)
     assert p.returncode == 2 and "task.name" in p.stderr and "Traceback" not in p.stderr

@@ -216,6 +216,23 @@ class PlanConfig:
                           "0.15 raised the ring's fraction in target (0.84 vs 0.74, redistribute seeds 0-39) but "
                           "starved split of its long transfers between the discs, so it is off. 0 = off")
     length_free: float = spec(0.08, ge=0.0, help="pushes up to this long (m) pay no length penalty")
+    # -- end-game finisher: candidates simulated on the perceived state (workbench.planning.finisher)
+    finish_stray: int = spec(
+        0, ge=0, help="> 0: when at most this many objects, estimated from the fitted Gaussians (k-means, one "
+                      "cluster per object), lie outside the fitted target's support, the push is chosen by "
+                      "simulating finishing candidates (each stray object carried toward the nearest point "
+                      "inside the target) and the MPC's own choice on a physics scene built from those "
+                      "estimates, keeping the best simulated outcome. Not the paper's method: ~1 s of "
+                      "simulation per candidate. 0 = off")
+    finish_candidates: int = spec(24, ge=1, help="finisher: at most this many finishing pushes per step "
+                                  "(6 per stray object, farthest first), besides the MPC's choice")
+    finish_spacing: float = spec(0.0025, gt=0.0, help="finisher: pitch (m) of the grid of the target's support "
+                                 "(the leak field's 5 mm is coarse for a cube that misses by a few mm)")
+    finish_depth: float = spec(0.007, ge=0.0, help="finisher: a push carries its object this far (m) inside the "
+                               "support's edge")
+    finish_margin: float = spec(0.0, ge=0.0, help="finisher: an object whose centre is less than this (m) inside "
+                                "the fitted support counts as outside (the support is the sharp density's, "
+                                "a few mm wider than the region)")
 
     def for_regions(self, num_regions: int) -> "PlanConfig":
         """This section as the planner runs it on a target of ``num_regions`` regions: the retry rounds

@@ -12,6 +12,7 @@ step of its ``log`` also says how far the push truly moved the particles (``move
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -148,6 +149,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     from workbench.dynamics.train import load_checkpoint
     from workbench.perception.fitting import fit_frame, warm_start
     from workbench.planning.density import density_slice_image
+    from workbench.planning.finisher import PhysicsFinisher
     from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
     from workbench.planning.mpc import GradientMPC
     from workbench.recording.layout import PLAN, TARGET
@@ -173,7 +175,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     rng, gen = policy_streams(tcfg.seed, ecfg.policy_seed)
     timings = {"splat_s": [], "plan_s": [], "sim_s": []}
     steps_log = []
-    with Scene(sim, recipe.cameras) as scene:
+    with contextlib.ExitStack() as stack:
+        scene = stack.enter_context(Scene(sim, recipe.cameras))
         task = make_task(scene, tcfg, tcfg.seed)
         cams = scene.cameras
         bg = scene.render_background()
@@ -210,6 +213,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 rec.log_image(f"{TARGET}/observation/{cam.name}", task.target_obs.rgb[v], jpeg=True, static=True)
 
         heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
+        finisher = None
+        if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
+            finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, pcfg))
         centers = np.array([r.center() for r in task.regions])
         iter_base = 0
         pos, quat = scene.particle_states()
@@ -231,9 +237,12 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 break
             t0 = time.perf_counter()
             plan = None
+            finish = None
             if model is not None:
                 plan = planner.plan(z, z_target, gen)
                 u = clip_push(plan.action, sim)
+                if finisher is not None:
+                    u, finish = finisher.step(z, z_target, u)
             else:
                 u = heur.act(z.means.detach().numpy(), task.contains, centers, bounds, sim.max_push_length, rng)
                 u = clip_push(np.asarray(u, dtype=np.float64), sim)
@@ -252,6 +261,17 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 for h, zp in enumerate(plan.rollout[1:]):
                     rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
                 rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
+                if finish is not None:  # the objects the finisher estimated and the pushes it simulated
+                    objs = finish["objects"]
+                    rec.log_particles(objs, np.tile([1.0, 0.0, 0.0, 0.0], (len(objs), 1)), sim.particle_size,
+                                      path=f"{PLAN}/finisher/objects", colors=np.tile([0.3, 0.9, 0.4], (len(objs), 1)))
+                    if len(finish["candidates"]):
+                        rec.log_push(finish["candidates"], path=f"{PLAN}/finisher/candidates", color=(90, 230, 120, 110))
+                    else:
+                        rec.clear(f"{PLAN}/finisher/candidates")
+            if finish is not None:
+                finish.pop("objects", None)
+                finish.pop("candidates", None)
             t0 = time.perf_counter()
             oracle = None
             pos_before = scene.particle_states()[0]
@@ -290,6 +310,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 entry["plan_kind"] = plan.init_kinds[plan.best_index]  # the sampler kind that seeded the push
             if oracle is not None:  # which candidate the simulator preferred, and where the MPC's choice ranked
                 entry["oracle"] = oracle
+            if finish is not None:  # the finisher's estimate and choice (plan.finish_stray)
+                entry["finish"] = finish
             steps_log.append(entry)
             if rec:
                 rec.set_time(push=step)

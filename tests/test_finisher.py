@@ -1,0 +1,152 @@
+"""The end-game finisher: objects estimated from Gaussians, the target's support, finishing pushes, and
+the choice by simulation on the perceived state."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from workbench.perception.gaussians import Gaussians
+from workbench.planning.config import PlanConfig
+from workbench.planning.finisher import (PhysicsFinisher, TargetSupport, estimate_objects, finishing_candidates,
+                                         relax_overlaps, support_score)
+from workbench.sim.config import SimConfig
+
+SIZE = 0.01
+
+
+def cube_surface(centres: np.ndarray, per: int = 24, seed: int = 0) -> Gaussians:
+    """Gaussians on the visible faces of cubes of edge SIZE at ``centres``, as a fit makes them: the top,
+    unless another cube rests on it, and the sides that no neighbour within 1.5 SIZE hides."""
+    rng = np.random.default_rng(seed)
+    pts = []
+    dirs = ((0, 1), (0, -1), (1, 1), (1, -1))
+    for c in centres:
+        other = centres[np.linalg.norm(centres - c, axis=1) > 1e-9]
+        rel = other - c
+        same = np.abs(rel[:, 2]) < 0.5 * SIZE
+        covered = bool(np.any((np.linalg.norm(rel[:, :2], axis=1) < SIZE) & (rel[:, 2] > 0.5 * SIZE)))
+        faces = ([] if covered else [0]) + [f for f, (ax, sgn) in zip((1, 2, 3, 4), dirs)
+                                            if not np.any(same & (sgn * rel[:, ax] > 0) & (sgn * rel[:, ax] < 1.5 * SIZE)
+                                                          & (np.abs(rel[:, 1 - ax]) < SIZE))]
+        face = rng.choice(faces, per) if faces else np.zeros(per, int)
+        uv = rng.uniform(-0.5, 0.5, (per, 2)) * SIZE
+        p = np.zeros((per, 3))
+        p[face == 0] = np.c_[uv[face == 0], np.full((face == 0).sum(), 0.5 * SIZE)]
+        for f, (ax, sgn) in zip((1, 2, 3, 4), dirs):
+            m = face == f
+            q = np.c_[uv[m], np.zeros(m.sum())]
+            q = q[:, [2, 0, 1]] if ax == 0 else q[:, [0, 2, 1]]
+            q[:, ax] = sgn * 0.5 * SIZE
+            p[m] = q
+        pts.append(c + p)
+    m = torch.tensor(np.concatenate(pts), dtype=torch.float32)
+    n = len(m)
+    q = torch.zeros(n, 4)
+    q[:, 0] = 1.0
+    return Gaussians(m, q, torch.full((n, 3), 0.002), torch.full((n,), 0.8), torch.full((n, 3), 0.5))
+
+
+def grid_centres(origin, nx, ny, pitch=0.014, z=0.5 * SIZE) -> np.ndarray:
+    return np.array([[origin[0] + i * pitch, origin[1] + j * pitch, z] for i in range(nx) for j in range(ny)])
+
+
+def test_estimate_objects_recovers_cube_centres_and_layers():
+    packed = grid_centres((0.45, -0.03), 4, 4)  # 4 mm gaps: their sides are hidden
+    apart = grid_centres((0.45, -0.03), 3, 3, pitch=0.025)
+    stacked = np.concatenate([apart, [[0.45, -0.03, 1.5 * SIZE], [0.475, 0.02, 1.5 * SIZE]]])  # two on top of others
+    for centres, tol in ((packed, 0.005), (stacked, 0.003)):
+        for seed in range(2):
+            est = estimate_objects(cube_surface(centres, seed=seed), len(centres), SIZE)
+            d = np.linalg.norm(est[:, None, :] - centres[None], axis=-1)
+            # every cube found once, near its centre (the visible faces' centroid leans toward the open sides)
+            assert sorted(d.argmin(1).tolist()) == list(range(len(centres)))
+            assert d.min(1).max() < tol
+    assert np.allclose(np.sort(est[:, 2])[-2:], 1.5 * SIZE) and np.allclose(np.sort(est[:, 2])[:-2], 0.5 * SIZE)
+    with pytest.raises(ValueError, match="cannot give"):
+        estimate_objects(cube_surface(packed[:1], per=3), 5, SIZE)
+
+
+def test_relax_overlaps_separates_one_layer_only():
+    p = np.array([[0.5, 0.0, 0.005], [0.504, 0.0, 0.005], [0.502, 0.001, 0.015]])
+    out = relax_overlaps(p, SIZE)
+    assert np.linalg.norm(out[0, :2] - out[1, :2]) >= SIZE - 1e-6  # the two on the table are apart
+    assert np.allclose(out[2], p[2])  # the one on top of them is left alone
+    assert np.allclose(out[:2, :2].mean(0), p[:2, :2].mean(0))  # symmetric corrections
+
+
+def disc_target(centre=(0.5, 0.0), r=0.03) -> Gaussians:
+    """Cubes packed in a disc of radius r (the target arrangement)."""
+    c = grid_centres((centre[0] - r, centre[1] - r), 6, 6, pitch=2 * r / 5)
+    c = c[np.linalg.norm(c[:, :2] - np.asarray(centre), axis=1) <= r - 0.006]
+    return cube_surface(c, seed=1)
+
+
+def test_target_support_signed_distance():
+    sup = TargetSupport(disc_target(), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    pts = np.array([[0.5, 0.0], [0.5, 0.06], [0.6, 0.0]])
+    sd = sup.signed_distance(pts)
+    assert sd[0] < -0.015  # the centre is deep inside
+    assert sd[1] > 0.0 and sd[2] > sd[1]  # outside, farther is larger
+    # the support ends near the outermost cubes' faces: about 0.03 m from the centre
+    assert 0.02 < 0.06 - sd[1] < 0.04 and 0.02 < 0.1 - sd[2] < 0.04
+    deep = sup.nearest_deep(pts[2:], 0.007)
+    assert sup.signed_distance(deep)[0] <= -0.007 and deep[0, 0] < 0.6
+
+
+def test_finishing_candidates_carry_a_stray_object_into_the_support():
+    sim = SimConfig()
+    sup = TargetSupport(disc_target(), sim.workspace, PlanConfig())
+    objs = np.array([[0.5, 0.0, 0.005], [0.58, 0.0, 0.005]])  # one inside, one 5 cm out along +x
+    c = finishing_candidates(objs, sup, sim, depth=0.007, margin=0.0)
+    assert c.shape == (6, 4)  # 3 offsets x 2 set-down distances, for the stray object only
+    d = c[:, 2:] - c[:, :2]
+    e = d / np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.allclose(e, e[0]) and e[0, 0] < -0.98  # one direction, toward the disc (-x, up to the grid)
+    side = np.array([-e[0, 1], e[0, 0]])
+    rel = c[:, :2] - objs[1, :2]
+    assert sorted(np.round(rel @ side, 4).tolist()) == [-0.03, -0.03, 0.0, 0.0, 0.03, 0.03]  # along the blade
+    assert sorted(np.round(-(rel @ e[0]), 4).tolist()) == [0.012, 0.012, 0.012, 0.02, 0.02, 0.02]  # behind it
+    # the object's centre ends finish_depth inside the edge: blade front = end + (thickness/2 + size/2) e
+    front = c[:, 2:] - objs[1, :2] + (0.5 * sim.pusher_thickness + 0.5 * sim.particle_size) * e
+    centre_end = objs[1, :2] + (front @ e[0])[:, None] * e[0]
+    assert np.all(sup.signed_distance(centre_end) < -0.006)
+    assert len(finishing_candidates(objs[:1], sup, sim, 0.007, 0.0)) == 0  # nothing stray: nothing to push
+    assert len(finishing_candidates(objs, sup, sim, 0.007, 0.0, max_candidates=4)) == 4
+
+
+def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home():
+    sim = SimConfig(num_particles=3)
+    cfg = PlanConfig(finish_stray=3, finish_candidates=6)
+    zt = disc_target()
+    objs = np.array([[0.49, -0.01, 0.005], [0.51, 0.012, 0.005], [0.575, 0.02, 0.005]])
+    z = cube_surface(objs, seed=3)
+    from workbench.sim.config import CameraConfig
+
+    with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
+        est, n = fin.stray(z, zt)
+        assert n == 1
+        u_bad = np.array([0.40, -0.10, 0.42, -0.10])  # the "MPC's" push: far from everything
+        u, info = fin.step(z, zt, u_bad)
+        assert info["engaged"] and info["num_candidates"] == 6 and info["index"] > 0
+        assert info["mpc_score"] == pytest.approx(info["score_now"], abs=2e-4)  # touching nothing changes nothing
+        assert info["score"] < 0.25 * info["score_now"]  # the chosen push brings the cube in (simulated)
+        assert np.linalg.norm(u[2:] - u[:2]) > 0.04 and u[2] < u[0]
+        # engaged only for 1..finish_stray objects outside
+        fin.cfg = PlanConfig(finish_stray=0)
+        u2, info2 = fin.step(z, zt, u_bad)
+        assert not info2["engaged"] and np.array_equal(u2, u_bad) and info2["stray"] == 1
+
+
+def test_support_score_counts_distance_and_fraction_outside():
+    sup = TargetSupport(disc_target(), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    inside = np.array([[0.5, 0.0, 0.005], [0.505, 0.005, 0.005]])
+    assert support_score(inside, sup, 0.0) == 0.0
+    out = np.array([[0.5, 0.0, 0.005], [0.6, 0.0, 0.005]])
+    sd = sup.signed_distance(out[1:, :2])[0]
+    assert support_score(out, sup, 0.0) == pytest.approx(0.5 * sd + 0.01 * 0.5)
+    assert support_score(inside, sup, 0.0, ["fell"]) == 1.0
+    assert math.isfinite(support_score(np.zeros((0, 3)), sup, 0.0))

@@ -1,0 +1,345 @@
+"""End-game finisher: the last pushes chosen by simulating candidates on the *perceived* state.
+
+With most material in place, the gradient MPC's learned model cannot rank the few pushes that
+finish a target (on the ring's end states it ranks a scripted finisher's candidates at chance,
+``benchmarks/bench_ring.py --rank``), while the simulator, reading the true state, finishes most of
+them. This module closes that gap without reading the true state: it
+
+1. **estimates the objects** from the fitted Gaussians Z_t (:func:`estimate_objects`: opacity-weighted
+   k-means with one cluster per object, the number of objects known from the scene, each centre put
+   on the table or on a second layer, overlaps relaxed apart in the plane; yaw is not estimated);
+2. finds the **target's support** from the fitted target Z_target (:class:`TargetSupport`: the leak
+   field's grid columns where the target's sharp density exceeds ``leak_level`` of its peak; signed
+   distance to its edge);
+3. proposes **finishing pushes** for the objects outside it (:func:`finishing_candidates`: the blade
+   put down behind the object, centred on it or shifted along the blade, carried toward the nearest
+   point well inside the support, long enough to leave it ``finish_depth`` inside the edge);
+4. **simulates** every candidate (and the MPC's own push) on a physics scene built from the estimated
+   objects and keeps the one whose simulated outcome is closest to the support
+   (:meth:`PhysicsFinisher.choose`).
+
+It uses the same simulator as the task (a twin: same cube size, friction, pusher), which is what a
+"physics model of the perceived state" means here; a real robot would need a calibrated simulator.
+It engages only when at most ``plan.finish_stray`` objects are estimated outside the support, and
+costs one simulated push (~1 s on this machine) per candidate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from workbench.perception.gaussians import Gaussians
+from workbench.planning.density import GridDensityField, _box_mean, outside_mask
+
+
+def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: int = 0, restarts: int = 2,
+                     max_moves: int = 8) -> np.ndarray:
+    """(n, 3) estimated centres of ``n`` objects of edge ``size`` from the fitted Gaussians ``z``.
+
+    Opacity-weighted k-means on the Gaussians' means (``restarts`` k-means++ starts from a fixed seed,
+    the lowest weighted inertia kept); each centre
+    is then put at rest height on the table (``size / 2``) or, when its cluster's mean is above 1.25
+    object heights (a cube's visible faces put a resting cube's mean near its top), on a second layer (``1.5 size``), and centres of one layer closer than ``size``
+    are pushed apart in the plane (a physics scene must not start with interpenetrating bodies).
+    """
+    g = z.means.detach().cpu().numpy().astype(np.float64)
+    w = z.opacities.detach().cpu().numpy().astype(np.float64).reshape(-1)
+    keep = np.isfinite(g).all(1) & (w > 1e-3)
+    g, w = g[keep], w[keep]
+    if n <= 0:
+        return np.zeros((0, 3))
+    if len(g) < n:
+        raise ValueError(f"estimate_objects: {len(g)} Gaussians cannot give {n} objects")
+    rng = np.random.default_rng(seed)
+    best = None
+    for _ in range(restarts):  # k-means has local minima (two clusters in one cube, one over two): keep the best
+        c, inertia = _split_merge(g, w, *_kmeans(g, w, n, rng, iters), iters, max_moves=max_moves)
+        if best is None or inertia < best[1]:
+            best = (c, inertia)
+    c = best[0]
+    out = c.copy()
+    upper = c[:, 2] > 1.25 * size
+    out[:, 2] = np.where(upper, 1.5 * size, 0.5 * size)
+    return relax_overlaps(out, size)
+
+
+def _kmeans(g: np.ndarray, w: np.ndarray, n: int, rng: np.random.Generator, iters: int) -> tuple[np.ndarray, float]:
+    """Weighted Lloyd iterations from a k-means++ start; returns (centres (n, 3), weighted inertia)."""
+    c = np.empty((n, 3))
+    c[0] = g[rng.choice(len(g), p=w / w.sum())]
+    d2 = ((g - c[0]) ** 2).sum(1)
+    for k in range(1, n):  # the next centre drawn with probability ~ w * squared distance to the nearest
+        p = w * d2
+        c[k] = g[rng.choice(len(g), p=p / p.sum())] if p.sum() > 0 else g[rng.integers(len(g))]
+        d2 = np.minimum(d2, ((g - c[k]) ** 2).sum(1))
+    for _ in range(iters):
+        dist = ((g[:, None, :] - c[None]) ** 2).sum(-1)
+        lab = dist.argmin(1)
+        mass = np.bincount(lab, weights=w, minlength=n)
+        new = np.stack([np.bincount(lab, weights=w * g[:, j], minlength=n) for j in range(3)], 1)
+        empty = mass <= 0
+        new[~empty] /= mass[~empty, None]
+        new[empty] = c[empty]
+        done = np.allclose(new, c, atol=1e-6)
+        c = new
+        if done:
+            break
+    inertia = float((w * ((g[:, None, :] - c[None]) ** 2).sum(-1).min(1)).sum())
+    return c, inertia
+
+
+def _lloyd(g: np.ndarray, w: np.ndarray, c: np.ndarray, iters: int) -> tuple[np.ndarray, float]:
+    n = len(c)
+    for _ in range(iters):
+        lab = ((g[:, None, :] - c[None]) ** 2).sum(-1).argmin(1)
+        mass = np.bincount(lab, weights=w, minlength=n)
+        new = np.stack([np.bincount(lab, weights=w * g[:, j], minlength=n) for j in range(3)], 1)
+        ok = mass > 0
+        new[ok] /= mass[ok, None]
+        new[~ok] = c[~ok]
+        done = np.allclose(new, c, atol=1e-6)
+        c = new
+        if done:
+            break
+    return c, float((w * ((g[:, None, :] - c[None]) ** 2).sum(-1).min(1)).sum())
+
+
+def _split_merge(g: np.ndarray, w: np.ndarray, c: np.ndarray, inertia: float, iters: int,
+                 max_moves: int, tries: int = 3) -> tuple[np.ndarray, float]:
+    """Lloyd's local minima of equal, tightly packed objects are two clusters in one object and one over
+    two: merge one of the ``tries`` closest pairs of centres, split one of the ``tries`` widest clusters
+    along its main axis, re-run Lloyd; take the best such move while it lowers the inertia (at most
+    ``max_moves`` moves)."""
+    n = len(c)
+    for _ in range(max_moves):
+        if n < 3:
+            break
+        lab = ((g[:, None, :] - c[None]) ** 2).sum(-1).argmin(1)
+        sse = np.bincount(lab, weights=w * ((g - c[lab]) ** 2).sum(1), minlength=n)
+        dc = np.linalg.norm(c[:, None] - c[None], axis=-1)
+        dc[np.tril_indices(n)] = np.inf
+        pairs = [np.unravel_index(int(f), dc.shape) for f in np.argsort(dc, axis=None)[:tries]]
+        best = None
+        for i, j in pairs:
+            for k in [k for k in np.argsort(-sse) if k not in (i, j)][:tries]:
+                pts, ww = g[lab == k], w[lab == k]
+                if len(pts) < 2 or ww.sum() <= 0:
+                    continue
+                val, vec = np.linalg.eigh(np.atleast_2d(np.cov((pts - c[k]).T, aweights=ww)))
+                step = vec[:, -1] * np.sqrt(max(val[-1], 1e-12))
+                trial = c.copy()
+                trial[i] = 0.5 * (c[i] + c[j])
+                trial[j], trial[k] = c[k] + step, c[k] - step
+                trial, t_inertia = _lloyd(g, w, trial, iters)
+                if best is None or t_inertia < best[1]:
+                    best = (trial, t_inertia)
+        if best is None or best[1] >= inertia * (1 - 1e-9):
+            break
+        c, inertia = best
+    return c, inertia
+
+
+def relax_overlaps(pos: np.ndarray, size: float, iters: int = 50, gap: float = 1.02) -> np.ndarray:
+    """Push apart, in the table plane, centres of one layer closer than ``gap * size`` (symmetric
+    half-corrections, a few sweeps): a start state the physics scene can settle without explosions."""
+    p = pos.copy()
+    if len(p) < 2:
+        return p
+    layer = np.round(p[:, 2] / size - 0.5).astype(int)
+    same = layer[:, None] == layer[None, :]
+    np.fill_diagonal(same, False)
+    want = gap * size
+    for _ in range(iters):
+        d = p[:, None, :2] - p[None, :, :2]
+        r = np.linalg.norm(d, axis=-1)
+        bad = same & (r < want)
+        if not bad.any():
+            break
+        r_safe = np.where(r > 1e-9, r, 1.0)
+        e = np.where((r > 1e-9)[..., None], d / r_safe[..., None], np.array([1.0, 0.0]))
+        shift = np.where(bad, 0.5 * (want - r), 0.0)[..., None] * e
+        p[:, :2] += shift.sum(1)
+    return p
+
+
+class TargetSupport:
+    """The fitted target's support in the table plane, on a grid of pitch ``finish_spacing`` with the
+    leak field's density (``PlanConfig``'s ``leak_scale``, ``leak_cutoff_sigmas``, ``leak_level``,
+    ``query_heights``): the
+    columns where the target's sharp density exceeds ``leak_level`` times its peak at some height,
+    closed (dilation, then erosion) by a box of half-width ``seal`` (default ``hole_seal``): the target
+    arrangement covers its region sparsely, and the gaps between its objects are inside too."""
+
+    def __init__(self, z_target: Gaussians, bounds, cfg, seal: float | None = None):
+        seal = cfg.hole_seal if seal is None else seal
+        self.grid = GridDensityField.over(bounds, cfg.finish_spacing, cfg.query_heights, cfg.query_margin,
+                                          min_scale=cfg.leak_scale, cutoff_sigmas=cfg.leak_cutoff_sigmas)
+        gr = self.grid
+        with torch.no_grad():
+            d = gr(z_target.detach())[0]
+        inside = (~outside_mask(d, cfg.leak_level)).reshape(gr.nx, gr.ny, gr.nz).any(-1).to(torch.float64)
+        if seal > 0:  # close the support: the gaps between a sparse target's objects are inside
+            box = lambda a: _box_mean(a[None], gr.hx, gr.hy, 2 * seal)[0]  # noqa: E731
+            inside = box((box(inside) > 1e-9).to(torch.float64)) > 1 - 1e-9
+        self.inside = inside.numpy() > 0.5
+        X, Y = np.meshgrid(gr.xs.numpy(), gr.ys.numpy(), indexing="ij")
+        cols = np.stack([X, Y], -1).reshape(-1, 2)
+        flat = self.inside.reshape(-1)
+        self.inside_cols, self.outside_cols = cols[flat], cols[~flat]
+        self.pitch = min(gr.hx, gr.hy)
+
+    def signed_distance(self, xy: np.ndarray) -> np.ndarray:
+        """(n,) metres from each point to the support's edge: > 0 outside (distance to the nearest
+        inside column, less half a pitch), < 0 inside (minus the distance to the nearest outside column,
+        less half a pitch)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if len(self.inside_cols) == 0:
+            return np.full(len(xy), np.inf)
+        d_in = np.linalg.norm(xy[:, None] - self.inside_cols[None], axis=-1).min(1)
+        d_out = (np.linalg.norm(xy[:, None] - self.outside_cols[None], axis=-1).min(1)
+                 if len(self.outside_cols) else np.full(len(xy), np.inf))
+        h = 0.5 * self.pitch
+        return np.where(d_in <= d_out, -(d_out - h).clip(min=0.0), (d_in - h).clip(min=0.0))
+
+    def nearest_deep(self, xy: np.ndarray, depth: float) -> np.ndarray:
+        """(n, 2) the nearest support column at least ``depth`` inside the edge (the deepest column
+        where none is that deep)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        sd = self.signed_distance(self.inside_cols)
+        deep = self.inside_cols[sd <= -depth] if (sd <= -depth).any() else self.inside_cols[[int(sd.argmin())]]
+        return deep[np.linalg.norm(xy[:, None] - deep[None], axis=-1).argmin(1)]
+
+
+def finishing_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: float, margin: float,
+                         offsets=(0.0, 0.03, -0.03), backs=(0.012, 0.02), max_candidates: int = 24) -> np.ndarray:
+    """(C, 4) pushes that carry each estimated object outside the support (signed distance > -``margin``)
+    toward the nearest column ``depth`` inside it: the blade put down ``back`` behind the object,
+    shifted ``offset`` along the blade, pushed until the object's centre reaches that column (the
+    blade's face and half an object lie ``pusher_thickness / 2 + size / 2`` ahead of its centre line).
+    Objects farthest out first; at most ``max_candidates`` pushes (clipped to the simulator's limits)."""
+    from workbench.planning.episode import clip_push
+
+    if len(objs) == 0:
+        return np.zeros((0, 4))
+    sd = support.signed_distance(objs[:, :2])
+    out = np.flatnonzero(sd > -margin)
+    out = out[np.argsort(-sd[out])]
+    if len(out) == 0:
+        return np.zeros((0, 4))
+    goal = support.nearest_deep(objs[out, :2], depth)
+    ahead = 0.5 * sim.pusher_thickness + 0.5 * sim.particle_size
+    cands = []
+    for p, q in zip(objs[out, :2], goal):
+        v = q - p
+        dist = float(np.linalg.norm(v))
+        if dist < 1e-6:
+            continue
+        e = v / dist
+        side = np.array([-e[1], e[0]])
+        for off in offsets:
+            for back in backs:
+                s = p - back * e + off * side
+                length = max(dist + back - ahead, sim.min_push_length)
+                cands.append(clip_push(np.concatenate([s, s + length * e]), sim))
+    return np.asarray(cands[:max_candidates]).reshape(-1, 4)
+
+
+def support_score(pos: np.ndarray, support: TargetSupport, margin: float, physics_issues=()) -> float:
+    """How far a (simulated) state is from the support, in metres: the mean positive signed distance of
+    the object centres (plus ``margin``) and 1 cm times the fraction outside, plus 1 when the push raised
+    physics issues -- :func:`~workbench.sim.tasks.oracle_score` with the fitted support for the region."""
+    if len(pos) == 0:
+        return 1.0 if physics_issues else 0.0
+    sd = support.signed_distance(np.asarray(pos)[:, :2]) + margin
+    return (1.0 if physics_issues else 0.0) + float(sd.clip(min=0.0).mean()) + 0.01 * float((sd > 0).mean())
+
+
+class PhysicsFinisher:
+    """Scores pushes by simulating them on a scene built from the estimated objects (see module doc).
+    One instance per episode (it holds a second PyBullet client); call :meth:`close` (or use ``with``)."""
+
+    def __init__(self, sim, cameras, cfg, bounds=None):
+        from workbench.sim.scene import Scene, particle_colors
+
+        self.sim, self.cfg = sim, cfg
+        self.bounds = sim.workspace if bounds is None else bounds
+        self.scene = Scene(sim, cameras)
+        self._colors = particle_colors(sim, np.random.default_rng(0))
+        self._support: tuple[torch.Tensor, TargetSupport] | None = None
+
+    def support(self, z_target: Gaussians) -> TargetSupport:
+        t = z_target.means.detach()
+        if self._support is None or self._support[0].shape != t.shape or not torch.equal(self._support[0], t):
+            self._support = (t.clone(), TargetSupport(z_target, self.bounds, self.cfg))
+        return self._support[1]
+
+    def objects(self, z: Gaussians) -> np.ndarray:
+        return estimate_objects(z, self.sim.num_particles, self.sim.particle_size)
+
+    def stray(self, z: Gaussians, z_target: Gaussians) -> tuple[np.ndarray, int]:
+        """(estimated objects, how many lie outside the support)."""
+        objs = self.objects(z)
+        sd = self.support(z_target).signed_distance(objs[:, :2])
+        return objs, int((sd > -self.cfg.finish_margin).sum())
+
+    def choose(self, objs: np.ndarray, z_target: Gaussians, extra: np.ndarray | None = None) -> dict:
+        """Simulate the finishing candidates for ``objs`` (and the ``extra`` pushes, e.g. the MPC's
+        choice, first) on a scene of the estimated objects; returns ``{"push", "index", "scores",
+        "candidates", "score_now"}`` with the best simulated outcome's push (None when there is no
+        candidate)."""
+        c = self.cfg
+        sup = self.support(z_target)
+        cands = finishing_candidates(objs, sup, self.sim, c.finish_depth, c.finish_margin,
+                                     max_candidates=c.finish_candidates)
+        if extra is not None and len(extra):
+            cands = np.concatenate([np.asarray(extra, dtype=np.float64).reshape(-1, 4), cands])
+        sc = self.scene
+        quats = np.tile([1.0, 0.0, 0.0, 0.0], (len(objs), 1))
+        sc.spawn_particles(objs, quats, self._colors[: len(objs)])
+        sc.settle(max_seconds=0.5)
+        start = sc.particle_states()[0]
+        score_now = support_score(start, sup, c.finish_margin)
+        if len(cands) == 0:
+            return {"push": None, "index": -1, "scores": [], "candidates": cands, "score_now": score_now}
+        base = sc.save_state()
+        scores = []
+        try:
+            for u in cands:
+                sc.restore_state(base)
+                res = sc.push(u)
+                scores.append(support_score(sc.particle_states()[0], sup, c.finish_margin, res.issues))
+        finally:
+            sc.drop_state(base)
+        k = int(np.argmin(scores))
+        return {"push": cands[k], "index": k, "scores": scores, "candidates": cands, "score_now": score_now}
+
+    def step(self, z: Gaussians, z_target: Gaussians, u_mpc: np.ndarray) -> tuple[np.ndarray, dict]:
+        """The push to execute and what the finisher did. It estimates the objects from ``z``; when
+        1 to ``finish_stray`` of them lie outside the target's support it simulates the MPC's push
+        ``u_mpc`` and the finishing candidates and returns the best (the MPC's on a tie). The dict holds
+        ``stray``, ``engaged``, ``objects`` and ``candidates`` (arrays, for the recording) and, when
+        engaged, ``index`` (0 = the MPC's push), ``score``, ``mpc_score``, ``score_now`` (m, simulated
+        :func:`support_score`), ``num_candidates`` and ``finish_s``."""
+        import time
+
+        t0 = time.perf_counter()
+        objs, n = self.stray(z, z_target)
+        info = {"stray": n, "engaged": False, "objects": objs, "candidates": np.zeros((0, 4))}
+        if n == 0 or n > self.cfg.finish_stray:
+            return u_mpc, info
+        ch = self.choose(objs, z_target, extra=np.asarray(u_mpc, dtype=np.float64)[None])
+        k = ch["index"]
+        info.update(engaged=True, candidates=ch["candidates"][1:], index=k, score=float(ch["scores"][k]),
+                    mpc_score=float(ch["scores"][0]), score_now=float(ch["score_now"]),
+                    num_candidates=len(ch["candidates"]) - 1, finish_s=time.perf_counter() - t0)
+        return np.asarray(ch["push"], dtype=np.float64), info
+
+    def close(self) -> None:
+        self.scene.close()
+
+    def __enter__(self) -> "PhysicsFinisher":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
