@@ -228,6 +228,13 @@ class PlanConfig:
                                   "(6 per stray object, farthest first), besides the MPC's choice")
     finish_spacing: float = spec(0.0025, gt=0.0, help="finisher: pitch (m) of the grid of the target's support "
                                  "(the leak field's 5 mm is coarse for a cube that misses by a few mm)")
+    finish_samples: int = spec(3, ge=1, le=16, help="finisher: every candidate is simulated on this many copies of "
+                               "the estimated objects (random yaws; from the second on, positions moved by "
+                               "finish_jitter) and scored by the mean outcome")
+    finish_jitter: float = spec(0.0015, ge=0.0, help="finisher: std (m, per axis in the plane) of the copies' "
+                                "position noise (the estimate is off by a median ~1.5 mm)")
+    finish_reach: float = spec(0.025, ge=0.0, help="finisher: objects farther than this (m) from the blade's swept "
+                               "rectangle are held static in a candidate's simulation")
     finish_depth: float = spec(0.007, ge=0.0, help="finisher: a push carries its object this far (m) inside the "
                                "support's edge")
     finish_margin: float = spec(0.0, ge=0.0, help="finisher: an object whose centre is less than this (m) inside "

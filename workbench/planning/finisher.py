@@ -283,36 +283,78 @@ class PhysicsFinisher:
         sd = self.support(z_target).signed_distance(objs[:, :2])
         return objs, int((sd > -self.cfg.finish_margin).sum())
 
-    def choose(self, objs: np.ndarray, z_target: Gaussians, extra: np.ndarray | None = None) -> dict:
+    def variants(self, objs: np.ndarray, quats: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The perceived states a candidate is simulated on: ``finish_samples`` copies of the estimate,
+        each object at a random yaw (it is not estimated) and, from the second copy on, moved by a
+        random ``finish_jitter`` (m, std per axis) in the plane -- the estimate's error, so that a push is
+        chosen for what it does to all of them, not to one lucky guess. Fixed seed: the same estimate
+        gives the same copies. ``quats`` (n, 4) wxyz, when known, replace the first copy's yaws."""
+        c = self.cfg
+        rng = np.random.default_rng(7)
+        out = []
+        for k in range(c.finish_samples):
+            yaw = rng.uniform(0.0, 0.5 * np.pi, len(objs))
+            q = np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], 1)
+            if k == 0 and quats is not None:  # known orientations (a diagnostic with the true state)
+                q = np.asarray(quats, dtype=np.float64)
+            p = objs.copy()
+            if k > 0 and c.finish_jitter > 0:
+                p[:, :2] += rng.normal(0.0, c.finish_jitter, (len(p), 2))
+                p = relax_overlaps(p, self.sim.particle_size)
+            out.append((p, q))
+        return out
+
+    def _local(self, pos: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(n,) bool: the objects a push can reach -- within ``finish_reach`` (m) of the rectangle the
+        blade sweeps (from the put-down line to the end line, the blade's length wide)."""
+        s, e = u[:2], u[2:]
+        d = e - s
+        L = float(np.linalg.norm(d))
+        ax = d / L if L > 1e-9 else np.array([1.0, 0.0])
+        rel = pos[:, :2] - s
+        along, across = rel @ ax, rel @ np.array([-ax[1], ax[0]])
+        r = self.cfg.finish_reach
+        return (along > -r) & (along < L + r) & (np.abs(across) < 0.5 * self.sim.pusher_length + r)
+
+    def choose(self, objs: np.ndarray, z_target: Gaussians, extra: np.ndarray | None = None,
+               quats: np.ndarray | None = None) -> dict:
         """Simulate the finishing candidates for ``objs`` (and the ``extra`` pushes, e.g. the MPC's
-        choice, first) on a scene of the estimated objects; returns ``{"push", "index", "scores",
-        "candidates", "score_now"}`` with the best simulated outcome's push (None when there is no
-        candidate)."""
+        choice, first) on each of :meth:`variants`; returns ``{"push", "index", "scores",
+        "candidates", "score_now"}`` with the push of the lowest mean simulated :func:`support_score`
+        (None when there is no candidate). Objects the push cannot reach (:meth:`_local`) are held
+        static in its simulation: a third of the cost, the same outcome."""
         c = self.cfg
         sup = self.support(z_target)
         cands = finishing_candidates(objs, sup, self.sim, c.finish_depth, c.finish_margin,
                                      max_candidates=c.finish_candidates)
         if extra is not None and len(extra):
             cands = np.concatenate([np.asarray(extra, dtype=np.float64).reshape(-1, 4), cands])
-        sc = self.scene
-        quats = np.tile([1.0, 0.0, 0.0, 0.0], (len(objs), 1))
-        sc.spawn_particles(objs, quats, self._colors[: len(objs)])
-        sc.settle(max_seconds=0.5)
-        start = sc.particle_states()[0]
-        score_now = support_score(start, sup, c.finish_margin)
+        sc, cl = self.scene, self.scene.client
+        scores = np.zeros((len(cands),))
+        score_now = 0.0
+        variants = self.variants(objs, quats)
+        for pos, quat in variants:
+            sc.spawn_particles(pos, quat, self._colors[: len(pos)])
+            sc.settle(max_seconds=0.5)
+            start = sc.particle_states()[0]
+            score_now += support_score(start, sup, c.finish_margin) / len(variants)
+            if len(cands) == 0:
+                continue
+            base = sc.save_state()
+            try:
+                for i, u in enumerate(cands):
+                    sc.restore_state(base)
+                    near = self._local(start, u)
+                    for b, moving in zip(sc.particles, near):
+                        cl.changeDynamics(b, -1, mass=self.sim.particle_mass if moving else 0.0)
+                    res = sc.push(u)
+                    scores[i] += support_score(sc.particle_states()[0], sup, c.finish_margin, res.issues) / len(variants)
+            finally:
+                sc.drop_state(base)
         if len(cands) == 0:
             return {"push": None, "index": -1, "scores": [], "candidates": cands, "score_now": score_now}
-        base = sc.save_state()
-        scores = []
-        try:
-            for u in cands:
-                sc.restore_state(base)
-                res = sc.push(u)
-                scores.append(support_score(sc.particle_states()[0], sup, c.finish_margin, res.issues))
-        finally:
-            sc.drop_state(base)
         k = int(np.argmin(scores))
-        return {"push": cands[k], "index": k, "scores": scores, "candidates": cands, "score_now": score_now}
+        return {"push": cands[k], "index": k, "scores": scores.tolist(), "candidates": cands, "score_now": score_now}
 
     def step(self, z: Gaussians, z_target: Gaussians, u_mpc: np.ndarray) -> tuple[np.ndarray, dict]:
         """The push to execute and what the finisher did. It estimates the objects from ``z``; when
