@@ -150,3 +150,18 @@ def test_support_score_counts_distance_and_fraction_outside():
     assert support_score(out, sup, 0.0) == pytest.approx(0.5 * sd + 0.01 * 0.5)
     assert support_score(inside, sup, 0.0, ["fell"]) == 1.0
     assert math.isfinite(support_score(np.zeros((0, 3)), sup, 0.0))
+
+
+def test_signed_distance_on_the_edge_columns_equals_brute_force():
+    """The edge-column distances equal the nearest of all inside / outside columns (ring-like target)."""
+    ring = np.array([[0.5 + r * math.cos(a), 0.02 + r * math.sin(a), 0.005]
+                     for r in (0.05, 0.062) for a in np.linspace(0, 2 * math.pi, 28, endpoint=False)])
+    sup = TargetSupport(cube_surface(ring, seed=2), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    xy = np.random.default_rng(0).uniform([0.4, -0.08], [0.6, 0.12], (400, 2))
+    d_in = np.linalg.norm(xy[:, None] - sup.inside_cols[None], axis=-1).min(1)
+    d_out = np.linalg.norm(xy[:, None] - sup.outside_cols[None], axis=-1).min(1)
+    h = 0.5 * sup.pitch
+    brute = np.where(d_in <= d_out, -(d_out - h).clip(min=0.0), (d_in - h).clip(min=0.0))
+    assert np.allclose(sup.signed_distance(xy), brute, atol=1e-12)
+    assert (brute < 0).sum() > 40 and (brute > 0).sum() > 40  # both sides sampled
+    assert sup.signed_distance(np.array([[0.5, 0.02]]))[0] > 0.03  # the hole is outside

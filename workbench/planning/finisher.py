@@ -188,27 +188,58 @@ class TargetSupport:
         flat = self.inside.reshape(-1)
         self.inside_cols, self.outside_cols = cols[flat], cols[~flat]
         self.pitch = min(gr.hx, gr.hy)
+        # the columns on either side of the support's edge (8-neighbours of the other side): the
+        # nearest inside column to a point outside, and the nearest outside one to a point inside,
+        # is always one of them
+        pad = np.pad(self.inside, 1, mode="edge")
+        nb_in = np.zeros_like(self.inside)
+        nb_out = np.zeros_like(self.inside)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                sh = pad[1 + dx: 1 + dx + self.inside.shape[0], 1 + dy: 1 + dy + self.inside.shape[1]]
+                nb_in |= sh
+                nb_out |= ~sh
+        self._edge_in = cols[(self.inside & nb_out).reshape(-1)]
+        self._edge_out = cols[(~self.inside & nb_in).reshape(-1)]
+        self._deep: dict[float, np.ndarray] = {}
+
+    def _column_inside(self, xy: np.ndarray) -> np.ndarray:
+        gr = self.grid
+        ix = np.clip(np.round((xy[:, 0] - float(gr.xs[0])) / gr.hx).astype(int), 0, gr.nx - 1)
+        iy = np.clip(np.round((xy[:, 1] - float(gr.ys[0])) / gr.hy).astype(int), 0, gr.ny - 1)
+        return self.inside[ix, iy]
 
     def signed_distance(self, xy: np.ndarray) -> np.ndarray:
         """(n,) metres from each point to the support's edge: > 0 outside (distance to the nearest
         inside column, less half a pitch), < 0 inside (minus the distance to the nearest outside column,
-        less half a pitch)."""
+        less half a pitch). A point is inside when the grid column nearest to it is; the distances
+        are taken over the columns along the edge, which hold the nearest ones."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if len(self.inside_cols) == 0:
             return np.full(len(xy), np.inf)
-        d_in = np.linalg.norm(xy[:, None] - self.inside_cols[None], axis=-1).min(1)
-        d_out = (np.linalg.norm(xy[:, None] - self.outside_cols[None], axis=-1).min(1)
-                 if len(self.outside_cols) else np.full(len(xy), np.inf))
+        inside = self._column_inside(xy)
+        out = np.empty(len(xy))
         h = 0.5 * self.pitch
-        return np.where(d_in <= d_out, -(d_out - h).clip(min=0.0), (d_in - h).clip(min=0.0))
+        for mask, edge, sign in ((inside, self._edge_out, -1.0), (~inside, self._edge_in, 1.0)):
+            if not mask.any():
+                continue
+            if len(edge) == 0:  # the support covers the whole grid: nothing outside it
+                out[mask] = -np.inf
+                continue
+            d = np.sqrt(((xy[mask, None, :] - edge[None]) ** 2).sum(-1)).min(1)
+            out[mask] = sign * (d - h).clip(min=0.0)
+        return out
 
     def nearest_deep(self, xy: np.ndarray, depth: float) -> np.ndarray:
         """(n, 2) the nearest support column at least ``depth`` inside the edge (the deepest column
         where none is that deep)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        sd = self.signed_distance(self.inside_cols)
-        deep = self.inside_cols[sd <= -depth] if (sd <= -depth).any() else self.inside_cols[[int(sd.argmin())]]
-        return deep[np.linalg.norm(xy[:, None] - deep[None], axis=-1).argmin(1)]
+        deep = self._deep.get(depth)
+        if deep is None:
+            sd = self.signed_distance(self.inside_cols)
+            deep = self._deep[depth] = (self.inside_cols[sd <= -depth] if (sd <= -depth).any()
+                                        else self.inside_cols[[int(sd.argmin())]])
+        return deep[np.sqrt(((xy[:, None] - deep[None]) ** 2).sum(-1)).argmin(1)]
 
 
 def finishing_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: float, margin: float,
