@@ -279,6 +279,9 @@ def test_finisher_episode(pipeline):
     r = read_rrd(rrd)
     assert r.has("world/plan/finisher/objects", "Boxes3D") and r.has("world/plan/finisher/candidates", "Arrows3D")
     assert_rrd_verifies(rrd)
+    png = root / "finish-png"  # the top-down plot draws the estimated cubes and the finisher's pushes
+    run_cli("inspect", rrd, "--png", png, "--push", 0)
+    assert (png / "push000_top_down.png").is_file()
 
 
 def test_bad_inputs(pipeline, tmp_path):

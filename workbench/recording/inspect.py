@@ -428,7 +428,13 @@ def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None, where: 
         r = _points(rec.at(sorted(roll)[-1], tl, t, exact=True, where=where), "Ellipsoids3D:centers")
         if r is not None:
             ax.scatter(r[:, 0], r[:, 1], s=6, color="tab:blue", alpha=0.35, label="predicted")
+    est = _points(rec.at("/world/plan/finisher/objects", tl, t, exact=True, where=where) if tl else None,
+                  "Boxes3D:centers")
+    if est is not None:  # plan.finish_stray: the cubes the finisher estimated from the fit
+        ax.scatter(est[:, 0], est[:, 1], s=40, marker="s", facecolors="none", edgecolors="tab:green", lw=0.8,
+                   label=f"estimated cubes ({len(est)})")
     for e, color, lw, label in (("/world/plan/candidates", "0.6", 0.8, "candidates"),
+                                ("/world/plan/finisher/candidates", "tab:green", 0.8, "finisher's pushes"),
                                 ("/world/plan/chosen", "gold", 2.0, "chosen"),
                                 ("/world/push", "tab:red", 1.2, "executed")):
         a = rec.at(e, tl, t, exact=True, where=where) if tl else rec.at(e)
