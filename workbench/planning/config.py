@@ -222,8 +222,9 @@ class PlanConfig:
                       "cluster per object), lie outside the fitted target's support, the push is chosen by "
                       "simulating finishing candidates (each stray object carried toward the nearest point "
                       "inside the target) and the MPC's own choice on a physics scene built from those "
-                      "estimates, keeping the best simulated outcome. Not the paper's method: ~1 s of "
-                      "simulation per candidate. 0 = off")
+                      "estimates, keeping the best simulated outcome. Not the paper's method: ~0.5-1 s of "
+                      "simulation per candidate. 8 on the 29 rings of redistribute seeds 0-99: 7/29 solved, "
+                      "107 stray cubes, median replanning 10.2 s (default: 4/29, 143). 0 = off")
     finish_candidates: int = spec(24, ge=1, help="finisher: at most this many finishing pushes per step "
                                   "(6 per stray object, farthest first), besides the MPC's choice")
     finish_spacing: float = spec(0.0025, gt=0.0, help="finisher: pitch (m) of the grid of the target's support "
