@@ -41,6 +41,19 @@ from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task, task_metrics
 
 
+def fitted_target(recipe, seed: int):
+    """(task, Z_target) of task seed ``seed``: the task built in a fresh scene and its target
+    observation fitted exactly as the episode does (cold, background given); no pushes."""
+    sim = recipe.sim
+    recipe.task.seed = seed
+    with Scene(sim, recipe.cameras) as scene:
+        task = make_task(scene, recipe.task, seed)
+        bg = scene.render_background()
+        zt, _ = fit_frame(task.target_obs.rgb, task.target_obs.depth, scene.cameras, recipe.splat, sim.workspace,
+                          background=(bg.rgb, bg.depth))
+    return task, zt
+
+
 def replay(recipe, trial: dict, after_push=None, fits: bool = False):
     """The scene and task after the trial's logged pushes. The episode's renders are repeated in its
     order: without them the replay does not reproduce the logged end state. ``after_push(scene, task)``

@@ -31,13 +31,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_endgame import replay  # noqa: E402
+from bench_endgame import fitted_target, replay  # noqa: E402
 
-from workbench.perception.fitting import fit_frame  # noqa: E402
 from workbench.planning.finisher import TargetSupport  # noqa: E402
 from workbench.recipe import load_recipe  # noqa: E402
-from workbench.sim.scene import Scene  # noqa: E402
-from workbench.sim.tasks import make_task  # noqa: E402
 
 
 def locate(recipe, trial: dict) -> dict:
@@ -45,12 +42,7 @@ def locate(recipe, trial: dict) -> dict:
     support's grid columns agree with the region's."""
     sim = recipe.sim
     seed = trial["seed"]
-    recipe.task.seed = seed
-    with Scene(sim, recipe.cameras) as scene:
-        task = make_task(scene, recipe.task, seed)
-        bg = scene.render_background()
-        zt, _ = fit_frame(task.target_obs.rgb, task.target_obs.depth, scene.cameras, recipe.splat, sim.workspace,
-                          background=(bg.rgb, bg.depth))
+    task, zt = fitted_target(recipe, seed)
     sup = TargetSupport(zt, sim.workspace, recipe.plan)
     if all("xy" in o for o in trial["outside"]):
         xy = np.array([o["xy"] for o in trial["outside"]]).reshape(-1, 2)

@@ -21,27 +21,23 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import sys
 import time
 from pathlib import Path
 
-from workbench.dynamics.analytic import SweepDynamics
-from workbench.perception.fitting import fit_frame
-from workbench.planning.mpc import GradientMPC
-from workbench.recipe import load_recipe
-from workbench.sim.scene import Scene
-from workbench.sim.tasks import make_task
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_endgame import fitted_target  # noqa: E402
+
+from workbench.dynamics.analytic import SweepDynamics  # noqa: E402
+from workbench.planning.mpc import GradientMPC  # noqa: E402
+from workbench.recipe import load_recipe  # noqa: E402
 
 
 def target_has_hole(recipe, seed: int) -> tuple[bool, str]:
     """(whether the fitted target of task seed ``seed`` has a hole, its layout's region names)."""
     sim = recipe.sim
-    recipe.task.seed = seed
-    with Scene(sim, recipe.cameras) as scene:
-        task = make_task(scene, recipe.task, seed)
-        bg = scene.render_background()
-        zt, _ = fit_frame(task.target_obs.rgb, task.target_obs.depth, scene.cameras, recipe.splat, sim.workspace,
-                          background=(bg.rgb, bg.depth))
-        names = "+".join(r.name for r in task.regions)
+    task, zt = fitted_target(recipe, seed)
+    names = "+".join(r.name for r in task.regions)
     # the planner's hole finder needs only its leak grid's settings; any dynamics model will do
     planner = GradientMPC.for_sim(SweepDynamics.for_sim(sim), recipe.plan.for_regions(len(task.regions)), sim)
     return planner.target_has_hole(zt), names
