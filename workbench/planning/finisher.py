@@ -73,23 +73,12 @@ def _kmeans(g: np.ndarray, w: np.ndarray, n: int, rng: np.random.Generator, iter
         p = w * d2
         c[k] = g[rng.choice(len(g), p=p / p.sum())] if p.sum() > 0 else g[rng.integers(len(g))]
         d2 = np.minimum(d2, ((g - c[k]) ** 2).sum(1))
-    for _ in range(iters):
-        dist = ((g[:, None, :] - c[None]) ** 2).sum(-1)
-        lab = dist.argmin(1)
-        mass = np.bincount(lab, weights=w, minlength=n)
-        new = np.stack([np.bincount(lab, weights=w * g[:, j], minlength=n) for j in range(3)], 1)
-        empty = mass <= 0
-        new[~empty] /= mass[~empty, None]
-        new[empty] = c[empty]
-        done = np.allclose(new, c, atol=1e-6)
-        c = new
-        if done:
-            break
-    inertia = float((w * ((g[:, None, :] - c[None]) ** 2).sum(-1).min(1)).sum())
-    return c, inertia
+    return _lloyd(g, w, c, iters)
 
 
 def _lloyd(g: np.ndarray, w: np.ndarray, c: np.ndarray, iters: int) -> tuple[np.ndarray, float]:
+    """Weighted Lloyd iterations from centres ``c`` (an empty cluster keeps its centre) until they stop
+    moving; returns (centres, weighted inertia)."""
     n = len(c)
     for _ in range(iters):
         lab = ((g[:, None, :] - c[None]) ** 2).sum(-1).argmin(1)
