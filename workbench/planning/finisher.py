@@ -26,6 +26,8 @@ costs one simulated push (~1 s on this machine) per candidate.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
@@ -383,8 +385,6 @@ class PhysicsFinisher:
         ``stray``, ``engaged``, ``objects`` and ``candidates`` (arrays, for the recording) and, when
         engaged, ``index`` (0 = the MPC's push), ``score``, ``mpc_score``, ``score_now`` (m, simulated
         :func:`support_score`), ``num_candidates`` and ``finish_s``."""
-        import time
-
         t0 = time.perf_counter()
         objs, n = self.stray(z, z_target)
         info = {"stray": n, "engaged": False, "objects": objs, "candidates": np.zeros((0, 4))}
