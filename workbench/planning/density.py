@@ -560,16 +560,24 @@ def flood_fill(seed: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
         reach = grown
 
 
-def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float, seal: float = 0.0) -> torch.Tensor:
-    """(M,) bool: the target's holes on the full grid ``field`` -- grid columns outside its support
-    (:func:`outside_mask` at every height) that no chain of such columns joins to the grid's edge
-    (8-connected flood fill from the edge). ``seal`` > 0 first closes the support (dilation, then
-    erosion) by a box of that half-width, so a narrow break does not open a hole to the outside."""
+def support_columns(d_target: torch.Tensor, field: "GridDensityField", level: float, seal: float = 0.0
+                    ) -> torch.Tensor:
+    """(nx, ny) bool: the columns of the full grid ``field`` where the target's density ``d_target``
+    (M,) is above ``level`` times its peak at some height (not :func:`outside_mask`). ``seal`` > 0
+    closes that support (dilation, then erosion) by a box of that half-width."""
     inside = (~outside_mask(d_target, level)).reshape(field.nx, field.ny, field.nz).any(-1).to(torch.float64)
     if seal > 0:
         box = lambda a: _box_mean(a[None], field.hx, field.hy, 2 * seal)[0]  # noqa: E731
         inside = (box((box(inside) > 1e-9).to(torch.float64)) > 1 - 1e-9).to(torch.float64)
-    free = inside < 0.5  # (nx, ny) columns outside the support
+    return inside > 0.5
+
+
+def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float, seal: float = 0.0) -> torch.Tensor:
+    """(M,) bool: the target's holes on the full grid ``field`` -- grid columns outside its support
+    (:func:`support_columns`) that no chain of such columns joins to the grid's edge (8-connected
+    flood fill from the edge). ``seal`` > 0 first closes the support by a box of that half-width, so
+    a narrow break does not open a hole to the outside."""
+    free = ~support_columns(d_target, field, level, seal)  # (nx, ny) columns outside the support
     edge = torch.zeros_like(free)
     edge[0, :], edge[-1, :], edge[:, 0], edge[:, -1] = True, True, True, True
     hole = free & ~flood_fill(edge, free)

@@ -8,9 +8,9 @@ them. This module closes that gap without reading the true state: it
 1. **estimates the objects** from the fitted Gaussians Z_t (:func:`estimate_objects`: opacity-weighted
    k-means with one cluster per object, the number of objects known from the scene, each centre put
    on the table or on a second layer, overlaps relaxed apart in the plane; yaw is not estimated);
-2. finds the **target's support** from the fitted target Z_target (:class:`TargetSupport`: the leak
-   field's grid columns where the target's sharp density exceeds ``leak_level`` of its peak; signed
-   distance to its edge);
+2. finds the **target's support** from the fitted target Z_target (:class:`TargetSupport`: the grid
+   columns, pitch ``finish_spacing``, where the target's sharp leak-field density exceeds ``leak_level``
+   of its peak, closed by ``hole_seal``; signed distance to its edge);
 3. proposes **finishing pushes** for the objects outside it (:func:`finishing_candidates`: the blade
    put down behind the object, centred on it or shifted along the blade, carried toward the nearest
    point well inside the support, long enough to leave it ``finish_depth`` inside the edge);
@@ -21,7 +21,7 @@ them. This module closes that gap without reading the true state: it
 It uses the same simulator as the task (a twin: same cube size, friction, pusher), which is what a
 "physics model of the perceived state" means here; a real robot would need a calibrated simulator.
 It engages only when at most ``plan.finish_stray`` objects are estimated outside the support, and
-costs one simulated push (~1 s on this machine) per candidate.
+costs one simulated push (~0.5-1 s on this machine) per candidate and copy.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from workbench.perception.gaussians import Gaussians
-from workbench.planning.density import GridDensityField, _box_mean, outside_mask
+from workbench.planning.density import GridDensityField, support_columns
 
 
 def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: int = 0, restarts: int = 2,
@@ -169,11 +169,8 @@ class TargetSupport:
         gr = self.grid
         with torch.no_grad():
             d = gr(z_target.detach())[0]
-        inside = (~outside_mask(d, cfg.leak_level)).reshape(gr.nx, gr.ny, gr.nz).any(-1).to(torch.float64)
-        if seal > 0:  # close the support: the gaps between a sparse target's objects are inside
-            box = lambda a: _box_mean(a[None], gr.hx, gr.hy, 2 * seal)[0]  # noqa: E731
-            inside = box((box(inside) > 1e-9).to(torch.float64)) > 1 - 1e-9
-        self.inside = inside.numpy() > 0.5
+        # closed: the gaps between a sparse target's objects are inside
+        self.inside = support_columns(d, gr, cfg.leak_level, seal).numpy()
         X, Y = np.meshgrid(gr.xs.numpy(), gr.ys.numpy(), indexing="ij")
         cols = np.stack([X, Y], -1).reshape(-1, 2)
         flat = self.inside.reshape(-1)
