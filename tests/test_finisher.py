@@ -118,15 +118,19 @@ def test_finishing_candidates_carry_a_stray_object_into_the_support():
     assert len(finishing_candidates(objs, sup, sim, 0.007, 0.0, max_candidates=4)) == 4
 
 
-def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home():
+@pytest.mark.parametrize("twin", [{}, {"finish_lift": 0.025, "finish_iterations": 20}], ids=["full", "cheap-twin"])
+def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     sim = SimConfig(num_particles=3)
-    cfg = PlanConfig(finish_stray=3, finish_candidates=6)
+    cfg = PlanConfig(finish_stray=3, finish_candidates=6, **twin)
     zt = disc_target()
     objs = np.array([[0.49, -0.01, 0.005], [0.51, 0.012, 0.005], [0.575, 0.02, 0.005]])
     z = cube_surface(objs, seed=3)
     from workbench.sim.config import CameraConfig
 
     with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
+        assert fin.twin.lift_height == twin.get("finish_lift", sim.lift_height)  # 0 = the simulator's
+        assert fin.twin.solver_iterations == twin.get("finish_iterations", sim.solver_iterations)
+        assert fin.scene.cfg is fin.twin
         est, n = fin.stray(z, zt)
         assert n == 1
         u_bad = np.array([0.40, -0.10, 0.42, -0.10])  # the "MPC's" push: far from everything

@@ -241,6 +241,14 @@ class PlanConfig:
     finish_margin: float = spec(0.0, ge=0.0, help="finisher: an object whose centre is less than this (m) inside "
                                 "the fitted support counts as outside (the support is the sharp density's, "
                                 "a few mm wider than the region)")
+    finish_lift: float = spec(0.0, ge=0.0, help="finisher: the twin's pusher comes down from and lifts to this "
+                              "height (m) instead of sim.lift_height (6 cm); 0 = the simulator's. 0.025 clears "
+                              "a second layer and cuts a simulated push to 0.70x (benchmarks/bench_finisher_twin.py)")
+    finish_iterations: int = spec(0, ge=0, help="finisher: the twin's solver iterations per physics step instead "
+                                  "of sim.solver_iterations (50); 0 = the simulator's. With finish_lift = 0.025, "
+                                  "20 cuts a simulated push to 0.35x; on 8 ring end states its pick matched the "
+                                  "full twin's 3/8 times, as often as a full twin whose pusher starts 0.1 mm "
+                                  "higher (2/8): the pushes are chaotic (benchmarks/bench_finisher_twin.py)")
 
     def for_regions(self, num_regions: int) -> "PlanConfig":
         """This section as the planner runs it on a target of ``num_regions`` regions: the retry rounds

@@ -21,11 +21,15 @@ them. This module closes that gap without reading the true state: it
 It uses the same simulator as the task (a twin: same cube size, friction, pusher), which is what a
 "physics model of the perceived state" means here; a real robot would need a calibrated simulator.
 It engages only when at most ``plan.finish_stray`` objects are estimated outside the support, and
-costs one simulated push (~0.5-1 s on this machine) per candidate and copy.
+costs one simulated push (~0.5-1 s on this machine) per candidate and copy; its twin may be cheaper
+than the task's simulator (``finish_lift``, ``finish_iterations``: a lower approach and fewer solver
+iterations, 0.35x the time, as close to the full twin's choice as the full twin is to itself started
+0.1 mm higher; ``benchmarks/bench_finisher_twin.py``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -283,7 +287,9 @@ class PhysicsFinisher:
 
         self.sim, self.cfg = sim, cfg
         self.bounds = sim.workspace if bounds is None else bounds
-        self.scene = Scene(sim, cameras)
+        self.twin = dataclasses.replace(sim, lift_height=cfg.finish_lift or sim.lift_height,
+                                        solver_iterations=cfg.finish_iterations or sim.solver_iterations)
+        self.scene = Scene(self.twin, cameras)
         self._colors = particle_colors(sim, np.random.default_rng(0))
         self._support: tuple[torch.Tensor, TargetSupport] | None = None
 
