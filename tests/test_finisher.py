@@ -169,3 +169,21 @@ def test_signed_distance_on_the_edge_columns_equals_brute_force():
     assert np.allclose(sup.signed_distance(xy), brute, atol=1e-12)
     assert (brute < 0).sum() > 40 and (brute > 0).sum() > 40  # both sides sampled
     assert sup.signed_distance(np.array([[0.5, 0.02]]))[0] > 0.03  # the hole is outside
+
+
+def test_support_parts_and_share_shortfall_of_a_split_target():
+    """Two discs of cubes (3 x 3 and 3 x 2) are two parts with the target's shares 9/15 and 6/15; the
+    shortfall counts objects, with the slack; a one-part target has none."""
+    a, b = grid_centres((0.42, -0.02), 3, 3), grid_centres((0.56, 0.0), 3, 2)
+    sup = TargetSupport(cube_surface(np.concatenate([a, b]), seed=4), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    assert sup.labels.max() == 2 and np.allclose(sorted(sup.shares), [0.4, 0.6], atol=0.03)
+    ka, kb = sup.labels_at(a[:1, :2])[0], sup.labels_at(b[:1, :2])[0]
+    assert {ka, kb} == {1, 2} and np.all(sup.labels_at(a[:, :2]) == ka) and np.all(sup.labels_at(b[:, :2]) == kb)
+    assert sup.labels_at(np.array([[0.5, 0.12]]))[0] == 0  # outside both
+    t_b = sup.shares[kb - 1]
+    assert sup.share_shortfall(a[:, :2], 0.1) == pytest.approx(t_b - 0.1)  # all in disc a: b short by its share
+    assert sup.share_shortfall(np.concatenate([a, b])[:, :2], 0.1) == 0.0
+    s0 = support_score(a, sup, 0.0)
+    assert support_score(a, sup, 0.0, (), 0.1, 0.1) == pytest.approx(s0 + 0.1 * (t_b - 0.1))
+    one = TargetSupport(cube_surface(a, seed=4), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    assert one.labels.max() == 1 and one.share_shortfall(b[:, :2], 0.1) == 0.0

@@ -241,6 +241,10 @@ class PlanConfig:
     finish_margin: float = spec(0.0, ge=0.0, help="finisher: an object whose centre is less than this (m) inside "
                                 "the fitted support counts as outside (the support is the sharp density's, "
                                 "a few mm wider than the region)")
+    finish_share_weight: float = spec(0.0, ge=0.0, help="finisher: > 0 adds this (m) times the share shortfall of "
+                                      "the target support's parts to the simulated score (split: a disc holding less "
+                                      "than the target's share less balance_slack of the objects); the finisher "
+                                      "otherwise fills the nearest disc and can leave the other short. 0 = off")
     finish_lift: float = spec(0.0, ge=0.0, help="finisher: the twin's pusher comes down from and lifts to this "
                               "height (m) instead of sim.lift_height (6 cm); 0 = the simulator's. 0.025 clears "
                               "a second layer and cuts a simulated push to 0.70x (benchmarks/bench_finisher_twin.py)")

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from workbench.perception.gaussians import Gaussians
-from workbench.planning.density import GridDensityField, support_columns
+from workbench.planning.density import GridDensityField, flood_fill, support_columns
 
 
 def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: int = 0, restarts: int = 2,
@@ -194,12 +194,47 @@ class TargetSupport:
         self._edge_in = cols[(self.inside & nb_out).reshape(-1)]
         self._edge_out = cols[(~self.inside & nb_in).reshape(-1)]
         self._deep: dict[float, np.ndarray] = {}
+        # its parts (8-connected components: split's two discs) and the target's share of each, the
+        # opacity-weighted fraction of the target's Gaussians over it; parts with less than
+        # balance_min_share of it (stray fitted Gaussians) are not counted
+        self.labels = np.zeros(self.inside.shape, dtype=np.int64)
+        free = torch.from_numpy(self.inside)
+        left = self.inside.copy()
+        while left.any():
+            seed = torch.zeros_like(free)
+            seed[tuple(np.argwhere(left)[0])] = True
+            part = flood_fill(seed, free).numpy()
+            self.labels[part] = self.labels.max() + 1
+            left &= ~part
+        lab = self.labels_at(z_target.means.detach().numpy()[:, :2])
+        w = z_target.opacities.detach().numpy().astype(np.float64)
+        mass = np.array([w[lab == k].sum() for k in range(1, self.labels.max() + 1)])
+        self.shares = mass / max(mass.sum(), 1e-12)
+        keep = self.shares >= cfg.balance_min_share
+        self.shares = np.where(keep, self.shares, 0.0)
 
-    def _column_inside(self, xy: np.ndarray) -> np.ndarray:
+    def labels_at(self, xy: np.ndarray) -> np.ndarray:
+        """(n,) the support part each point's grid column lies in (1, 2, ...; 0 = outside)."""
+        return self.labels[self._index(np.asarray(xy, dtype=np.float64).reshape(-1, 2))]
+
+    def share_shortfall(self, xy: np.ndarray, slack: float) -> float:
+        """Sum over the support's counted parts (at least two) of how far the fraction of the points
+        ``xy`` inside the part falls short of the target's share less ``slack`` (split's balance term's
+        form, on object counts); 0 for a target in one part."""
+        if int((self.shares > 0).sum()) < 2 or len(xy) == 0:
+            return 0.0
+        lab = self.labels_at(xy)
+        f = np.array([(lab == k).mean() for k in range(1, len(self.shares) + 1)])
+        return float(np.clip(self.shares - slack - f, 0.0, None)[self.shares > 0].sum())
+
+    def _index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         gr = self.grid
         ix = np.clip(np.round((xy[:, 0] - float(gr.xs[0])) / gr.hx).astype(int), 0, gr.nx - 1)
         iy = np.clip(np.round((xy[:, 1] - float(gr.ys[0])) / gr.hy).astype(int), 0, gr.ny - 1)
-        return self.inside[ix, iy]
+        return ix, iy
+
+    def _column_inside(self, xy: np.ndarray) -> np.ndarray:
+        return self.inside[self._index(xy)]
 
     def signed_distance(self, xy: np.ndarray) -> np.ndarray:
         """(n,) metres from each point to the support's edge: > 0 outside (distance to the nearest
@@ -268,14 +303,21 @@ def finishing_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: f
     return np.asarray(cands[:max_candidates]).reshape(-1, 4)
 
 
-def support_score(pos: np.ndarray, support: TargetSupport, margin: float, physics_issues=()) -> float:
+def support_score(pos: np.ndarray, support: TargetSupport, margin: float, physics_issues=(),
+                  share_weight: float = 0.0, share_slack: float = 0.1) -> float:
     """How far a (simulated) state is from the support, in metres: the mean positive signed distance of
-    the object centres (plus ``margin``) and 1 cm times the fraction outside, plus 1 when the push raised
-    physics issues -- :func:`~workbench.sim.tasks.oracle_score` with the fitted support for the region."""
+    the object centres (plus ``margin``) and 1 cm times the fraction outside, plus ``share_weight`` (m)
+    times the parts' share shortfall (:meth:`TargetSupport.share_shortfall`, split's discs), plus 1 when
+    the push raised physics issues -- :func:`~workbench.sim.tasks.oracle_score` with the fitted support
+    for the region(s)."""
     if len(pos) == 0:
         return 1.0 if physics_issues else 0.0
-    sd = support.signed_distance(np.asarray(pos)[:, :2]) + margin
-    return (1.0 if physics_issues else 0.0) + float(sd.clip(min=0.0).mean()) + 0.01 * float((sd > 0).mean())
+    xy = np.asarray(pos)[:, :2]
+    sd = support.signed_distance(xy) + margin
+    score = (1.0 if physics_issues else 0.0) + float(sd.clip(min=0.0).mean()) + 0.01 * float((sd > 0).mean())
+    if share_weight > 0:
+        score += share_weight * support.share_shortfall(xy, share_slack)
+    return score
 
 
 class PhysicsFinisher:
@@ -358,11 +400,12 @@ class PhysicsFinisher:
         scores = np.zeros((len(cands),))
         score_now = 0.0
         variants = self.variants(objs, quats)
+        share = (c.finish_share_weight, max(c.balance_slack, 0.0))
         for pos, quat in variants:
             sc.spawn_particles(pos, quat, self._colors[: len(pos)])
             sc.settle(max_seconds=0.5)
             start = sc.particle_states()[0]
-            score_now += support_score(start, sup, c.finish_margin) / len(variants)
+            score_now += support_score(start, sup, c.finish_margin, (), *share) / len(variants)
             if len(cands) == 0:
                 continue
             base = sc.save_state()
@@ -373,7 +416,8 @@ class PhysicsFinisher:
                     for b, moving in zip(sc.particles, near):
                         cl.changeDynamics(b, -1, mass=self.sim.particle_mass if moving else 0.0)
                     res = sc.push(u)
-                    scores[i] += support_score(sc.particle_states()[0], sup, c.finish_margin, res.issues) / len(variants)
+                    scores[i] += support_score(sc.particle_states()[0], sup, c.finish_margin, res.issues,
+                                               *share) / len(variants)
             finally:
                 sc.drop_state(base)
         if len(cands) == 0:
