@@ -70,6 +70,12 @@ def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: i
     return relax_overlaps(out, size)
 
 
+def _sqdist(g: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(len(g), len(c)) squared distances, as |g|^2 - 2 g.c + |c|^2 (one matrix product: the k-means'
+    cost; clipped at 0 against rounding)."""
+    return ((g * g).sum(1)[:, None] - 2.0 * (g @ c.T) + (c * c).sum(1)[None]).clip(min=0.0)
+
+
 def _kmeans(g: np.ndarray, w: np.ndarray, n: int, rng: np.random.Generator, iters: int) -> tuple[np.ndarray, float]:
     """Weighted Lloyd iterations from a k-means++ start; returns (centres (n, 3), weighted inertia)."""
     c = np.empty((n, 3))
@@ -87,7 +93,7 @@ def _lloyd(g: np.ndarray, w: np.ndarray, c: np.ndarray, iters: int) -> tuple[np.
     moving; returns (centres, weighted inertia)."""
     n = len(c)
     for _ in range(iters):
-        lab = ((g[:, None, :] - c[None]) ** 2).sum(-1).argmin(1)
+        lab = _sqdist(g, c).argmin(1)
         mass = np.bincount(lab, weights=w, minlength=n)
         new = np.stack([np.bincount(lab, weights=w * g[:, j], minlength=n) for j in range(3)], 1)
         ok = mass > 0
@@ -97,7 +103,7 @@ def _lloyd(g: np.ndarray, w: np.ndarray, c: np.ndarray, iters: int) -> tuple[np.
         c = new
         if done:
             break
-    return c, float((w * ((g[:, None, :] - c[None]) ** 2).sum(-1).min(1)).sum())
+    return c, float((w * _sqdist(g, c).min(1)).sum())
 
 
 def _split_merge(g: np.ndarray, w: np.ndarray, c: np.ndarray, inertia: float, iters: int,
@@ -110,7 +116,7 @@ def _split_merge(g: np.ndarray, w: np.ndarray, c: np.ndarray, inertia: float, it
     for _ in range(max_moves):
         if n < 3:
             break
-        lab = ((g[:, None, :] - c[None]) ** 2).sum(-1).argmin(1)
+        lab = _sqdist(g, c).argmin(1)
         sse = np.bincount(lab, weights=w * ((g - c[lab]) ** 2).sum(1), minlength=n)
         dc = np.linalg.norm(c[:, None] - c[None], axis=-1)
         dc[np.tril_indices(n)] = np.inf
