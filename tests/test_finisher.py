@@ -118,7 +118,8 @@ def test_finishing_candidates_carry_a_stray_object_into_the_support():
     assert len(finishing_candidates(objs, sup, sim, 0.007, 0.0, max_candidates=4)) == 4
 
 
-@pytest.mark.parametrize("twin", [{}, {"finish_lift": 0.025, "finish_iterations": 20}], ids=["full", "cheap-twin"])
+@pytest.mark.parametrize("twin", [{}, {"finish_lift": 0.025, "finish_iterations": 20}, {"finish_yaw": True}],
+                         ids=["full", "cheap-twin", "estimated-yaws"])
 def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     sim = SimConfig(num_particles=3)
     cfg = PlanConfig(finish_stray=3, finish_candidates=6, **twin)
@@ -133,6 +134,9 @@ def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
         assert fin.scene.cfg is fin.twin
         est, n = fin.stray(z, zt)
         assert n == 1
+        assert (fin.yaws is not None) == cfg.finish_yaw  # axis-aligned test cubes: yaw 0 (mod 90 deg)
+        if cfg.finish_yaw:
+            assert np.all(np.minimum(fin.yaws, 0.5 * np.pi - fin.yaws) < np.radians(10))
         u_bad = np.array([0.40, -0.10, 0.42, -0.10])  # the "MPC's" push: far from everything
         u, info = fin.step(z, zt, u_bad)
         assert info["engaged"] and info["num_candidates"] == 6 and info["index"] > 0
@@ -187,3 +191,25 @@ def test_support_parts_and_share_shortfall_of_a_split_target():
     assert support_score(a, sup, 0.0, (), 0.1, 0.1) == pytest.approx(s0 + 0.1 * (t_b - 0.1))
     one = TargetSupport(cube_surface(a, seed=4), (0.35, 0.65, -0.15, 0.15), PlanConfig())
     assert one.labels.max() == 1 and one.share_shortfall(b[:, :2], 0.1) == 0.0
+
+
+def test_estimate_yaws_of_rotated_cubes():
+    """Isolated cubes at random yaws (every face visible): the yaw mod 90 deg within a few degrees."""
+    rng = np.random.default_rng(0)
+    c = grid_centres((0.45, -0.05), 5, 5, pitch=0.02)
+    yaw = rng.uniform(0.0, 0.5 * math.pi, len(c))
+    pts = []
+    for i, (ci, y) in enumerate(zip(c, yaw)):
+        m = cube_surface(ci[None], per=30, seed=i).means.numpy().astype(np.float64) - ci
+        rot = np.array([[math.cos(y), -math.sin(y), 0.0], [math.sin(y), math.cos(y), 0.0], [0.0, 0.0, 1.0]])
+        pts.append(m @ rot.T + ci)
+    m = torch.tensor(np.concatenate(pts), dtype=torch.float32)
+    q = torch.zeros(len(m), 4)
+    q[:, 0] = 1.0
+    z = Gaussians(m, q, torch.full((len(m), 3), 0.002), torch.full((len(m),), 0.8), torch.full((len(m), 3), 0.5))
+    est, est_yaw = estimate_objects(z, len(c), SIZE, yaws=True)
+    j = np.linalg.norm(est[:, None, :2] - c[None, :, :2], axis=-1).argmin(1)
+    assert len(set(j.tolist())) == len(c)  # one estimate per cube
+    err = np.abs(np.mod(est_yaw - yaw[j] + math.pi / 4, math.pi / 2) - math.pi / 4)
+    assert np.degrees(np.median(err)) < 2.0 and np.degrees(err.max()) < 10.0  # random yaws: a median 22.5 deg
+    assert np.all((est_yaw >= 0) & (est_yaw < math.pi / 2))

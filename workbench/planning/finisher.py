@@ -7,7 +7,8 @@ them. This module closes that gap without reading the true state: it
 
 1. **estimates the objects** from the fitted Gaussians Z_t (:func:`estimate_objects`: opacity-weighted
    k-means with one cluster per object, the number of objects known from the scene, each centre put
-   on the table or on a second layer, overlaps relaxed apart in the plane; yaw is not estimated);
+   on the table or on a second layer, overlaps relaxed apart in the plane; with ``finish_yaw`` each
+   cluster's yaw from its smallest outline, :func:`estimate_yaws`, else random yaws);
 2. finds the **target's support** from the fitted target Z_target (:class:`TargetSupport`: the grid
    columns, pitch ``finish_spacing``, where the target's sharp leak-field density exceeds ``leak_level``
    of its peak, closed by ``hole_seal``; signed distance to its edge);
@@ -40,7 +41,7 @@ from workbench.planning.density import GridDensityField, flood_fill, support_col
 
 
 def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: int = 0, restarts: int = 2,
-                     max_moves: int = 8) -> np.ndarray:
+                     max_moves: int = 8, yaws: bool = False):
     """(n, 3) estimated centres of ``n`` objects of edge ``size`` from the fitted Gaussians ``z``.
 
     Opacity-weighted k-means on the Gaussians' means (``restarts`` k-means++ starts from a fixed seed,
@@ -48,13 +49,14 @@ def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: i
     is then put at rest height on the table (``size / 2``) or, when its cluster's mean is above 1.25
     object heights (a cube's visible faces put a resting cube's mean near its top), on a second layer (``1.5 size``), and centres of one layer closer than ``size``
     are pushed apart in the plane (a physics scene must not start with interpenetrating bodies).
+    With ``yaws`` it returns ((n, 3) centres, (n,) yaws from :func:`estimate_yaws`).
     """
     g = z.means.detach().cpu().numpy().astype(np.float64)
     w = z.opacities.detach().cpu().numpy().astype(np.float64).reshape(-1)
     keep = np.isfinite(g).all(1) & (w > 1e-3)
     g, w = g[keep], w[keep]
     if n <= 0:
-        return np.zeros((0, 3))
+        return (np.zeros((0, 3)), np.zeros(0)) if yaws else np.zeros((0, 3))
     if len(g) < n:
         raise ValueError(f"estimate_objects: {len(g)} Gaussians cannot give {n} objects")
     rng = np.random.default_rng(seed)
@@ -67,7 +69,35 @@ def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: i
     out = c.copy()
     upper = c[:, 2] > 1.25 * size
     out[:, 2] = np.where(upper, 1.5 * size, 0.5 * size)
-    return relax_overlaps(out, size)
+    out = relax_overlaps(out, size)
+    return (out, estimate_yaws(g, w, c)) if yaws else out
+
+
+def estimate_yaws(g: np.ndarray, w: np.ndarray, c: np.ndarray, quantile: float = 100.0) -> np.ndarray:
+    """(n,) yaw in [0, pi/2) of each cluster of the points ``g`` around the centres ``c`` (nearest
+    centre): the rotation, on a 1 deg grid, whose axes give the smallest outline -- the sum of the
+    points' widths along both axes, each between the ``100 - quantile``-th and ``quantile``-th
+    percentiles (100: the smallest enclosing square; widths, so an off-centre estimate does not bias
+    it). A cube's visible faces (its top, its sides) all lie inside its outline and the sides on it.
+    On synthetic cube surfaces at random yaws (100 cubes, 24 points each) it is a median 0.3 deg off
+    (90th percentile 0.5, worst 19), where the four-fold moment of the offsets was 2.7 / 7.6 / 25 deg
+    and the 95th-percentile widths 0.5 / 15 / 36. A cluster with fewer than three points gets 0.
+    (``w`` is unused: the widths are unweighted.)"""
+    lab = _sqdist(g, c).argmin(1)
+    a = np.radians(np.arange(90.0))
+    e1 = np.stack([np.cos(a), np.sin(a)], 1)
+    e2 = np.stack([-np.sin(a), np.cos(a)], 1)
+    out = np.zeros(len(c))
+    for k in range(len(c)):
+        r = g[lab == k, :2] - c[k, :2]
+        if len(r) < 3:
+            continue
+        p1, p2 = r @ e1.T, r @ e2.T
+        lo, hi = 100.0 - quantile, quantile
+        ext = (np.percentile(p1, hi, axis=0) - np.percentile(p1, lo, axis=0)
+               + np.percentile(p2, hi, axis=0) - np.percentile(p2, lo, axis=0))
+        out[k] = a[int(ext.argmin())]
+    return out
 
 
 def _sqdist(g: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -340,6 +370,7 @@ class PhysicsFinisher:
         self.scene = Scene(self.twin, cameras)
         self._colors = particle_colors(sim, np.random.default_rng(0))
         self._support: tuple[torch.Tensor, TargetSupport] | None = None
+        self.yaws: np.ndarray | None = None  # the last estimate's yaws (finish_yaw)
 
     def support(self, z_target: Gaussians) -> TargetSupport:
         t = z_target.means.detach()
@@ -348,6 +379,11 @@ class PhysicsFinisher:
         return self._support[1]
 
     def objects(self, z: Gaussians) -> np.ndarray:
+        """(n, 3) the estimated object centres; with ``finish_yaw`` their yaws are kept in ``self.yaws``."""
+        if self.cfg.finish_yaw:
+            objs, self.yaws = estimate_objects(z, self.sim.num_particles, self.sim.particle_size, yaws=True)
+            return objs
+        self.yaws = None
         return estimate_objects(z, self.sim.num_particles, self.sim.particle_size)
 
     def stray(self, z: Gaussians, z_target: Gaussians) -> tuple[np.ndarray, int]:
@@ -356,17 +392,21 @@ class PhysicsFinisher:
         sd = self.support(z_target).signed_distance(objs[:, :2])
         return objs, int((sd > -self.cfg.finish_margin).sum())
 
-    def variants(self, objs: np.ndarray, quats: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    def variants(self, objs: np.ndarray, quats: np.ndarray | None = None,
+                 yaws: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """The perceived states a candidate is simulated on: ``finish_samples`` copies of the estimate,
-        each object at a random yaw (it is not estimated) and, from the second copy on, moved by a
-        random ``finish_jitter`` (m, std per axis) in the plane -- the estimate's error, so that a push is
-        chosen for what it does to all of them, not to one lucky guess. Fixed seed: the same estimate
-        gives the same copies. ``quats`` (n, 4) wxyz, when known, replace the first copy's yaws."""
+        each object at a random yaw (or at the estimated ``yaws``, (n,), in every copy) and, from the
+        second copy on, moved by a random ``finish_jitter`` (m, std per axis) in the plane -- the
+        estimate's error, so that a push is chosen for what it does to all of them, not to one lucky
+        guess. Fixed seed: the same estimate gives the same copies. ``quats`` (n, 4) wxyz, when known,
+        replace the first copy's orientations."""
         c = self.cfg
         rng = np.random.default_rng(7)
         out = []
         for k in range(c.finish_samples):
             yaw = rng.uniform(0.0, 0.5 * np.pi, len(objs))
+            if yaws is not None:
+                yaw = np.asarray(yaws, dtype=np.float64)
             q = np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], 1)
             if k == 0 and quats is not None:  # known orientations (a diagnostic with the true state)
                 q = np.asarray(quats, dtype=np.float64)
@@ -390,7 +430,7 @@ class PhysicsFinisher:
         return (along > -r) & (along < L + r) & (np.abs(across) < 0.5 * self.sim.pusher_length + r)
 
     def choose(self, objs: np.ndarray, z_target: Gaussians, extra: np.ndarray | None = None,
-               quats: np.ndarray | None = None) -> dict:
+               quats: np.ndarray | None = None, yaws: np.ndarray | None = None) -> dict:
         """Simulate the finishing candidates for ``objs`` (and the ``extra`` pushes, e.g. the MPC's
         choice, first) on each of :meth:`variants`; returns ``{"push", "index", "scores",
         "candidates", "score_now"}`` with the push of the lowest mean simulated :func:`support_score`
@@ -405,7 +445,7 @@ class PhysicsFinisher:
         sc, cl = self.scene, self.scene.client
         scores = np.zeros((len(cands),))
         score_now = 0.0
-        variants = self.variants(objs, quats)
+        variants = self.variants(objs, quats, yaws)
         share = (c.finish_share_weight, max(c.balance_slack, 0.0))
         for pos, quat in variants:
             sc.spawn_particles(pos, quat, self._colors[: len(pos)])
@@ -443,7 +483,7 @@ class PhysicsFinisher:
         info = {"stray": n, "engaged": False, "objects": objs, "candidates": np.zeros((0, 4))}
         if n == 0 or n > self.cfg.finish_stray:
             return u_mpc, info
-        ch = self.choose(objs, z_target, extra=np.asarray(u_mpc, dtype=np.float64)[None])
+        ch = self.choose(objs, z_target, extra=np.asarray(u_mpc, dtype=np.float64)[None], yaws=self.yaws)
         k = ch["index"]
         info.update(engaged=True, candidates=ch["candidates"][1:], index=k, score=float(ch["scores"][k]),
                     mpc_score=float(ch["scores"][0]), score_now=float(ch["score_now"]),
