@@ -246,8 +246,10 @@ class PlanConfig:
                                       "than the target's share less balance_slack of the objects); the finisher "
                                       "otherwise fills the nearest disc and can leave the other short. 0 = off")
     finish_yaw: bool = spec(False, help="finisher: simulate the objects at yaws estimated from the fit (the rotation "
-                            "of each cluster's smallest outline, a median 0.3 deg off on synthetic cube surfaces) instead "
-                            "of random ones. Off: not yet measured in closed loop")
+                            "of each cluster's smallest outline) instead of random ones. A median 0.3 deg off "
+                            "on synthetic cube surfaces of 24 points, but 16 deg on fitted ring end states (~6 "
+                            "Gaussians per cube; random yaws: 22 deg, benchmarks/bench_finisher_yaw.py): too few "
+                            "Gaussians to see a cube's outline, so it is off")
     finish_lift: float = spec(0.0, ge=0.0, help="finisher: the twin's pusher comes down from and lifts to this "
                               "height (m) instead of sim.lift_height (6 cm); 0 = the simulator's. 0.025 clears "
                               "a second layer and cuts a simulated push to 0.70x (benchmarks/bench_finisher_twin.py)")

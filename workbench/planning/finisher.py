@@ -81,7 +81,9 @@ def estimate_yaws(g: np.ndarray, w: np.ndarray, c: np.ndarray, quantile: float =
     it). A cube's visible faces (its top, its sides) all lie inside its outline and the sides on it.
     On synthetic cube surfaces at random yaws (100 cubes, 24 points each) it is a median 0.3 deg off
     (90th percentile 0.5, worst 19), where the four-fold moment of the offsets was 2.7 / 7.6 / 25 deg
-    and the 95th-percentile widths 0.5 / 15 / 36. A cluster with fewer than three points gets 0.
+    and the 95th-percentile widths 0.5 / 15 / 36. On fits of ring end states, ~6 Gaussians per cube,
+    it is a median 16 deg off against 22 deg for random yaws (``benchmarks/bench_finisher_yaw.py``):
+    the fit is too sparse to outline a cube. A cluster with fewer than three points gets 0.
     (``w`` is unused: the widths are unweighted.)"""
     lab = _sqdist(g, c).argmin(1)
     a = np.radians(np.arange(90.0))
