@@ -15,7 +15,8 @@
 #   WORKERS=2            parallel trials per eval (one torch thread each)
 #   OUT=results          where result directories go
 #   TASKS="collect split redistribute"
-#   SECTIONS="tables views particles mp shapes"
+#   SECTIONS="tables views particles mp shapes"   (add "finisher" for the GS-MPC + physics finisher
+#                        rows, recipes/eval-finisher.toml: not the paper's method, ~2x the time per trial)
 #   CHECKPOINT=          checkpoint of the method rows ('' = the shipped model)
 #   EXTRA=               extra workbench arguments for every eval, e.g. "--set episode.max_pushes=5"
 #   QUICK=1              a small version: TRIALS=2, tasks collect and split, cheap planning/fitting
@@ -56,6 +57,9 @@ for task in $TASKS; do
     ev "table-mpc-$task" "$task" --recipe recipes/eval.toml --policy mpc "${CKPT_ARGS[@]}" --set 'eval.label="GS-MPC (ours)"'
     ev "table-heuristic-$task" "$task" --recipe recipes/eval.toml --policy heuristic
     ev "table-random-$task" "$task" --recipe recipes/eval.toml --policy random
+  fi
+  if has finisher; then  # not in the default SECTIONS: the end-game physics finisher, ~2x the time per trial
+    ev "table-mpc-finisher-$task" "$task" --recipe recipes/eval-finisher.toml "${CKPT_ARGS[@]}"
   fi
   if has views; then
     for v in 1 2 3 4; do ev "views-$v-$task" "$task" --recipe "recipes/ablation-views-$v.toml" "${CKPT_ARGS[@]}"; done
