@@ -240,7 +240,9 @@ class PlanConfig:
                                "support's edge")
     finish_margin: float = spec(0.0, ge=0.0, help="finisher: an object whose centre is less than this (m) inside "
                                 "the fitted support counts as outside (the support is the sharp density's, "
-                                "a few mm wider than the region)")
+                                "a few mm wider than the region). 0.003 counted 10-20 cubes of finished rings "
+                                "as stray, more than finish_stray, so the finisher seldom engaged (2/11 rings "
+                                "vs 5/11 at 0)")
     finish_share_weight: float = spec(0.0, ge=0.0, help="finisher: > 0 adds this (m) times the share shortfall of "
                                       "the target support's parts to the simulated score (split: a disc holding less "
                                       "than the target's share less balance_slack of the objects); the finisher "
