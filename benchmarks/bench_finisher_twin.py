@@ -71,9 +71,8 @@ def main() -> None:
     for t in picked:
         scene, task = replay(r, t)
         try:
-            bg = scene.render_background()
-            z, _ = fit_frame(*(lambda o: (o.rgb, o.depth))(scene.render()), scene.cameras, r.splat, r.sim.workspace,
-                             background=(bg.rgb, bg.depth))
+            bg, obs = scene.render_background(), scene.render()
+            z, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, r.sim.workspace, background=(bg.rgb, bg.depth))
             zt, _ = fit_frame(task.target_obs.rgb, task.target_obs.depth, scene.cameras, r.splat, r.sim.workspace,
                               background=(bg.rgb, bg.depth))
         finally:

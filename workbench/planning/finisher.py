@@ -70,10 +70,10 @@ def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: i
     upper = c[:, 2] > 1.25 * size
     out[:, 2] = np.where(upper, 1.5 * size, 0.5 * size)
     out = relax_overlaps(out, size)
-    return (out, estimate_yaws(g, w, c)) if yaws else out
+    return (out, estimate_yaws(g, c)) if yaws else out
 
 
-def estimate_yaws(g: np.ndarray, w: np.ndarray, c: np.ndarray, quantile: float = 100.0) -> np.ndarray:
+def estimate_yaws(g: np.ndarray, c: np.ndarray, quantile: float = 100.0) -> np.ndarray:
     """(n,) yaw in [0, pi/2) of each cluster of the points ``g`` around the centres ``c`` (nearest
     centre): the rotation, on a 1 deg grid, whose axes give the smallest outline -- the sum of the
     points' widths along both axes, each between the ``100 - quantile``-th and ``quantile``-th
@@ -83,8 +83,7 @@ def estimate_yaws(g: np.ndarray, w: np.ndarray, c: np.ndarray, quantile: float =
     (90th percentile 0.5, worst 19), where the four-fold moment of the offsets was 2.7 / 7.6 / 25 deg
     and the 95th-percentile widths 0.5 / 15 / 36. On fits of ring end states, ~6 Gaussians per cube,
     it is a median 16 deg off against 22 deg for random yaws (``benchmarks/bench_finisher_yaw.py``):
-    the fit is too sparse to outline a cube. A cluster with fewer than three points gets 0.
-    (``w`` is unused: the widths are unweighted.)"""
+    the fit is too sparse to outline a cube. A cluster with fewer than three points gets 0."""
     lab = _sqdist(g, c).argmin(1)
     a = np.radians(np.arange(90.0))
     e1 = np.stack([np.cos(a), np.sin(a)], 1)
@@ -382,11 +381,9 @@ class PhysicsFinisher:
 
     def objects(self, z: Gaussians) -> np.ndarray:
         """(n, 3) the estimated object centres; with ``finish_yaw`` their yaws are kept in ``self.yaws``."""
-        if self.cfg.finish_yaw:
-            objs, self.yaws = estimate_objects(z, self.sim.num_particles, self.sim.particle_size, yaws=True)
-            return objs
-        self.yaws = None
-        return estimate_objects(z, self.sim.num_particles, self.sim.particle_size)
+        est = estimate_objects(z, self.sim.num_particles, self.sim.particle_size, yaws=self.cfg.finish_yaw)
+        objs, self.yaws = est if self.cfg.finish_yaw else (est, None)
+        return objs
 
     def stray(self, z: Gaussians, z_target: Gaussians) -> tuple[np.ndarray, int]:
         """(estimated objects, how many lie outside the support)."""
@@ -406,7 +403,7 @@ class PhysicsFinisher:
         rng = np.random.default_rng(7)
         out = []
         for k in range(c.finish_samples):
-            yaw = rng.uniform(0.0, 0.5 * np.pi, len(objs))
+            yaw = rng.uniform(0.0, 0.5 * np.pi, len(objs))  # drawn either way: the same jitter stream
             if yaws is not None:
                 yaw = np.asarray(yaws, dtype=np.float64)
             q = np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], 1)
