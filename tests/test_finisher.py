@@ -118,8 +118,9 @@ def test_finishing_candidates_carry_a_stray_object_into_the_support():
     assert len(finishing_candidates(objs, sup, sim, 0.007, 0.0, max_candidates=4)) == 4
 
 
-@pytest.mark.parametrize("twin", [{}, {"finish_lift": 0.025, "finish_iterations": 20}, {"finish_yaw": True}],
-                         ids=["full", "cheap-twin", "estimated-yaws"])
+@pytest.mark.parametrize("twin", [{}, {"finish_lift": 0.025, "finish_iterations": 20}, {"finish_yaw": True},
+                                  {"finish_workers": 2}],
+                         ids=["full", "cheap-twin", "estimated-yaws", "two-workers"])
 def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     sim = SimConfig(num_particles=3)
     cfg = PlanConfig(finish_stray=3, finish_candidates=6, **twin)
@@ -131,7 +132,7 @@ def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
         assert fin.twin.lift_height == twin.get("finish_lift", sim.lift_height)  # 0 = the simulator's
         assert fin.twin.solver_iterations == twin.get("finish_iterations", sim.solver_iterations)
-        assert fin.scene.cfg is fin.twin
+        assert fin.scene.cfg is fin.twin and fin.pool.workers == cfg.finish_workers
         est, n = fin.stray(z, zt)
         assert n == 1
         assert (fin.yaws is not None) == cfg.finish_yaw  # axis-aligned test cubes: yaw 0 (mod 90 deg)
@@ -213,3 +214,36 @@ def test_estimate_yaws_of_rotated_cubes():
     err = np.abs(np.mod(est_yaw - yaw[j] + math.pi / 4, math.pi / 2) - math.pi / 4)
     assert np.degrees(np.median(err)) < 2.0 and np.degrees(err.max()) < 10.0  # random yaws: a median 22.5 deg
     assert np.all((est_yaw >= 0) & (est_yaw < math.pi / 2))
+
+
+def test_twin_outcomes_depend_on_neither_order_nor_worker():
+    """A simulated push's outcome is a function of the state and the push: the same in any order, on a
+    twin that simulated other states before, and from a pool of two processes (plan.finish_workers)."""
+    from workbench.planning.twin import Twin, TwinPool
+    from workbench.sim.config import CameraConfig
+
+    sim = SimConfig(num_particles=6)
+    pos = np.array([[0.48 + 0.012 * i, 0.01 * (i % 2), 0.005] for i in range(6)])
+    yaw = np.random.default_rng(0).uniform(0.0, 1.5, 6)
+    quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
+    # the last push reaches only some cubes (the others held static): the case that used to leak state
+    cands = np.array([[0.45, 0.0, 0.52, 0.0], [0.58, 0.0, 0.5, 0.01], [0.5, -0.05, 0.5, 0.03],
+                      [0.45, 0.01, 0.5, 0.01], [0.6, 0.05, 0.55, 0.0]])
+    twin = Twin(sim, CameraConfig(), reach=0.025)
+    try:
+        start, ends, issues = twin.run(pos, quat, cands)
+        assert ends.shape == (5, 6, 3) and len(issues) == 5
+        assert np.abs(ends - start).max() > 0.02  # the pushes move cubes
+        assert np.array_equal(twin.run(pos, quat, cands[::-1])[1][::-1], ends)
+        assert np.array_equal(twin.run(pos, quat, cands[3:])[1], ends[3:])  # after another state
+    finally:
+        twin.close()
+    with TwinPool(sim, CameraConfig(), 0.025, workers=2) as pool:
+        assert pool.workers == 2
+        s2, e2, i2 = pool.run(pos, quat, cands)
+        assert np.array_equal(s2, start) and np.array_equal(e2, ends) and i2 == issues
+        s3, e3, _ = pool.run(pos, quat, cands[:1])  # one candidate: the worker's chunk is empty
+        assert np.array_equal(e3, ends[:1])
+        with pytest.raises(RuntimeError, match="finisher twin: PushError"):
+            pool.run(pos, quat, np.vstack([cands[:1], [[0.0, 0.0, 0.1, 0.0]]]))  # the worker's push is refused
+        assert np.array_equal(pool.run(pos, quat, cands[:2])[1], ends[:2])  # and the pool still works

@@ -17,7 +17,8 @@ them. This module closes that gap without reading the true state: it
    point well inside the support, long enough to leave it ``finish_depth`` inside the edge);
 4. **simulates** every candidate (and the MPC's own push) on a physics scene built from the estimated
    objects and keeps the one whose simulated outcome is closest to the support
-   (:meth:`PhysicsFinisher.choose`).
+   (:meth:`PhysicsFinisher.choose`; the twin scenes, one per ``finish_workers`` process, are
+   :mod:`workbench.planning.twin`'s).
 
 It uses the same simulator as the task (a twin: same cube size, friction, pusher), which is what a
 "physics model of the perceived state" means here; a real robot would need a calibrated simulator.
@@ -362,14 +363,14 @@ class PhysicsFinisher:
     One instance per episode (it holds a second PyBullet client); call :meth:`close` (or use ``with``)."""
 
     def __init__(self, sim, cameras, cfg, bounds=None):
-        from workbench.sim.scene import Scene, particle_colors
+        from workbench.planning.twin import TwinPool
 
         self.sim, self.cfg = sim, cfg
         self.bounds = sim.workspace if bounds is None else bounds
         self.twin = dataclasses.replace(sim, lift_height=cfg.finish_lift or sim.lift_height,
                                         solver_iterations=cfg.finish_iterations or sim.solver_iterations)
-        self.scene = Scene(self.twin, cameras)
-        self._colors = particle_colors(sim, np.random.default_rng(0))
+        self.pool = TwinPool(self.twin, cameras, cfg.finish_reach, cfg.finish_workers)
+        self.scene = self.pool.local.scene
         self._support: tuple[torch.Tensor, TargetSupport] | None = None
         self.yaws: np.ndarray | None = None  # the last estimate's yaws (finish_yaw)
 
@@ -416,55 +417,28 @@ class PhysicsFinisher:
             out.append((p, q))
         return out
 
-    def _local(self, pos: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """(n,) bool: the objects a push can reach -- within ``finish_reach`` (m) of the rectangle the
-        blade sweeps (from the put-down line to the end line, the blade's length wide)."""
-        s, e = u[:2], u[2:]
-        d = e - s
-        L = float(np.linalg.norm(d))
-        ax = d / L if L > 1e-9 else np.array([1.0, 0.0])
-        rel = pos[:, :2] - s
-        along, across = rel @ ax, rel @ np.array([-ax[1], ax[0]])
-        r = self.cfg.finish_reach
-        return (along > -r) & (along < L + r) & (np.abs(across) < 0.5 * self.sim.pusher_length + r)
-
     def choose(self, objs: np.ndarray, z_target: Gaussians, extra: np.ndarray | None = None,
                quats: np.ndarray | None = None, yaws: np.ndarray | None = None) -> dict:
         """Simulate the finishing candidates for ``objs`` (and the ``extra`` pushes, e.g. the MPC's
         choice, first) on each of :meth:`variants`; returns ``{"push", "index", "scores",
         "candidates", "score_now"}`` with the push of the lowest mean simulated :func:`support_score`
-        (None when there is no candidate). Objects the push cannot reach (:meth:`_local`) are held
-        static in its simulation: a third of the cost, the same outcome."""
+        (None when there is no candidate). The twin (:class:`~workbench.planning.twin.TwinPool`, over
+        ``finish_workers`` processes) holds the objects a push cannot reach static in its simulation."""
         c = self.cfg
         sup = self.support(z_target)
         cands = finishing_candidates(objs, sup, self.sim, c.finish_depth, c.finish_margin,
                                      max_candidates=c.finish_candidates)
         if extra is not None and len(extra):
             cands = np.concatenate([np.asarray(extra, dtype=np.float64).reshape(-1, 4), cands])
-        sc, cl = self.scene, self.scene.client
         scores = np.zeros((len(cands),))
         score_now = 0.0
         variants = self.variants(objs, quats, yaws)
         share = (c.finish_share_weight, max(c.balance_slack, 0.0))
         for pos, quat in variants:
-            sc.spawn_particles(pos, quat, self._colors[: len(pos)])
-            sc.settle(max_seconds=0.5)
-            start = sc.particle_states()[0]
+            start, ends, issues = self.pool.run(pos, quat, cands)
             score_now += support_score(start, sup, c.finish_margin, (), *share) / len(variants)
-            if len(cands) == 0:
-                continue
-            base = sc.save_state()
-            try:
-                for i, u in enumerate(cands):
-                    sc.restore_state(base)
-                    near = self._local(start, u)
-                    for b, moving in zip(sc.particles, near):
-                        cl.changeDynamics(b, -1, mass=self.sim.particle_mass if moving else 0.0)
-                    res = sc.push(u)
-                    scores[i] += support_score(sc.particle_states()[0], sup, c.finish_margin, res.issues,
-                                               *share) / len(variants)
-            finally:
-                sc.drop_state(base)
+            for i, (end, bad) in enumerate(zip(ends, issues)):
+                scores[i] += support_score(end, sup, c.finish_margin, bad, *share) / len(variants)
         if len(cands) == 0:
             return {"push": None, "index": -1, "scores": [], "candidates": cands, "score_now": score_now}
         k = int(np.argmin(scores))
@@ -490,7 +464,7 @@ class PhysicsFinisher:
         return np.asarray(ch["push"], dtype=np.float64), info
 
     def close(self) -> None:
-        self.scene.close()
+        self.pool.close()
 
     def __enter__(self) -> "PhysicsFinisher":
         return self
