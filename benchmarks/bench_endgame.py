@@ -78,6 +78,23 @@ def replay(recipe, trial: dict, after_push=None, fits: bool = False):
     return (scene, task, z) if fits else (scene, task)
 
 
+def cold_fit_end_state(recipe, trial: dict, target: bool = True):
+    """(Z, Z_target, true positions, true quaternions) at a trial's logged end: the replayed end state
+    and (with ``target``, else None) the task's target, each fitted cold with the background given
+    (the finisher benchmarks' perceived state; not the episode's warm-started chain --
+    ``replay(fits=True)`` gives that)."""
+    scene, task = replay(recipe, trial)
+    try:
+        bg, obs = scene.render_background(), scene.render()
+        fit = lambda o: fit_frame(o.rgb, o.depth, scene.cameras, recipe.splat, recipe.sim.workspace,  # noqa: E731
+                                  background=(bg.rgb, bg.depth))[0]
+        z, zt = fit(obs), (fit(task.target_obs) if target else None)
+        pos, quat = scene.particle_states()
+    finally:
+        scene.close()
+    return z, zt, pos, quat
+
+
 def continue_trial(recipe, model, end_state, seed: int, pushes: int, plan_seed: int, z_start=None) -> dict:
     """From ``end_state`` (positions, quaternions) in a fresh scene of the trial's task: fit the
     target and the state (or start from ``z_start``, e.g. the episode's own warm-started fit of it),

@@ -27,9 +27,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_endgame import replay  # noqa: E402
+from bench_endgame import cold_fit_end_state  # noqa: E402
 
-from workbench.perception.fitting import fit_frame  # noqa: E402
 from workbench.planning.finisher import PhysicsFinisher  # noqa: E402
 from workbench.recipe import load_recipe  # noqa: E402
 
@@ -69,14 +68,7 @@ def main() -> None:
     sims = [r.sim] + [parse_twin(r.sim, s) for s in specs[1:]]
     per = {s: {"time": [], "same": 0, "regret": [], "rho": [], "n": 0} for s in specs}
     for t in picked:
-        scene, task = replay(r, t)
-        try:
-            bg, obs = scene.render_background(), scene.render()
-            z, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, r.sim.workspace, background=(bg.rgb, bg.depth))
-            zt, _ = fit_frame(task.target_obs.rgb, task.target_obs.depth, scene.cameras, r.splat, r.sim.workspace,
-                              background=(bg.rgb, bg.depth))
-        finally:
-            scene.close()
+        z, zt, _, _ = cold_fit_end_state(r, t)
         last = np.asarray(t["log"][-1]["push"], dtype=np.float64)[None]
         scores = {}
         for s, sim in zip(specs, sims):

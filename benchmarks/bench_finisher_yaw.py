@@ -20,9 +20,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_endgame import replay  # noqa: E402
+from bench_endgame import cold_fit_end_state  # noqa: E402
 
-from workbench.perception.fitting import fit_frame  # noqa: E402
 from workbench.planning.finisher import estimate_objects  # noqa: E402
 from workbench.recipe import load_recipe  # noqa: E402
 
@@ -43,13 +42,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     est_all, rnd_all = [], []
     for t in picked:
-        scene, _ = replay(r, t)
-        try:
-            bg, obs = scene.render_background(), scene.render()
-            z, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, r.sim.workspace, background=(bg.rgb, bg.depth))
-            pos, quat = scene.particle_states()
-        finally:
-            scene.close()
+        z, _, pos, quat = cold_fit_end_state(r, t, target=False)
         est, yaw = estimate_objects(z, len(pos), r.sim.particle_size, yaws=True)
         w, x, y, zq = quat.T
         true_yaw = np.arctan2(2 * (w * zq + x * y), 1 - 2 * (y * y + zq * zq))
