@@ -14,6 +14,7 @@ from workbench.planning.config import PlanConfig
 from workbench.planning.finisher import (PhysicsFinisher, TargetSupport, estimate_objects, finishing_candidates,
                                          relax_overlaps, support_score)
 from workbench.sim.config import SimConfig
+from workbench.threads import cpu_share
 
 SIZE = 0.01
 
@@ -119,8 +120,8 @@ def test_finishing_candidates_carry_a_stray_object_into_the_support():
 
 
 @pytest.mark.parametrize("twin", [{}, {"finish_lift": 0.025, "finish_iterations": 20}, {"finish_yaw": True},
-                                  {"finish_workers": 2}],
-                         ids=["full", "cheap-twin", "estimated-yaws", "two-workers"])
+                                  {"finish_workers": 1}],
+                         ids=["full", "cheap-twin", "estimated-yaws", "one-twin"])
 def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     sim = SimConfig(num_particles=3)
     cfg = PlanConfig(finish_stray=3, finish_candidates=6, **twin)
@@ -132,7 +133,7 @@ def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
         assert fin.twin.lift_height == twin.get("finish_lift", sim.lift_height)  # 0 = the simulator's
         assert fin.twin.solver_iterations == twin.get("finish_iterations", sim.solver_iterations)
-        assert fin.scene.cfg is fin.twin and fin.pool.workers == cfg.finish_workers
+        assert fin.scene.cfg is fin.twin and fin.pool.workers == min(cfg.finish_workers or 99, cpu_share())
         est, n = fin.stray(z, zt)
         assert n == 1
         assert (fin.yaws is not None) == cfg.finish_yaw  # axis-aligned test cubes: yaw 0 (mod 90 deg)

@@ -260,10 +260,10 @@ class PlanConfig:
                                   "20 cuts a simulated push to 0.35x; on 8 ring end states its pick matched the "
                                   "full twin's 3/8 times, as often as a full twin whose pusher starts 0.1 mm "
                                   "higher (2/8): the pushes are chaotic (benchmarks/bench_finisher_twin.py)")
-    finish_workers: int = spec(1, ge=1, le=16, help="finisher: simulate the candidates on this many twins, this "
-                               "process's and finish_workers - 1 spawned processes (the same outcomes as one); "
-                               "2 on 2 cores halves the finisher's wall time in a single episode. Keep 1 under "
-                               "`workbench eval --workers 2`, whose trials already share the cores")
+    finish_workers: int = spec(0, ge=0, le=16, help="finisher: simulate the candidates on at most this many twins, "
+                               "this process's and spawned processes (the same outcomes as one); 0 = as many as "
+                               "the CPUs this process may keep busy (workbench.threads.cpu_share: both cores in a "
+                               "single episode on 2 cores, one per trial under `workbench eval --workers 2`)")
 
     def for_regions(self, num_regions: int) -> "PlanConfig":
         """This section as the planner runs it on a target of ``num_regions`` regions: the retry rounds

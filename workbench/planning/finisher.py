@@ -39,6 +39,7 @@ import torch
 
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.density import GridDensityField, flood_fill, support_columns
+from workbench.threads import cpu_share
 
 
 def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: int = 0, restarts: int = 2,
@@ -369,7 +370,8 @@ class PhysicsFinisher:
         self.bounds = sim.workspace if bounds is None else bounds
         self.twin = dataclasses.replace(sim, lift_height=cfg.finish_lift or sim.lift_height,
                                         solver_iterations=cfg.finish_iterations or sim.solver_iterations)
-        self.pool = TwinPool(self.twin, cameras, cfg.finish_reach, cfg.finish_workers)
+        share = cpu_share()
+        self.pool = TwinPool(self.twin, cameras, cfg.finish_reach, min(cfg.finish_workers or share, share))
         self.scene = self.pool.local.scene
         self._support: tuple[torch.Tensor, TargetSupport] | None = None
         self.yaws: np.ndarray | None = None  # the last estimate's yaws (finish_yaw)
