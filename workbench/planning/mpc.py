@@ -111,6 +111,17 @@ def pushes_feasible(u: torch.Tensor, bounds: Bounds, max_push_length: float, min
                 and (L >= min_push_length - eps).all())
 
 
+def push_frame(xy: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Coordinates of points ``xy`` (..., 2) in the frame of pushes ``u`` (..., 4), broadcast against
+    each other: (along the push from its start, across it to the left, the push's length), each (...).
+    The length is sqrt(|d|^2 + 1e-12): differentiable at a zero-length push."""
+    d = u[..., 2:] - u[..., :2]
+    length = torch.sqrt((d * d).sum(-1) + 1e-12)
+    t = d / length[..., None]
+    rel = xy - u[..., :2]
+    return (rel * t).sum(-1), rel[..., 1] * t[..., 0] - rel[..., 0] * t[..., 1], length
+
+
 # ---------------------------------------------------------------------------- result
 
 
@@ -368,18 +379,11 @@ class GradientMPC:
         S = z.num_scenes if z.batch is not None else 1
         b = z.batch_vector()
         u = u.reshape(S, 4).to(z.dtype)
-        s, e = u[b, :2], u[b, 2:]
-        d = e - s
-        L = torch.sqrt((d * d).sum(-1, keepdim=True) + 1e-12)
-        t = d / L
-        n = torch.stack([-t[:, 1], t[:, 0]], 1)
-        rel = z.means.detach()[:, :2] - s
-        a = (rel * t).sum(-1)
-        w = (rel * n).sum(-1)
+        a, w, L = push_frame(z.means.detach()[:, :2], u[b])
         ha = 0.5 * self.pusher_thickness + margin
         if swept:  # measured from the middle of the swept rectangle
-            a = a - 0.5 * L[:, 0]
-            ha = ha + 0.5 * L[:, 0]
+            a = a - 0.5 * L
+            ha = ha + 0.5 * L
         hw = 0.5 * self.pusher_length + margin
         m = (torch.sigmoid((ha - a.abs()) / tau) * torch.sigmoid((hw - w.abs()) / tau)) * z.opacities.detach()
         return torch.zeros(S, dtype=m.dtype, device=m.device).index_add_(0, b, m)
@@ -706,12 +710,8 @@ class GradientMPC:
         """(K,) weighted count of the padded scenes' Gaussian centres (K, N, 3) under the blade put down
         at the start of push u (K, 4), grown by ``cfg.landing_margin`` (the landing penalty's rectangle,
         hard-edged); padding has weight 0."""
-        d = u[:, 2:] - u[:, :2]
-        t = d / d.norm(dim=1, keepdim=True).clamp_min(1e-9)
-        n = torch.stack([-t[:, 1], t[:, 0]], 1)
-        rel = means[..., :2] - u[:, None, :2]
-        along = (rel * t[:, None]).sum(-1).abs()
-        across = (rel * n[:, None]).sum(-1).abs()
+        along, across, _ = push_frame(means[..., :2], u[:, None])
+        along, across = along.abs(), across.abs()
         m = self.cfg.landing_margin
         inside = (along <= 0.5 * self.pusher_thickness + m) & (across <= 0.5 * self.pusher_length + m)
         return (inside.to(weight.dtype) * weight).sum(1)
