@@ -23,10 +23,11 @@ them. This module closes that gap without reading the true state: it
 It uses the same simulator as the task (a twin: same cube size, friction, pusher), which is what a
 "physics model of the perceived state" means here; a real robot would need a calibrated simulator.
 It engages only when at most ``plan.finish_stray`` objects are estimated outside the support, and
-costs one simulated push (~0.5-1 s on this machine) per candidate and copy; its twin may be cheaper
-than the task's simulator (``finish_lift``, ``finish_iterations``: a lower approach and fewer solver
-iterations, 0.35x the time, as close to the full twin's choice as the full twin is to itself started
-0.1 mm higher; ``benchmarks/bench_finisher_twin.py``).
+costs one simulated push (a median 0.65 s under ``eval --workers 2`` on this machine) per candidate
+and copy; its twin may be cheaper than the task's simulator (``finish_lift``, ``finish_iterations``: a
+lower approach and fewer solver iterations, 0.35x the time, as close to the full twin's choice as the
+full twin is to itself started 0.1 mm higher; ``benchmarks/bench_finisher_twin.py``; in closed loop
+0.18 s per candidate and 70/100 *redistribute* trials against the full twin's 72/100).
 """
 
 from __future__ import annotations
