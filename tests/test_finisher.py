@@ -145,6 +145,11 @@ def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
         assert info["mpc_score"] == pytest.approx(info["score_now"], abs=2e-4)  # touching nothing changes nothing
         assert info["score"] < 0.25 * info["score_now"]  # the chosen push brings the cube in (simulated)
         assert np.linalg.norm(u[2:] - u[:2]) > 0.04 and u[2] < u[0]
+        # without the MPC's push (plan.finish_skip_mpc) the same candidates, the same best one
+        u3, info3 = fin.finish(fin.assess(z, zt), zt, None)
+        assert info3["engaged"] and not info3["with_mpc"] and info3["mpc_score"] is None
+        assert info3["num_candidates"] == 6 and info3["index"] == info["index"] - 1 and np.array_equal(u3, u)
+        assert info3["score"] == pytest.approx(info["score"]) and info3["finish_s"] >= info3["assess_s"] > 0
         # engaged only for 1..finish_stray objects outside
         fin.cfg = PlanConfig(finish_stray=0)
         u2, info2 = fin.step(z, zt, u_bad)

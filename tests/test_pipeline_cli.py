@@ -282,6 +282,17 @@ def test_finisher_episode(pipeline):
     png = root / "finish-png"  # the top-down plot draws the estimated cubes and the finisher's pushes
     run_cli("inspect", rrd, "--png", png, "--push", 0)
     assert (png / "push000_top_down.png").is_file()
+    # plan.finish_skip_mpc: where the finisher engages the MPC does not plan; its push is still drawn
+    out2, rrd2 = root / "finish-skip.json", root / "finish-skip.rrd"
+    run_cli("episode", "--task", "collect", "--seed", 1, "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+            *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
+            "--set", "plan.finish_candidates=2", "--set", "plan.finish_skip_mpc=true", "--summary", out2, "--record", rrd2)
+    e = json.loads(out2.read_text())["log"][0]
+    assert e["finish"]["engaged"] and not e["finish"]["with_mpc"] and e["predicted_cost"] is None
+    assert "plan_rounds" not in e and e["finish"]["num_candidates"] == 2 and 0 <= e["finish"]["index"] < 2
+    r2 = read_rrd(rrd2)
+    assert r2.has("world/plan/chosen", "Arrows3D") and r2.has("world/plan/finisher/candidates", "Arrows3D")
+    assert_rrd_verifies(rrd2)
 
 
 def test_bad_inputs(pipeline, tmp_path):

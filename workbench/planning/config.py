@@ -261,6 +261,10 @@ class PlanConfig:
                                   "20 cuts a simulated push to 0.35x; on 8 ring end states its pick matched the "
                                   "full twin's 3/8 times, as often as a full twin whose pusher starts 0.1 mm "
                                   "higher (2/8): the pushes are chaotic (benchmarks/bench_finisher_twin.py)")
+    finish_skip_mpc: bool = spec(False, help="finisher: when it engages, only its own candidates are simulated "
+                                 "and the gradient MPC does not plan that push (it still plans when the finisher "
+                                 "has no candidate); saves the MPC's time in the end game, where the finisher "
+                                 "kept the MPC's push on 90 of 698 engaged pushes")
     finish_workers: int = spec(0, ge=0, le=16, help="finisher: simulate the candidates on at most this many twins, "
                                "this process's and spawned processes (the same outcomes as one); 0 = as many as "
                                "the CPUs this process may keep busy (workbench.threads.cpu_share: both cores in a "

@@ -239,10 +239,16 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             plan = None
             finish = None
             if model is not None:
-                plan = planner.plan(z, z_target, gen)
-                u = clip_push(plan.action, sim)
-                if finisher is not None:
-                    u, finish = finisher.step(z, z_target, u)
+                u = None
+                if finisher is not None:  # end game: how many objects are out, and whether to finish them
+                    finish = finisher.assess(z, z_target)
+                    if finish["engaged"] and pcfg.finish_skip_mpc:
+                        u, finish = finisher.finish(finish, z_target, None)
+                if u is None:  # the gradient MPC (also when the finisher has no candidate of its own)
+                    plan = planner.plan(z, z_target, gen)
+                    u = clip_push(plan.action, sim)
+                    if finish is not None and "index" not in finish:  # not yet simulated: with the MPC's push
+                        u, finish = finisher.finish(finish, z_target, u)
             else:
                 u = heur.act(z.means.detach().numpy(), task.contains, centers, bounds, sim.max_push_length, rng)
                 u = clip_push(np.asarray(u, dtype=np.float64), sim)
@@ -261,14 +267,19 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 for h, zp in enumerate(plan.rollout[1:]):
                     rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
                 rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
-                if finish is not None:  # the objects the finisher estimated and the pushes it simulated
-                    objs = finish["objects"]
-                    rec.log_particles(objs, np.tile([1.0, 0.0, 0.0, 0.0], (len(objs), 1)), sim.particle_size,
-                                      path=f"{PLAN}/finisher/objects", colors=np.tile([0.3, 0.9, 0.4], (len(objs), 1)))
-                    if len(finish["candidates"]):
-                        rec.log_push(finish["candidates"], path=f"{PLAN}/finisher/candidates", color=(90, 230, 120, 110))
-                    else:
-                        rec.clear(f"{PLAN}/finisher/candidates")
+            elif rec and finish is not None:  # the finisher chose without the MPC (plan.finish_skip_mpc)
+                rec.set_time(push=step)
+                for path in (f"{PLAN}/candidates", f"{PLAN}/rollout", "density/predicted"):  # no MPC plan this push
+                    rec.clear(path)
+                rec.log_push(u, path=f"{PLAN}/chosen", color=(255, 200, 0), z=0.012, label=f"u{step}")
+            if rec and finish is not None:  # the objects the finisher estimated and the pushes it simulated
+                objs = finish["objects"]
+                rec.log_particles(objs, np.tile([1.0, 0.0, 0.0, 0.0], (len(objs), 1)), sim.particle_size,
+                                  path=f"{PLAN}/finisher/objects", colors=np.tile([0.3, 0.9, 0.4], (len(objs), 1)))
+                if len(finish["candidates"]):
+                    rec.log_push(finish["candidates"], path=f"{PLAN}/finisher/candidates", color=(90, 230, 120, 110))
+                else:
+                    rec.clear(f"{PLAN}/finisher/candidates")
             if finish is not None:
                 finish.pop("objects", None)
                 finish.pop("candidates", None)

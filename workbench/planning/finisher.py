@@ -447,24 +447,44 @@ class PhysicsFinisher:
         k = int(np.argmin(scores))
         return {"push": cands[k], "index": k, "scores": scores.tolist(), "candidates": cands, "score_now": score_now}
 
-    def step(self, z: Gaussians, z_target: Gaussians, u_mpc: np.ndarray) -> tuple[np.ndarray, dict]:
-        """The push to execute and what the finisher did. It estimates the objects from ``z``; when
-        1 to ``finish_stray`` of them lie outside the target's support it simulates the MPC's push
-        ``u_mpc`` and the finishing candidates and returns the best (the MPC's on a tie). The dict holds
-        ``stray``, ``engaged``, ``objects`` and ``candidates`` (arrays, for the recording) and, when
-        engaged, ``index`` (0 = the MPC's push), ``score``, ``mpc_score``, ``score_now`` (m, simulated
-        :func:`support_score`), ``num_candidates`` and ``finish_s``."""
+    def assess(self, z: Gaussians, z_target: Gaussians) -> dict:
+        """Estimate the objects from ``z`` and count those outside the target's support: ``{"stray",
+        "engaged", "objects", "candidates", "assess_s"}``, ``engaged`` when 1 to ``finish_stray`` are
+        outside (nothing simulated yet; :meth:`finish` does that)."""
         t0 = time.perf_counter()
         objs, n = self.stray(z, z_target)
-        info = {"stray": n, "engaged": False, "objects": objs, "candidates": np.zeros((0, 4))}
-        if n == 0 or n > self.cfg.finish_stray:
+        return {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
+                "candidates": np.zeros((0, 4)), "assess_s": time.perf_counter() - t0}
+
+    def finish(self, info: dict, z_target: Gaussians, u_mpc: np.ndarray | None) -> tuple[np.ndarray | None, dict]:
+        """The push to execute for an :meth:`assess` result: when engaged, the finishing candidates and
+        the MPC's push ``u_mpc`` (first, when given) are simulated and the best is returned (the MPC's on
+        a tie); otherwise ``u_mpc``. None when there is neither an MPC push nor a candidate. ``info``
+        gains, when engaged, ``with_mpc`` (whether the MPC's push was among the simulated), ``index``
+        (into the simulated pushes, 0 = the MPC's when given; -1 = none), ``score``,
+        ``mpc_score`` (None without an MPC push), ``score_now`` (m, simulated :func:`support_score`),
+        ``num_candidates`` (the finisher's own) and ``finish_s`` (the assessment's and the simulations'
+        time, not the MPC's)."""
+        t0 = time.perf_counter()
+        if not info["engaged"]:
             return u_mpc, info
-        ch = self.choose(objs, z_target, extra=np.asarray(u_mpc, dtype=np.float64)[None], yaws=self.yaws)
-        k = ch["index"]
-        info.update(engaged=True, candidates=ch["candidates"][1:], index=k, score=float(ch["scores"][k]),
-                    mpc_score=float(ch["scores"][0]), score_now=float(ch["score_now"]),
-                    num_candidates=len(ch["candidates"]) - 1, finish_s=time.perf_counter() - t0)
-        return np.asarray(ch["push"], dtype=np.float64), info
+        extra = None if u_mpc is None else np.asarray(u_mpc, dtype=np.float64)[None]
+        ch = self.choose(info["objects"], z_target, extra=extra, yaws=self.yaws)
+        k, first = ch["index"], 0 if extra is None else 1
+        push = u_mpc if ch["push"] is None else np.asarray(ch["push"], dtype=np.float64)
+        info.update(candidates=ch["candidates"][first:], index=k, with_mpc=bool(first),
+                    score=float(ch["scores"][k]) if k >= 0 else None,
+                    mpc_score=float(ch["scores"][0]) if first else None, score_now=float(ch["score_now"]),
+                    num_candidates=len(ch["candidates"]) - first,
+                    finish_s=info.get("assess_s", 0.0) + time.perf_counter() - t0)
+        return push, info
+
+    def step(self, z: Gaussians, z_target: Gaussians, u_mpc: np.ndarray) -> tuple[np.ndarray, dict]:
+        """:meth:`assess` then :meth:`finish` with the MPC's push ``u_mpc``: the push to execute and what
+        the finisher did (``stray``, ``engaged``, ``objects`` and ``candidates`` (arrays, for the
+        recording) and, when engaged, ``index`` (0 = the MPC's push), ``score``, ``mpc_score``,
+        ``score_now``, ``num_candidates``, ``finish_s``)."""
+        return self.finish(self.assess(z, z_target), z_target, u_mpc)
 
     def close(self) -> None:
         self.pool.close()
