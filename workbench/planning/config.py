@@ -263,8 +263,9 @@ class PlanConfig:
                                   "higher (2/8): the pushes are chaotic (benchmarks/bench_finisher_twin.py)")
     finish_skip_mpc: bool = spec(False, help="finisher: when it engages, only its own candidates are simulated "
                                  "and the gradient MPC does not plan that push (it still plans when the finisher "
-                                 "has no candidate); saves the MPC's time in the end game, where the finisher "
-                                 "kept the MPC's push on 90 of 698 engaged pushes")
+                                 "has no candidate); saves the MPC's time in the end game (an engaged push 1.2x "
+                                 "a plain one instead of 2.3x), but solved 0 of the first 14 rings against 4 "
+                                 "with the MPC's push among the candidates, so it is off")
     finish_workers: int = spec(0, ge=0, le=16, help="finisher: simulate the candidates on at most this many twins, "
                                "this process's and spawned processes (the same outcomes as one); 0 = as many as "
                                "the CPUs this process may keep busy (workbench.threads.cpu_share: both cores in a "
