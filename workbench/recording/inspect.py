@@ -388,6 +388,16 @@ def _points(comps, key):
     return None if v is None or len(v) == 0 else np.asarray(v, dtype=np.float64)
 
 
+def _pusher_length(rec: Recording, default: float = 0.10) -> float:
+    """The pusher's length (m) from the recipe the run logged, else ``default`` (the simulator's)."""
+    import tomllib
+
+    try:
+        return float(tomllib.loads(rec.recipe() or "").get("sim", {}).get("pusher_length", default))
+    except (tomllib.TOMLDecodeError, TypeError, ValueError):
+        return default
+
+
 def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None, where: dict | None = None) -> Path:
     import matplotlib
 
@@ -428,6 +438,7 @@ def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None, where: 
         r = _points(rec.at(sorted(roll)[-1], tl, t, exact=True, where=where), "Ellipsoids3D:centers")
         if r is not None:
             ax.scatter(r[:, 0], r[:, 1], s=6, color="tab:blue", alpha=0.35, label="predicted")
+    blade = _pusher_length(rec)
     est = _points(rec.at("/world/plan/finisher/objects", tl, t, exact=True, where=where) if tl else None,
                   "Boxes3D:centers")
     if est is not None:  # plan.finish_stray: the cubes the finisher estimated from the fit
@@ -444,6 +455,15 @@ def _top_down(rec: Recording, path: Path, tl: str | None, t: int | None, where: 
         for i in range(len(o)):
             ax.annotate("", xy=(o[i, 0] + v[i, 0], o[i, 1] + v[i, 1]), xytext=(o[i, 0], o[i, 1]),
                         arrowprops=dict(arrowstyle="->", color=color, lw=lw))
+        if e == "/world/push" and len(o):  # the arrows follow the blade's centre; draw the blade itself
+            for i in range(len(o)):
+                n = np.linalg.norm(v[i, :2])
+                if n > 1e-9:
+                    side = 0.5 * blade * np.array([-v[i, 1], v[i, 0]]) / n
+                    for c, style in ((o[i, :2], "-"), (o[i, :2] + v[i, :2], ":")):
+                        ax.plot([c[0] - side[0], c[0] + side[0]], [c[1] - side[1], c[1] + side[1]], style,
+                                color=color, lw=1.0)
+            label += f" (blade {blade * 100:.0f} cm at start and end)"
         ax.plot([], [], color=color, lw=lw, label=label)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
