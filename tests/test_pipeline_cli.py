@@ -268,9 +268,10 @@ def test_finisher_episode(pipeline):
     and the finishing candidates on them, logs the choice in the summary and both in the recording."""
     root = pipeline["root"]
     out, rrd = root / "finish.json", root / "finish.rrd"
-    run_cli("episode", "--task", "collect", "--seed", 1, "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
-            *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
-            "--set", "plan.finish_candidates=2", "--summary", out, "--record", rrd)
+    p = run_cli("episode", "--task", "collect", "--seed", 1, "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+                *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
+                "--set", "plan.finish_candidates=2", "--summary", out, "--record", rrd)
+    assert "finisher:" in p.stdout and "2 finishing push(es) simulated" in p.stdout  # the console says what it did
     s = json.loads(out.read_text())
     f = s["log"][0]["finish"]
     assert 1 <= f["stray"] <= 12 and f["engaged"] and f["num_candidates"] == 2  # the pile starts off the target
