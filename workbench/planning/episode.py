@@ -269,7 +269,6 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 iter_base += hist.shape[0]
                 rec.set_time(push=step)
                 rec.log_push(plan.final_actions[:, 0].detach().numpy(), path=f"{PLAN}/candidates", color=(180, 180, 180, 90))
-                rec.log_push(u, path=f"{PLAN}/chosen", color=(255, 200, 0), z=0.012, label=f"u{step}")
                 for h, zp in enumerate(plan.rollout[1:]):
                     rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
                 rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
@@ -277,6 +276,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 rec.set_time(push=step)
                 for path in (f"{PLAN}/candidates", f"{PLAN}/rollout", "density/predicted"):  # no MPC plan this push
                     rec.clear(path)
+            if rec and (plan is not None or finish is not None):  # the push the planner chose
                 rec.log_push(u, path=f"{PLAN}/chosen", color=(255, 200, 0), z=0.012, label=f"u{step}")
             if rec and finish is not None:  # the objects the finisher estimated and the pushes it simulated
                 objs = finish["objects"]
