@@ -266,6 +266,13 @@ class PlanConfig:
                                  "has no candidate); saves the MPC's time in the end game (an engaged push 1.2x "
                                  "a plain one instead of 2.3x), but solved 0 of the first 14 rings against 4 "
                                  "with the MPC's push among the candidates, so it is off")
+    finish_goal_level: float = spec(0.0, ge=0.0, lt=1.0, help="finisher: > 0 = the support its candidates aim "
+                                    "into and its simulated outcomes are scored on is the target's sharp density "
+                                    "above this fraction of its peak (tighter than leak_level's, which still counts "
+                                    "the stray objects that engage it), and it also engages when no object is out "
+                                    "of the counting support but some are out of this one: the counting support "
+                                    "reaches a few mm past the region, where 40 % of the cubes failed rings leave "
+                                    "out lie (benchmarks/bench_support_misses.py). 0 = the counting support")
     finish_workers: int = spec(0, ge=0, le=16, help="finisher: simulate the candidates on at most this many twins, "
                                "this process's and spawned processes (the same outcomes as one); 0 = as many as "
                                "the CPUs this process may keep busy (workbench.threads.cpu_share: both cores in a "

@@ -258,7 +258,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 k, n = finish.get("index", -1), finish.get("num_candidates", 0)
                 j = k if finish.get("with_mpc") else k + 1  # 1-based among the finisher's own pushes
                 pick = "none" if k < 0 else "the MPC's push" if j == 0 else f"finishing push {j} of {n}"
-                print(f"         finisher: {finish['stray']} cube(s) estimated outside the target, {n} "
+                out = (f"{finish['stray']}" if not finish.get("goal_stray") or finish["stray"]
+                       else f"0 (of its tighter goal: {finish['goal_stray']})")
+                print(f"         finisher: {out} cube(s) estimated outside the target, {n} "
                       f"finishing push(es) simulated in {finish.get('finish_s', 0.0):.1f} s, chose {pick}", flush=True)
             if rec and plan is not None:
                 hist = np.asarray(plan.cost_history)  # (N+1, K)

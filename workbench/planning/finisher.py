@@ -375,13 +375,26 @@ class PhysicsFinisher:
         self.pool = TwinPool(self.twin, cameras, cfg.finish_reach, min(cfg.finish_workers or share, share))
         self.scene = self.pool.local.scene
         self._support: tuple[torch.Tensor, TargetSupport] | None = None
+        self._goal: tuple[torch.Tensor, TargetSupport] | None = None
         self.yaws: np.ndarray | None = None  # the last estimate's yaws (finish_yaw)
 
     def support(self, z_target: Gaussians) -> TargetSupport:
+        """The counting support (``leak_level``): objects outside it are the stray ones that engage the finisher."""
         t = z_target.means.detach()
         if self._support is None or self._support[0].shape != t.shape or not torch.equal(self._support[0], t):
             self._support = (t.clone(), TargetSupport(z_target, self.bounds, self.cfg))
         return self._support[1]
+
+    def goal_support(self, z_target: Gaussians) -> TargetSupport:
+        """The support the candidates aim into and are scored on: the counting one, or with
+        ``finish_goal_level`` the tighter support of the density above that fraction of its peak."""
+        if self.cfg.finish_goal_level <= 0:
+            return self.support(z_target)
+        t = z_target.means.detach()
+        if self._goal is None or self._goal[0].shape != t.shape or not torch.equal(self._goal[0], t):
+            cfg = dataclasses.replace(self.cfg, leak_level=self.cfg.finish_goal_level)
+            self._goal = (t.clone(), TargetSupport(z_target, self.bounds, cfg))
+        return self._goal[1]
 
     def objects(self, z: Gaussians) -> np.ndarray:
         """(n, 3) the estimated object centres; with ``finish_yaw`` their yaws are kept in ``self.yaws``."""
@@ -390,10 +403,15 @@ class PhysicsFinisher:
         return objs
 
     def stray(self, z: Gaussians, z_target: Gaussians) -> tuple[np.ndarray, int]:
-        """(estimated objects, how many lie outside the support)."""
+        """(estimated objects, how many lie outside the counting support)."""
         objs = self.objects(z)
         sd = self.support(z_target).signed_distance(objs[:, :2])
         return objs, int((sd > -self.cfg.finish_margin).sum())
+
+    def goal_stray(self, objs: np.ndarray, z_target: Gaussians) -> int:
+        """How many of the estimated objects ``objs`` lie outside the goal support."""
+        sd = self.goal_support(z_target).signed_distance(objs[:, :2])
+        return int((sd > -self.cfg.finish_margin).sum())
 
     def variants(self, objs: np.ndarray, quats: np.ndarray | None = None,
                  yaws: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -428,7 +446,7 @@ class PhysicsFinisher:
         (None when there is no candidate). The twin (:class:`~workbench.planning.twin.TwinPool`, over
         ``finish_workers`` processes) holds the objects a push cannot reach static in its simulation."""
         c = self.cfg
-        sup = self.support(z_target)
+        sup = self.goal_support(z_target)
         cands = finishing_candidates(objs, sup, self.sim, c.finish_depth, c.finish_margin,
                                      max_candidates=c.finish_candidates)
         if extra is not None and len(extra):
@@ -450,11 +468,18 @@ class PhysicsFinisher:
     def assess(self, z: Gaussians, z_target: Gaussians) -> dict:
         """Estimate the objects from ``z`` and count those outside the target's support: ``{"stray",
         "engaged", "objects", "candidates", "assess_s"}``, ``engaged`` when 1 to ``finish_stray`` are
-        outside (nothing simulated yet; :meth:`finish` does that)."""
+        outside (nothing simulated yet; :meth:`finish` does that). With ``finish_goal_level``, also
+        ``goal_stray`` (the objects outside the goal support), and engaged too when none is outside the
+        counting support but some are outside the goal one."""
         t0 = time.perf_counter()
         objs, n = self.stray(z, z_target)
-        return {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
-                "candidates": np.zeros((0, 4)), "assess_s": time.perf_counter() - t0}
+        info = {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
+                "candidates": np.zeros((0, 4))}
+        if self.cfg.finish_goal_level > 0:  # nothing out of the counting support: aim for the tighter one
+            info["goal_stray"] = self.goal_stray(objs, z_target)
+            info["engaged"] = info["engaged"] or (n == 0 and info["goal_stray"] > 0)
+        info["assess_s"] = time.perf_counter() - t0
+        return info
 
     def finish(self, info: dict, z_target: Gaussians, u_mpc: np.ndarray | None) -> tuple[np.ndarray | None, dict]:
         """The push to execute for an :meth:`assess` result: when engaged, the finishing candidates and
