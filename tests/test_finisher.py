@@ -253,3 +253,32 @@ def test_twin_outcomes_depend_on_neither_order_nor_worker():
         with pytest.raises(RuntimeError, match="finisher twin: PushError"):
             pool.run(pos, quat, np.vstack([cands[:1], [[0.0, 0.0, 0.1, 0.0]]]))  # the worker's push is refused
         assert np.array_equal(pool.run(pos, quat, cands[:2])[1], ends[:2])  # and the pool still works
+
+
+def test_goal_support_is_tighter_and_engages_on_objects_only_it_calls_stray():
+    """plan.finish_goal_level: the goal support lies inside the counting one; an object inside the counting
+    support but outside the goal one engages the finisher, whose candidates then aim for the goal support."""
+    sim = SimConfig(num_particles=3)
+    zt = disc_target()
+    cfg = PlanConfig(finish_stray=3, finish_candidates=6, finish_goal_level=0.5, finish_workers=1)
+    from workbench.sim.config import CameraConfig
+
+    with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
+        count, goal = fin.support(zt), fin.goal_support(zt)
+        assert goal is not count and goal is fin.goal_support(zt)  # built once per target
+        assert goal.inside.sum() < count.inside.sum() and not np.any(goal.inside & ~count.inside)
+        xs = np.linspace(0.5, 0.56, 241)
+        line = np.c_[xs, np.zeros_like(xs)]
+        between = (count.signed_distance(line) < -0.001) & (goal.signed_distance(line) > 0.001)
+        assert between.any()  # a band a few mm wide along the counting support's edge
+        x = float(np.median(xs[between]))
+        objs = np.array([[0.49, -0.01, 0.005], [0.505, 0.012, 0.005], [x, 0.0, 0.005]])
+        z = cube_surface(objs, seed=3)
+        info = fin.assess(z, zt)
+        assert info["stray"] == 0 and info["goal_stray"] >= 1 and info["engaged"]
+        u, info = fin.finish(info, zt, np.array([0.40, -0.10, 0.42, -0.10]))
+        assert info["num_candidates"] >= 1 and info["index"] > 0 and u[2] < u[0]  # pushed inward
+        fin.cfg = PlanConfig(finish_stray=3, finish_goal_level=0.0, finish_workers=1)  # off: as before
+        assert fin.goal_support(zt) is fin.support(zt)
+        info = fin.assess(z, zt)
+        assert "goal_stray" not in info and not info["engaged"]

@@ -272,7 +272,9 @@ class PlanConfig:
                                     "the stray objects that engage it), and it also engages when no object is out "
                                     "of the counting support but some are out of this one: the counting support "
                                     "reaches a few mm past the region, where 40 % of the cubes failed rings leave "
-                                    "out lie (benchmarks/bench_support_misses.py). 0 = the counting support")
+                                    "out lie (benchmarks/bench_support_misses.py). 0.15 on the 29 rings of redistribute "
+                                    "seeds 0-99 (cheap twin): 3/29 solved against 5/29 at 0 (McNemar p = 0.73), "
+                                    "130 cubes left out against 105, so it is off. 0 = the counting support")
     finish_workers: int = spec(0, ge=0, le=16, help="finisher: simulate the candidates on at most this many twins, "
                                "this process's and spawned processes (the same outcomes as one); 0 = as many as "
                                "the CPUs this process may keep busy (workbench.threads.cpu_share: both cores in a "
