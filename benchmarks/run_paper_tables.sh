@@ -16,7 +16,7 @@
 #   OUT=results          where result directories go
 #   TASKS="collect split redistribute"
 #   SECTIONS="tables views particles mp shapes"   (add "finisher" for the GS-MPC + physics finisher
-#                        rows, recipes/eval-finisher.toml and eval-finisher-cheap.toml: not the paper's method, ~2x / ~1.4x the time per trial)
+#                        rows, recipes/eval-finisher.toml, eval-finisher-cheap.toml and eval-finisher-near.toml: not the paper's method, ~2x / ~1.4x / ~1.2x the time per trial)
 #   CHECKPOINT=          checkpoint of the method rows ('' = the shipped model)
 #   EXTRA=               extra workbench arguments for every eval, e.g. "--set episode.max_pushes=5"
 #   QUICK=1              a small version: TRIALS=2, tasks collect and split, cheap planning/fitting
@@ -61,6 +61,7 @@ for task in $TASKS; do
   if has finisher; then  # not in the default SECTIONS: the end-game physics finisher, ~2x the time per trial
     ev "table-mpc-finisher-$task" "$task" --recipe recipes/eval-finisher.toml "${CKPT_ARGS[@]}"
     ev "table-mpc-finisher-cheap-$task" "$task" --recipe recipes/eval-finisher-cheap.toml "${CKPT_ARGS[@]}"
+    ev "table-mpc-finisher-near-$task" "$task" --recipe recipes/eval-finisher-near.toml "${CKPT_ARGS[@]}"
   fi
   if has views; then
     for v in 1 2 3 4; do ev "views-$v-$task" "$task" --recipe "recipes/ablation-views-$v.toml" "${CKPT_ARGS[@]}"; done
