@@ -225,9 +225,9 @@ class PlanConfig:
                       "estimates, keeping the best simulated outcome. Not the paper's method: ~0.2-0.7 s of "
                       "simulation per candidate. 8 on redistribute seeds 0-99: 72/100 solved (default 59/100), "
                       "median replanning 7.5 s (2.1 s); with finish_lift = 0.025, finish_iterations = 20: "
-                      "70/100 at 4.4 s (recipes/eval-finisher.toml, eval-finisher-cheap.toml); 3 on the cheap twin, seeds "
-                      "0-39: 31/40 (default 24/40), engaged on 20 % of the pushes, median replanning 1.06x its "
-                      "plain MPC pushes. 0 = off")
+                      "70/100 at 4.4 s (recipes/eval-finisher.toml, eval-finisher-cheap.toml); 3 on the cheap twin "
+                      "(eval-finisher-near.toml): 73/100, engaged on 19 % of the pushes, median replanning "
+                      "1.07x its plain MPC pushes. 0 = off")
     finish_candidates: int = spec(24, ge=1, help="finisher: at most this many finishing pushes per step "
                                   "(6 per stray object, farthest first), besides the MPC's choice")
     finish_spacing: float = spec(0.0025, gt=0.0, help="finisher: pitch (m) of the grid of the target's support "
