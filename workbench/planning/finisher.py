@@ -380,21 +380,23 @@ class PhysicsFinisher:
 
     def support(self, z_target: Gaussians) -> TargetSupport:
         """The counting support (``leak_level``): objects outside it are the stray ones that engage the finisher."""
-        t = z_target.means.detach()
-        if self._support is None or self._support[0].shape != t.shape or not torch.equal(self._support[0], t):
-            self._support = (t.clone(), TargetSupport(z_target, self.bounds, self.cfg))
-        return self._support[1]
+        return self._cached_support("_support", z_target, self.cfg)
 
     def goal_support(self, z_target: Gaussians) -> TargetSupport:
         """The support the candidates aim into and are scored on: the counting one, or with
         ``finish_goal_level`` the tighter support of the density above that fraction of its peak."""
         if self.cfg.finish_goal_level <= 0:
             return self.support(z_target)
+        return self._cached_support("_goal", z_target, dataclasses.replace(self.cfg, leak_level=self.cfg.finish_goal_level))
+
+    def _cached_support(self, slot: str, z_target: Gaussians, cfg) -> TargetSupport:
+        """The :class:`TargetSupport` of ``z_target`` under ``cfg``, built once per target and kept in ``slot``."""
         t = z_target.means.detach()
-        if self._goal is None or self._goal[0].shape != t.shape or not torch.equal(self._goal[0], t):
-            cfg = dataclasses.replace(self.cfg, leak_level=self.cfg.finish_goal_level)
-            self._goal = (t.clone(), TargetSupport(z_target, self.bounds, cfg))
-        return self._goal[1]
+        hit = getattr(self, slot)
+        if hit is None or hit[0].shape != t.shape or not torch.equal(hit[0], t):
+            hit = (t.clone(), TargetSupport(z_target, self.bounds, cfg))
+            setattr(self, slot, hit)
+        return hit[1]
 
     def objects(self, z: Gaussians) -> np.ndarray:
         """(n, 3) the estimated object centres; with ``finish_yaw`` their yaws are kept in ``self.yaws``."""
@@ -405,13 +407,15 @@ class PhysicsFinisher:
     def stray(self, z: Gaussians, z_target: Gaussians) -> tuple[np.ndarray, int]:
         """(estimated objects, how many lie outside the counting support)."""
         objs = self.objects(z)
-        sd = self.support(z_target).signed_distance(objs[:, :2])
-        return objs, int((sd > -self.cfg.finish_margin).sum())
+        return objs, self._outside(self.support(z_target), objs)
 
     def goal_stray(self, objs: np.ndarray, z_target: Gaussians) -> int:
         """How many of the estimated objects ``objs`` lie outside the goal support."""
-        sd = self.goal_support(z_target).signed_distance(objs[:, :2])
-        return int((sd > -self.cfg.finish_margin).sum())
+        return self._outside(self.goal_support(z_target), objs)
+
+    def _outside(self, sup: TargetSupport, objs: np.ndarray) -> int:
+        """How many of ``objs`` lie outside ``sup`` (less than ``finish_margin`` inside its edge)."""
+        return int((sup.signed_distance(objs[:, :2]) > -self.cfg.finish_margin).sum())
 
     def variants(self, objs: np.ndarray, quats: np.ndarray | None = None,
                  yaws: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
