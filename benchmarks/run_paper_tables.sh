@@ -15,8 +15,10 @@
 #   WORKERS=2            parallel trials per eval (one torch thread each)
 #   OUT=results          where result directories go
 #   TASKS="collect split redistribute"
-#   SECTIONS="tables views particles mp shapes"   (add "finisher" for the GS-MPC + physics finisher
-#                        rows, recipes/eval-finisher.toml, eval-finisher-cheap.toml and eval-finisher-near.toml: not the paper's method, ~2x / ~1.4x / ~1.2x the time per trial)
+#   SECTIONS="tables views particles mp shapes"   (add "finisher" for the rows without the end-game physics
+#                        finisher, on by default for one-region targets since schema 5 (plan.finish_stray = 0: the
+#                        paper's planner), and with its costlier variants, recipes/eval-finisher.toml and
+#                        eval-finisher-cheap.toml: finish_stray = 8, ~2x / ~1.4x the time per trial)
 #   CHECKPOINT=          checkpoint of the method rows ('' = the shipped model)
 #   EXTRA=               extra workbench arguments for every eval, e.g. "--set episode.max_pushes=5"
 #   QUICK=1              a small version: TRIALS=2, tasks collect and split, cheap planning/fitting
@@ -58,10 +60,11 @@ for task in $TASKS; do
     ev "table-heuristic-$task" "$task" --recipe recipes/eval.toml --policy heuristic
     ev "table-random-$task" "$task" --recipe recipes/eval.toml --policy random
   fi
-  if has finisher; then  # not in the default SECTIONS: the end-game physics finisher, ~2x the time per trial
+  if has finisher; then  # not in the default SECTIONS: the end-game physics finisher's variants, and the planner without it
+    ev "table-mpc-nofinisher-$task" "$task" --recipe recipes/eval.toml --policy mpc "${CKPT_ARGS[@]}" \
+      --set plan.finish_stray=0 --set 'eval.label="GS-MPC without the finisher (the paper planner)"'
     ev "table-mpc-finisher-$task" "$task" --recipe recipes/eval-finisher.toml "${CKPT_ARGS[@]}"
     ev "table-mpc-finisher-cheap-$task" "$task" --recipe recipes/eval-finisher-cheap.toml "${CKPT_ARGS[@]}"
-    ev "table-mpc-finisher-near-$task" "$task" --recipe recipes/eval-finisher-near.toml "${CKPT_ARGS[@]}"
   fi
   if has views; then
     for v in 1 2 3 4; do ev "views-$v-$task" "$task" --recipe "recipes/ablation-views-$v.toml" "${CKPT_ARGS[@]}"; done

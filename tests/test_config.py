@@ -102,6 +102,20 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
     old.write_text(tomli_w.dumps(data))
     assert (load_recipe(old).plan.init_nudge, load_recipe(old).plan.init_nudge_where) == (0.5, "always")
     del data["plan"]["init_nudge"]
+    # schema 1-4 outputs ran without the finisher; one that had it on ran the full twin on every target
+    assert (r.plan.finish_stray, r.plan.finish_lift, r.plan.finish_max_regions) == (3, 0.025, 1)
+    fin = ("finish_stray", "finish_samples", "finish_lift", "finish_iterations", "finish_max_regions")
+    for k in fin:
+        del data["plan"][k]
+    for v in (1, 4):
+        data["schema"] = v
+        old.write_text(tomli_w.dumps(data))
+        got = load_recipe(old).plan
+        assert tuple(getattr(got, k) for k in fin) == (0, 3, 0.0, 0, 0)
+    data["plan"]["finish_stray"] = 8  # an old finisher row
+    old.write_text(tomli_w.dumps(data))
+    assert (load_recipe(old).plan.finish_stray, load_recipe(old).plan.finish_lift) == (8, 0.0)
+    del data["plan"]["finish_stray"]
     data["schema"] = 1
     old.write_text(tomli_w.dumps(data))
     # an explicit value in an old file is kept; a hand-written recipe (no schema) gets today's default

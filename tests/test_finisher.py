@@ -119,9 +119,9 @@ def test_finishing_candidates_carry_a_stray_object_into_the_support():
     assert len(finishing_candidates(objs, sup, sim, 0.007, 0.0, max_candidates=4)) == 4
 
 
-@pytest.mark.parametrize("twin", [{}, {"finish_lift": 0.025, "finish_iterations": 20}, {"finish_yaw": True},
+@pytest.mark.parametrize("twin", [{"finish_lift": 0.0, "finish_iterations": 0}, {}, {"finish_yaw": True},
                                   {"finish_workers": 1}],
-                         ids=["full", "cheap-twin", "estimated-yaws", "one-twin"])
+                         ids=["full-twin", "cheap-twin", "estimated-yaws", "one-twin"])
 def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     sim = SimConfig(num_particles=3)
     cfg = PlanConfig(finish_stray=3, finish_candidates=6, **twin)
@@ -131,8 +131,9 @@ def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
     from workbench.sim.config import CameraConfig
 
     with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
-        assert fin.twin.lift_height == twin.get("finish_lift", sim.lift_height)  # 0 = the simulator's
-        assert fin.twin.solver_iterations == twin.get("finish_iterations", sim.solver_iterations)
+        # 0 = the simulator's; the default is the cheap twin (2.5 cm lift, 20 solver iterations)
+        assert fin.twin.lift_height == (twin.get("finish_lift", 0.025) or sim.lift_height)
+        assert fin.twin.solver_iterations == (twin.get("finish_iterations", 20) or sim.solver_iterations)
         assert fin.scene.cfg is fin.twin and fin.pool.workers == min(cfg.finish_workers or 99, cpu_share())
         est, n = fin.stray(z, zt)
         assert n == 1

@@ -9,7 +9,8 @@ config beside every output.
 
 A resolved config carries ``schema = SCHEMA_VERSION``. When a new field's default would change
 what an older output did (the leak term, on by default since schema 2), reading a config of an
-older schema first fills that field with the value the output ran with (:data:`MIGRATIONS`), so
+older schema first fills that field with the value the output ran with (:data:`MIGRATIONS`; the
+end-game finisher, on by default since schema 5), so
 ``eval --resume``, the report and the benchmarks re-read old result directories as they ran. A
 file without ``schema`` is a hand-written recipe and gets the current defaults.
 """
@@ -36,7 +37,7 @@ from workbench.sim.config import CameraConfig, CollectConfig, SimConfig, TaskCon
 
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Layout version of the resolved configs that :func:`save_resolved` writes. Bump it whenever a new
 field's default is not what older outputs did, and add the step to :data:`MIGRATIONS`."""
 
@@ -64,7 +65,17 @@ def _v3_to_v4(data: dict) -> None:
     plan.setdefault("init_nudge_where", "always")
 
 
-MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4}
+def _v4_to_v5(data: dict) -> None:
+    # schema 5 turns the end-game finisher on by default (3 stray cubes, the cheap twin, one-region targets
+    # only); every output before it ran without it, and a finisher it had on ran with the full twin, three
+    # copies per candidate unless the config says otherwise, on every target
+    plan = data.setdefault("plan", {})
+    for k, v in (("finish_stray", 0), ("finish_samples", 3), ("finish_lift", 0.0), ("finish_iterations", 0),
+                 ("finish_max_regions", 0)):
+        plan.setdefault(k, v)
+
+
+MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5}
 """``MIGRATIONS[v]`` turns a resolved config of schema v into one of schema v + 1 (in place)."""
 
 

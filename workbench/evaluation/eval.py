@@ -151,7 +151,12 @@ def _signature(recipe) -> dict:
     # the [plan] the episodes run with: retry rounds that do not apply to this task's target are not part of it
     d["plan"] = recipe_to_dict(recipe.plan.for_regions(num_target_regions(recipe.task)))
     d["plan"].pop("group_threads", None)  # where the candidate batches run never changes a result
+    d["plan"].pop("finish_workers", None)  # nor where the finisher's candidates are simulated
     d["plan"].pop("retry_max_regions", None)  # for_regions has applied it: retry_rounds holds its effect
+    d["plan"].pop("finish_max_regions", None)  # and finish_stray this one's
+    if not d["plan"].get("finish_stray"):  # without the finisher its settings mean nothing
+        for k in [k for k in d["plan"] if k.startswith("finish_")]:
+            d["plan"].pop(k)
     if not d["plan"].get("init_nudge"):  # where nudges go means nothing when there are none
         d["plan"].pop("init_nudge_where", None)
     return {

@@ -218,23 +218,31 @@ class PlanConfig:
     length_free: float = spec(0.08, ge=0.0, help="pushes up to this long (m) pay no length penalty")
     # -- end-game finisher: candidates simulated on the perceived state (workbench.planning.finisher)
     finish_stray: int = spec(
-        0, ge=0, help="> 0: when at most this many objects, estimated from the fitted Gaussians (k-means, one "
+        3, ge=0, help="> 0: when at most this many objects, estimated from the fitted Gaussians (k-means, one "
                       "cluster per object), lie outside the fitted target's support, the push is chosen by "
                       "simulating finishing candidates (each stray object carried toward the nearest point "
                       "inside the target) and the MPC's own choice on a physics scene built from those "
-                      "estimates, keeping the best simulated outcome. Not the paper's method: ~0.2-0.7 s of "
-                      "simulation per candidate. 8 on redistribute seeds 0-99: 72/100 solved (default 59/100), "
-                      "median replanning 7.5 s (2.1 s); with finish_lift = 0.025, finish_iterations = 20: "
-                      "70/100 at 4.4 s (recipes/eval-finisher.toml, eval-finisher-cheap.toml); 3 on the cheap twin "
-                      "(eval-finisher-near.toml): 73/100, engaged on 19 % of the pushes, median replanning "
-                      "1.07x its plain MPC pushes. 0 = off")
+                      "estimates, keeping the best simulated outcome. Not the paper's method; only for targets "
+                      "of at most finish_max_regions regions. 3 (the default, with the cheap twin: "
+                      "finish_samples = 1, finish_lift = 0.025, finish_iterations = 20) on redistribute seeds "
+                      "0-99: 73/100 solved against 59/100 with 0 (McNemar p = 0.001), engaged on 19 % of the "
+                      "pushes, median replanning 1.07x the plain MPC's pushes (the object estimate that counts "
+                      "the stray cubes, ~0.15 s). 8: 72/100 at a median 7.5 s (full twin), 70/100 at 4.4 s (cheap "
+                      "twin; recipes/eval-finisher.toml, eval-finisher-cheap.toml). 0 = off: the paper's planner")
+    finish_max_regions: int = spec(
+        1, ge=0, help="the finisher runs only where the task's target has at most this many regions (0 = always): "
+                      "collect's disc, redistribute's line, corner and ring. On split (two discs) its score "
+                      "ignores the per-disc share, so it can fill the nearer disc and leave the other short "
+                      "(seeds 0-7: 3/8 against 4/8 without), and its object estimate would put the demo's median "
+                      "replanning over 2 s (split seed 0 on one day: 2.05 s against 1.84 s)")
     finish_candidates: int = spec(24, ge=1, help="finisher: at most this many finishing pushes per step "
                                   "(6 per stray object, farthest first), besides the MPC's choice")
     finish_spacing: float = spec(0.0025, gt=0.0, help="finisher: pitch (m) of the grid of the target's support "
                                  "(the leak field's 5 mm is coarse for a cube that misses by a few mm)")
-    finish_samples: int = spec(3, ge=1, le=16, help="finisher: every candidate is simulated on this many copies of "
+    finish_samples: int = spec(1, ge=1, le=16, help="finisher: every candidate is simulated on this many copies of "
                                "the estimated objects (random yaws; from the second on, positions moved by "
-                               "finish_jitter) and scored by the mean outcome")
+                               "finish_jitter) and scored by the mean outcome (1 in every measured row; more copies "
+                               "cost that many times the simulation and were not measured in closed loop)")
     finish_jitter: float = spec(0.0015, ge=0.0, help="finisher: std (m, per axis in the plane) of the copies' "
                                 "position noise (the estimate is off by a median ~1.5 mm)")
     finish_reach: float = spec(0.025, ge=0.0, help="finisher: objects farther than this (m) from the blade's swept "
@@ -255,10 +263,10 @@ class PlanConfig:
                             "on synthetic cube surfaces of 24 points, but 16 deg on fitted ring end states (~6 "
                             "Gaussians per cube; random yaws: 22 deg, benchmarks/bench_finisher_yaw.py): too few "
                             "Gaussians to see a cube's outline, so it is off")
-    finish_lift: float = spec(0.0, ge=0.0, help="finisher: the twin's pusher comes down from and lifts to this "
+    finish_lift: float = spec(0.025, ge=0.0, help="finisher: the twin's pusher comes down from and lifts to this "
                               "height (m) instead of sim.lift_height (6 cm); 0 = the simulator's. 0.025 clears "
                               "a second layer and cuts a simulated push to 0.70x (benchmarks/bench_finisher_twin.py)")
-    finish_iterations: int = spec(0, ge=0, help="finisher: the twin's solver iterations per physics step instead "
+    finish_iterations: int = spec(20, ge=0, help="finisher: the twin's solver iterations per physics step instead "
                                   "of sim.solver_iterations (50); 0 = the simulator's. With finish_lift = 0.025, "
                                   "20 cuts a simulated push to 0.35x; on 8 ring end states its pick matched the "
                                   "full twin's 3/8 times, as often as a full twin whose pusher starts 0.1 mm "
@@ -284,11 +292,14 @@ class PlanConfig:
 
     def for_regions(self, num_regions: int) -> "PlanConfig":
         """This section as the planner runs it on a target of ``num_regions`` regions: the retry rounds
-        are dropped when there are more than ``retry_max_regions`` (> 0) of them, the balance term
-        when there is only one (it is constant there)."""
+        are dropped when there are more than ``retry_max_regions`` (> 0) of them, the finisher when there
+        are more than ``finish_max_regions`` (> 0), the balance term when there is only one (it is
+        constant there)."""
         out = self
         if self.retry_rounds and 0 < self.retry_max_regions < num_regions:
             out = dataclasses.replace(out, retry_rounds=0)
+        if self.finish_stray and 0 < self.finish_max_regions < num_regions:
+            out = dataclasses.replace(out, finish_stray=0)
         if self.balance_weight and num_regions <= 1:
             out = dataclasses.replace(out, balance_weight=0.0)
         return out
