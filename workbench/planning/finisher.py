@@ -27,7 +27,9 @@ costs one simulated push (a median 0.65 s under ``eval --workers 2`` on this mac
 and copy; its twin may be cheaper than the task's simulator (``finish_lift``, ``finish_iterations``: a
 lower approach and fewer solver iterations, 0.35x the time, as close to the full twin's choice as the
 full twin is to itself started 0.1 mm higher; ``benchmarks/bench_finisher_twin.py``; in closed loop
-0.18 s per candidate and 70/100 *redistribute* trials against the full twin's 72/100).
+0.18 s per candidate and 70/100 *redistribute* trials against the full twin's 72/100). The default
+recipe (schema 5) engages it at ``finish_stray = 3`` on the cheap twin, and only on one-region targets
+(``finish_max_regions``: :meth:`PlanConfig.for_regions` drops it on *split*).
 """
 
 from __future__ import annotations
