@@ -228,13 +228,13 @@ class PlanConfig:
                       "0-99: 73/100 solved against 59/100 with 0 (McNemar p = 0.001), engaged on 19 % of the "
                       "pushes, median replanning 1.07x the plain MPC's pushes (the object estimate that counts "
                       "the stray cubes, ~0.15 s). 8: 72/100 at a median 7.5 s (full twin), 70/100 at 4.4 s (cheap "
-                      "twin; recipes/eval-finisher.toml, eval-finisher-cheap.toml). 0 = off: the paper's planner")
+                      "twin; recipes/eval-finisher.toml, eval-finisher-cheap.toml). 0 = off: the gradient MPC alone")
     finish_max_regions: int = spec(
         1, ge=0, help="the finisher runs only where the task's target has at most this many regions (0 = always): "
                       "collect's disc, redistribute's line, corner and ring. On split (two discs) its score "
                       "ignores the per-disc share, so it can fill the nearer disc and leave the other short "
-                      "(seeds 0-7: 3/8 against 4/8 without), and its object estimate would put the demo's median "
-                      "replanning over 2 s (split seed 0 on one day: 2.05 s against 1.84 s)")
+                      "(seeds 0-7, finish_stray = 8: 3/8 against 4/8 without), and its object estimate put the "
+                      "demo's median replanning over 2 s (split seed 0, the same day: 2.05 s against 1.84 s)")
     finish_candidates: int = spec(24, ge=1, help="finisher: at most this many finishing pushes per step "
                                   "(6 per stray object, farthest first), besides the MPC's choice")
     finish_spacing: float = spec(0.0025, gt=0.0, help="finisher: pitch (m) of the grid of the target's support "
