@@ -134,14 +134,16 @@ def test_finisher_simulates_the_candidates_and_brings_the_stray_cube_home(twin):
         # 0 = the simulator's; the default is the cheap twin (2.5 cm lift, 20 solver iterations)
         assert fin.twin.lift_height == (twin.get("finish_lift", 0.025) or sim.lift_height)
         assert fin.twin.solver_iterations == (twin.get("finish_iterations", 20) or sim.solver_iterations)
-        assert fin.scene.cfg is fin.twin and fin.pool.workers == min(cfg.finish_workers or 99, cpu_share())
+        assert fin.pool.workers == min(cfg.finish_workers or 99, cpu_share())
         est, n = fin.stray(z, zt)
+        assert not fin.pool.started  # counting the stray objects builds no twin
         assert n == 1
         assert (fin.yaws is not None) == cfg.finish_yaw  # axis-aligned test cubes: yaw 0 (mod 90 deg)
         if cfg.finish_yaw:
             assert np.all(np.minimum(fin.yaws, 0.5 * np.pi - fin.yaws) < np.radians(10))
         u_bad = np.array([0.40, -0.10, 0.42, -0.10])  # the "MPC's" push: far from everything
         u, info = fin.step(z, zt, u_bad)
+        assert fin.pool.started and fin.pool.local.scene.cfg is fin.twin  # built by the first engaged push
         assert info["engaged"] and info["num_candidates"] == 6 and info["index"] > 0
         assert info["mpc_score"] == pytest.approx(info["score_now"], abs=2e-4)  # touching nothing changes nothing
         assert info["score"] < 0.25 * info["score_now"]  # the chosen push brings the cube in (simulated)
@@ -245,15 +247,20 @@ def test_twin_outcomes_depend_on_neither_order_nor_worker():
         assert np.array_equal(twin.run(pos, quat, cands[3:])[1], ends[3:])  # after another state
     finally:
         twin.close()
+    idle = TwinPool(sim, CameraConfig(), 0.025, workers=2)
+    assert idle.workers == 2 and not idle.started and not idle._procs  # nothing built before the first run
+    idle.close()
     with TwinPool(sim, CameraConfig(), 0.025, workers=2) as pool:
-        assert pool.workers == 2
         s2, e2, i2 = pool.run(pos, quat, cands)
+        assert pool.started and len(pool._procs) == 1 and pool._procs[0].is_alive()
         assert np.array_equal(s2, start) and np.array_equal(e2, ends) and i2 == issues
         s3, e3, _ = pool.run(pos, quat, cands[:1])  # one candidate: the worker's chunk is empty
         assert np.array_equal(e3, ends[:1])
         with pytest.raises(RuntimeError, match="finisher twin: PushError"):
             pool.run(pos, quat, np.vstack([cands[:1], [[0.0, 0.0, 0.1, 0.0]]]))  # the worker's push is refused
         assert np.array_equal(pool.run(pos, quat, cands[:2])[1], ends[:2])  # and the pool still works
+        procs = list(pool._procs)
+    assert not pool.started and not any(p.is_alive() for p in procs)  # close ends the worker
 
 
 def test_goal_support_is_tighter_and_engages_on_objects_only_it_calls_stray():

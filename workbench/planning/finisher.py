@@ -364,7 +364,9 @@ def support_score(pos: np.ndarray, support: TargetSupport, margin: float, physic
 
 class PhysicsFinisher:
     """Scores pushes by simulating them on a scene built from the estimated objects (see module doc).
-    One instance per episode (it holds a second PyBullet client); call :meth:`close` (or use ``with``)."""
+    One instance per episode (from its first engaged push on it holds a second PyBullet client and,
+    with ``finish_workers`` > 1, worker processes: :class:`~workbench.planning.twin.TwinPool`); call
+    :meth:`close` (or use ``with``)."""
 
     def __init__(self, sim, cameras, cfg, bounds=None):
         from workbench.planning.twin import TwinPool
@@ -375,7 +377,6 @@ class PhysicsFinisher:
                                         solver_iterations=cfg.finish_iterations or sim.solver_iterations)
         share = cpu_share()
         self.pool = TwinPool(self.twin, cameras, cfg.finish_reach, min(cfg.finish_workers or share, share))
-        self.scene = self.pool.local.scene
         self._support: tuple[torch.Tensor, TargetSupport] | None = None
         self._goal: tuple[torch.Tensor, TargetSupport] | None = None
         self.yaws: np.ndarray | None = None  # the last estimate's yaws (finish_yaw)

@@ -106,17 +106,31 @@ def _serve(conn, sim, cameras, reach: float) -> None:
 
 class TwinPool:
     """``workers`` twins (this process's and ``workers - 1`` spawned processes); :meth:`run` as
-    :meth:`Twin.run`, the candidates split in contiguous chunks. Call :meth:`close` (or use ``with``)."""
+    :meth:`Twin.run`, the candidates split in contiguous chunks. The twins are built on the first
+    :meth:`run` (or :meth:`start`), so an episode whose finisher never engages pays for no second
+    PyBullet scene and spawns no process. Call :meth:`close` (or use ``with``)."""
 
     def __init__(self, sim, cameras, reach: float, workers: int = 1):
-        self.local = Twin(sim, cameras, reach)
+        self._args = (sim, cameras, reach)
+        self._workers = max(1, int(workers))
+        self.local: Twin | None = None
         self._conns, self._procs = [], []
+
+    @property
+    def started(self) -> bool:
+        """Whether the twins exist (after the first :meth:`run` or :meth:`start`, until :meth:`close`)."""
+        return self.local is not None
+
+    def start(self) -> "TwinPool":
+        """Build this process's twin and spawn the workers' (a no-op when started)."""
+        if self.local is not None:
+            return self
+        self.local = Twin(*self._args)
         ctx = get_context("spawn")
         try:
-            for _ in range(max(0, workers - 1)):
+            for _ in range(self._workers - 1):
                 parent, child = ctx.Pipe()
-                p = ctx.Process(target=_serve, args=(child, sim, cameras, reach), daemon=True,
-                                name="workbench-twin")
+                p = ctx.Process(target=_serve, args=(child, *self._args), daemon=True, name="workbench-twin")
                 p.start()
                 child.close()
                 self._conns.append(parent)
@@ -124,14 +138,17 @@ class TwinPool:
         except BaseException:
             self.close()
             raise
+        return self
 
     @property
     def workers(self) -> int:
-        return 1 + len(self._conns)
+        """How many twins share a :meth:`run` (also before they are built)."""
+        return self._workers
 
     def run(self, pos: np.ndarray, quat: np.ndarray, cands: np.ndarray):
+        self.start()
         cands = np.asarray(cands, dtype=np.float64).reshape(-1, 4)
-        chunks = np.array_split(np.arange(len(cands)), self.workers)
+        chunks = np.array_split(np.arange(len(cands)), 1 + len(self._conns))
         for conn, idx in zip(self._conns, chunks[1:]):
             conn.send(("run", pos, quat, cands[idx]))
         start, ends, issues = self.local.run(pos, quat, cands[chunks[0]])
@@ -164,7 +181,9 @@ class TwinPool:
         for conn in self._conns:
             conn.close()
         self._conns, self._procs = [], []
-        self.local.close()
+        if self.local is not None:
+            self.local.close()
+            self.local = None
 
     def __enter__(self) -> "TwinPool":
         return self
