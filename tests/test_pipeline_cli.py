@@ -261,6 +261,14 @@ def test_oracle_episode(pipeline):
     assert s["policy"] == "oracle" and s["checkpoint"].startswith("runA-") and s["steps"] == 1
     o = s["log"][0]["oracle"]
     assert 0 <= o["index"] <= 3 and 0 <= o["mpc_rank"] <= 3 and o["score"] <= o["mpc_score"]
+    # where the finisher chose without the MPC (plan.finish_skip_mpc) the oracle tries its candidates instead
+    out2 = root / "oracle-skip.json"
+    run_cli("episode", "--task", "collect", "--seed", 1, "--policy", "oracle", "--checkpoint", root / "runA",
+            *TINY, *SPLAT_TINY, *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
+            "--set", "plan.finish_candidates=2", "--set", "plan.finish_skip_mpc=true", "--summary", out2)
+    e = json.loads(out2.read_text())["log"][0]
+    assert e["finish"]["engaged"] and e["predicted_cost"] is None  # no MPC plan this push
+    assert 0 <= e["oracle"]["index"] <= 2 and e["oracle"]["score"] <= e["oracle"]["mpc_score"]
 
 
 def test_finisher_episode(pipeline):

@@ -143,7 +143,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     instead of the GNN; its "checkpoint" id names that model), or
     ``oracle`` (a diagnostic, not a method: the MPC plans as usual, then its chosen push and its K final
     candidates are each tried in the simulator itself and the one with the best true outcome is kept;
-    an upper bound of what the planner's proposals allow with perfect foresight of one push).
+    an upper bound of what the planner's proposals allow with perfect foresight of one push; where
+    the finisher chose without the MPC, ``plan.finish_skip_mpc``, its own candidates instead of the K).
     """
     from workbench.dynamics.analytic import SweepDynamics
     from workbench.dynamics.train import load_checkpoint
@@ -288,6 +289,10 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                     rec.log_push(finish["candidates"], path=f"{PLAN}/finisher/candidates", color=(90, 230, 120, 110))
                 else:
                     rec.clear(f"{PLAN}/finisher/candidates")
+            # the oracle's alternatives to the chosen push: the MPC's K final candidates, or where the
+            # finisher chose without the MPC (plan.finish_skip_mpc) its own candidates
+            alts = (plan.final_actions[:, 0].detach().numpy() if plan is not None
+                    else finish["candidates"] if finish is not None else np.zeros((0, 4)))
             if finish is not None:
                 finish.pop("objects", None)
                 finish.pop("candidates", None)
@@ -295,8 +300,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             oracle = None
             pos_before = scene.particle_states()[0]
             try:
-                if policy == "oracle":  # the MPC's choice first, then its K final candidates
-                    cands = [u] + [clip_push(c, sim) for c in plan.final_actions[:, 0].detach().numpy()]
+                if policy == "oracle":  # the planner's choice first, then its alternatives
+                    cands = [u] + [clip_push(np.asarray(c, dtype=np.float64), sim) for c in alts]
                     k, res, scores = oracle_select(scene, np.asarray(cands), task, tcfg)
                     u = cands[k]
                     oracle = {"index": k, "score": scores[k], "mpc_score": scores[0],
