@@ -626,6 +626,24 @@ def test_retry_rounds_when_no_push_beats_not_pushing(toy_problem):
     assert torch.equal(once.plan(z0, zt, torch.Generator().manual_seed(0)).actions, solved.actions)
 
 
+def test_retry_iters_shortens_only_the_retry_rounds(toy_problem):
+    """retry_iters: the first round keeps num_iters steps, each retry round takes retry_iters (its
+    history padded with NaN below its last row); a first round that succeeds plans exactly as
+    without it."""
+    dyn, z0, zt, _ = toy_problem
+    base = dict(num_samples=4, num_iters=4, landing_weight=0.0, retry_rounds=2)
+    mpc = GradientMPC(dyn, PlanConfig(**base, retry_iters=2), BOUNDS, MAX_LEN, MIN_LEN)
+    stuck = mpc.plan(z0, z0, torch.Generator().manual_seed(0))
+    h = stuck.cost_history
+    assert stuck.timings["rounds"] == 3.0 and h.shape == (5, 12)
+    assert torch.isfinite(h[:, :4]).all() and torch.isfinite(h[:3, 4:]).all() and torch.isnan(h[3:, 4:]).all()
+    assert stuck.cost == pytest.approx(float(h[torch.isfinite(h)].min()), rel=1e-6)
+    assert pushes_feasible(stuck.final_actions, BOUNDS, MAX_LEN, MIN_LEN)
+    full = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
+    assert torch.equal(mpc.plan(z0, zt, torch.Generator().manual_seed(0)).actions,
+                       full.plan(z0, zt, torch.Generator().manual_seed(0)).actions)
+
+
 def test_rebalance_samples_move_surplus_to_the_short_region():
     """init_rebalance: with all material in target disc A (twice its share) and disc B empty, every
     rebalance push starts at A's material and ends on B's target Gaussians, 10 cm away (the

@@ -29,6 +29,9 @@ class PlanConfig:
                              "(such 'least bad' pushes raised the observed cost in 65 % of redistribute and 72 % "
                              "of collect cases). Only for targets of at most retry_max_regions regions. "
                              "Redistribute seeds 0-39: 28/40 vs 24/40 without; 0 = off")
+    retry_iters: int = spec(
+        0, ge=0, help="Adam steps in each retry round (0 = num_iters, as the first round): fewer make the end "
+                      "game's retry rounds cheaper")
     retry_max_regions: int = spec(
         1, ge=0, help="retry rounds run only when the task's target has at most this many regions (0 = always). "
                       "On split (two discs) a push predicted slightly worse than not pushing is usually a "

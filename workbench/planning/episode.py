@@ -264,11 +264,12 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 print(f"         finisher: {out} cube(s) estimated outside the target, {n} "
                       f"finishing push(es) simulated in {finish.get('finish_s', 0.0):.1f} s, chose {pick}", flush=True)
             if rec and plan is not None:
-                hist = np.asarray(plan.cost_history)  # (N+1, K)
+                hist = np.asarray(plan.cost_history)  # (N+1, K); NaN after a shorter retry round's last step
                 for i in range(hist.shape[0]):
                     rec.set_time(iter=iter_base + i)
                     for k in range(hist.shape[1]):
-                        rec.log_scalar(f"plan/candidate_{k:02d}", hist[i, k])
+                        if not np.isnan(hist[i, k]):
+                            rec.log_scalar(f"plan/candidate_{k:02d}", hist[i, k])
                 iter_base += hist.shape[0]
                 rec.set_time(push=step)
                 rec.log_push(plan.final_actions[:, 0].detach().numpy(), path=f"{PLAN}/candidates", color=(180, 180, 180, 90))

@@ -758,28 +758,31 @@ class GradientMPC:
         n = self.cfg.group_threads or cpu_share()
         return max(1, min(n, groups))
 
-    def _optimise(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float):
+    def _optimise(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float,
+                  iters: int | None = None):
         """N projected Adam steps on K sequences u0 (K, T, 4), as ``cfg.candidate_groups`` independent
         batches (side by side on :meth:`group_threads` threads; every candidate's maths is the same,
         and the result does not depend on the threads). Returns the cost history (N + 1, K), each
-        candidate's best cost, the iterate it came from, its sequence, and the last iterates."""
+        candidate's best cost, the iterate it came from, its sequence, and the last iterates.
+        ``iters`` overrides ``cfg.num_iters`` (N) for this optimisation."""
         chunks = [ch for ch in torch.tensor_split(u0, self.num_batches(len(u0))) if len(ch)]
         if len(chunks) <= 1:
-            return self._optimise_batch(z0, u0, d_target, cost_now)
+            return self._optimise_batch(z0, u0, d_target, cost_now, iters)
         n_threads = self.group_threads(len(chunks))
         if n_threads == 1:
-            parts = [self._optimise_batch(z0, ch, d_target, cost_now) for ch in chunks]
+            parts = [self._optimise_batch(z0, ch, d_target, cost_now, iters) for ch in chunks]
         else:
             # torch releases the GIL inside its kernels and runs each thread's backward on that thread
             with ThreadPoolExecutor(n_threads, thread_name_prefix="plan") as ex:
-                parts = list(ex.map(lambda ch: self._optimise_batch(z0, ch, d_target, cost_now), chunks))
+                parts = list(ex.map(lambda ch: self._optimise_batch(z0, ch, d_target, cost_now, iters), chunks))
         hist, best_cost, best_iter, best_u, u = zip(*parts)
         return torch.cat(hist, 1), torch.cat(best_cost), torch.cat(best_iter), torch.cat(best_u), torch.cat(u)
 
-    def _optimise_batch(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float):
-        """:meth:`_optimise` on one batch: N projected Adam steps on all of u0 (K', T, 4) together."""
+    def _optimise_batch(self, z0: Gaussians, u0: torch.Tensor, d_target: torch.Tensor, cost_now: float,
+                        iters: int | None = None):
+        """:meth:`_optimise` on one batch: N (or ``iters``) projected Adam steps on all of u0 (K', T, 4) together."""
         c = self.cfg
-        K, N = u0.shape[0], c.num_iters
+        K, N = u0.shape[0], (c.num_iters if iters is None else iters)
         u = u0.clone().requires_grad_(True)
         opt = torch.optim.Adam([u], lr=c.lr)
         zK = z0.repeat(K)
@@ -836,7 +839,8 @@ class GradientMPC:
                 kinds[-1] = "warm"
             u0 = self.project(u0)
             t1 = time.perf_counter()
-            hist, best_cost, best_iter, best_u, u = self._optimise(z0, u0, d_target, cost_now)
+            iters = c.retry_iters if r > 0 and c.retry_iters > 0 else None
+            hist, best_cost, best_iter, best_u, u = self._optimise(z0, u0, d_target, cost_now, iters)
             rounds.append((u0, kinds, hist, best_cost, best_iter, best_u, u))
             init_s, opt_s = init_s + t1 - t0, opt_s + time.perf_counter() - t1
             if float(best_cost.min()) < cost_now:  # a push predicted better than not pushing
@@ -844,7 +848,8 @@ class GradientMPC:
         u0s, kind_lists, hists, best_costs, best_iters, best_us, finals = zip(*rounds)
         u0, u, best_u = torch.cat(u0s), torch.cat(finals), torch.cat(best_us)
         kinds = [k for ks in kind_lists for k in ks]
-        hist = torch.cat(hists, 1)
+        rows = max(h.shape[0] for h in hists)  # retry rounds of fewer steps (retry_iters): NaN after their last
+        hist = torch.cat([torch.cat([h, h.new_full((rows - h.shape[0], h.shape[1]), float("nan"))]) for h in hists], 1)
         best_cost, best_iter = torch.cat(best_costs), torch.cat(best_iters)
         k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
         actions, cost = best_u[k].detach().clone(), float(best_cost[k])
