@@ -31,7 +31,8 @@ class PlanConfig:
                              "Redistribute seeds 0-39: 28/40 vs 24/40 without; 0 = off")
     retry_iters: int = spec(
         0, ge=0, help="Adam steps in each retry round (0 = num_iters, as the first round): fewer make the end "
-                      "game's retry rounds cheaper")
+                      "game's retry rounds cheaper. Redistribute seeds 0-49 at 5: 36/50 vs 41/50 and 37/50 for the "
+                      "default's two draws, median replanning only 4 % lower (most pushes take one round)")
     retry_max_regions: int = spec(
         1, ge=0, help="retry rounds run only when the task's target has at most this many regions (0 = always). "
                       "On split (two discs) a push predicted slightly worse than not pushing is usually a "

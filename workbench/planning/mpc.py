@@ -130,7 +130,8 @@ class PlanResult:
     actions: torch.Tensor  # (T, 4) the chosen sequence
     cost: float  # its predicted cost c(Z_T, Z_target)
     cost_now: float  # c(Z_0, Z_target): the cost of not pushing at all
-    cost_history: torch.Tensor  # (N + 1, K): row i = cost of every candidate before step i (row N: final)
+    cost_history: torch.Tensor  # (N + 1, K): row i = cost of every candidate before step i (row N: final;
+    # a retry round of retry_iters < N steps is NaN below its row retry_iters)
     initial_actions: torch.Tensor  # (K, T, 4) after projection
     final_actions: torch.Tensor  # (K, T, 4) the last iterate of every candidate
     best_index: int  # candidate k of the chosen sequence
@@ -849,7 +850,7 @@ class GradientMPC:
         u0, u, best_u = torch.cat(u0s), torch.cat(finals), torch.cat(best_us)
         kinds = [k for ks in kind_lists for k in ks]
         rows = max(h.shape[0] for h in hists)  # retry rounds of fewer steps (retry_iters): NaN after their last
-        hist = torch.cat([torch.cat([h, h.new_full((rows - h.shape[0], h.shape[1]), float("nan"))]) for h in hists], 1)
+        hist = torch.cat([torch.nn.functional.pad(h, (0, 0, 0, rows - h.shape[0]), value=float("nan")) for h in hists], 1)
         best_cost, best_iter = torch.cat(best_costs), torch.cat(best_iters)
         k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
         actions, cost = best_u[k].detach().clone(), float(best_cost[k])
