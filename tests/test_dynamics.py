@@ -180,6 +180,59 @@ def test_batched_forward_equals_single_forwards():
         m(Gaussians.collate(scenes), us[:2])
 
 
+def _scatter_mean_forward(m: GaussianDynamics, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
+    """Reference of the model's message passing written edge by edge (scatter-mean over the edge
+    list), as the model computed it before the dense neighbour table: the predicted means."""
+    from workbench.dynamics.graph import radius_graph
+
+    cfg = m.cfg
+    batch = z.batch_vector()
+    pf, gate = m.push_features(z.means, u.index_select(0, batch))
+    q = m.enc_norm(m.encoder(torch.cat([m.node_features(z), pf], -1)))
+    src, dst = radius_graph(z.means, z.batch, cfg.radius, cfg.max_neighbors)
+    rel = (z.means[src] - z.means[dst]) / cfg.radius
+    ef = m.msg_edge(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1))
+    n, mh = len(z), cfg.message_hidden
+    deg = torch.zeros(n).index_add_(0, dst, torch.ones(len(dst))).clamp_min(1.0)[:, None]
+    for s in range(cfg.message_passing_steps):
+        msg = torch.nn.functional.silu(m.msg_node[s](q)[src] + ef[:, s * mh:(s + 1) * mh])
+        agg = torch.zeros(n, mh).index_add_(0, dst, msg) / deg
+        q = m.norms[s](q + m.update[s](torch.cat([q, agg], -1)))
+    out = m.decoder(q) + m.skip(pf)
+    return z.means + out[:, :3] * (cfg.delta_scale * gate[:, None])
+
+
+def test_dense_neighbour_table_matches_edge_by_edge_message_passing():
+    """The forward's dense (n, k) neighbour table (empty slots for nodes of fewer neighbours,
+    isolated nodes, several scenes) gives the edge-by-edge scatter-mean's result; the graph with
+    the precomputed edge messages (the planner's, frozen weights) gives the plain forward's result
+    and gradient bit for bit."""
+    gen = torch.Generator().manual_seed(21)
+    scenes = [random_scene(70, gen), random_scene(40, gen, size=torch.tensor([0.2, 0.2, 0.02])),
+              random_scene(3, gen, lo=torch.tensor([0.3, 0.1, 0.0]), size=torch.tensor([0.1, 0.1, 0.01]))]
+    z = Gaussians.collate(scenes)
+    us = torch.stack([THROUGH, torch.tensor([0.55, 0.05, 0.47, -0.02]), torch.tensor([0.28, 0.12, 0.36, 0.16])])
+    m = model(seed=3)
+    g = m.edges(z)
+    deg = torch.bincount(g.dst, minlength=len(z))
+    assert deg.max() == g.nbr.shape[1] and (deg < deg.max()).any() and (deg == 0).any()  # empty slots, isolated nodes
+    with torch.no_grad():
+        assert torch.allclose(m(z, us).means, _scatter_mean_forward(m, z, us), atol=1e-6)
+    for p in m.parameters():
+        p.requires_grad_(False)
+    prepared = m.edges(z, messages=True)
+    assert prepared.edge_messages is not None and g.edge_messages is None
+    results = []
+    for edges in (None, g, prepared):
+        u = us.clone().requires_grad_(True)
+        out = m(z, u, edges=edges)
+        (grad,) = torch.autograd.grad((out.means * torch.linspace(-1, 1, 3)).sum() + out.quats[:, 1].sum(), u)
+        results.append((out.means, out.quats, grad))
+    for other in results[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(results[0], other))
+    assert results[0][2].abs().sum() > 0
+
+
 def test_gradient_reaches_every_candidate_push():
     gen = torch.Generator().manual_seed(9)
     z = random_scene(80, gen)

@@ -84,8 +84,9 @@ def test_grid_query_points_cover_the_workspace():
     assert torch.allclose(f.points, P, atol=1e-7)
 
 
+@pytest.mark.parametrize("heights", [(0.002, 0.005, 0.009), (0.005,)], ids=["3-heights", "1-height"])
 @pytest.mark.parametrize("min_scale", [0.0, 0.003])
-def test_density_matches_brute_force(min_scale):
+def test_density_matches_brute_force(min_scale, heights):
     g = with_anisotropic(pile(40, radius=0.02, seed=1, dtype=torch.float64))
     gen = torch.Generator().manual_seed(2)
     pts = torch.rand(3000, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.08, 0.08, 0.012]) \
@@ -94,19 +95,20 @@ def test_density_matches_brute_force(min_scale):
     # huge cut-off: the sparse evaluators must reproduce the exact field
     exact = DensityField(pts, min_scale=min_scale, cutoff_sigmas=12.0, cell=0.007)(g)
     assert torch.allclose(exact, dense, rtol=1e-9, atol=1e-12)
-    grid = GridDensityField.over((0.46, 0.54, -0.04, 0.04), 0.002, (0.002, 0.005, 0.009), min_scale=min_scale,
-                                 cutoff_sigmas=12.0)
+    grid = GridDensityField.over((0.46, 0.54, -0.04, 0.04), 0.002, heights, min_scale=min_scale,
+                                 cutoff_sigmas=12.0)  # one height: the planner's one-height kernel
     dense_g = density_dense(g, grid.points64, min_scale=min_scale)
     assert torch.allclose(grid(g), dense_g, rtol=1e-9, atol=1e-12)
     # the anisotropic Gaussian matters: it changes the field by much more than the tolerance
     assert (density_dense(g.index(torch.arange(40)), pts, min_scale) - dense).abs().max() > 0.1
 
 
-def test_batched_scenes_match_single_scenes():
+@pytest.mark.parametrize("heights", [(0.003, 0.007), (0.005,)], ids=["2-heights", "1-height"])
+def test_batched_scenes_match_single_scenes(heights):
     scenes = [pile(30, seed=3, dtype=torch.float64), with_anisotropic(pile(25, seed=4, dtype=torch.float64)),
               pile(10, centre=(0.6, 0.1), seed=5, dtype=torch.float64)]
     batch = Gaussians.collate(scenes)
-    grid = GridDensityField.over(BOUNDS, 0.006, (0.003, 0.007))
+    grid = GridDensityField.over(BOUNDS, 0.006, heights)
     hashed = DensityField(grid.points64)
     out_g, out_h = grid(batch), hashed(batch)
     assert out_g.shape == (3, grid.M)
@@ -178,9 +180,10 @@ def test_cost_gradient_matches_finite_differences():
     assert torch.allclose(an, fd, rtol=1e-4, atol=1e-4 * float(fd.abs().max()))
 
 
-def test_gradcheck_all_gaussian_parameters():
+@pytest.mark.parametrize("heights", [(0.003, 0.007), (0.005,)], ids=["2-heights", "1-height"])
+def test_gradcheck_all_gaussian_parameters(heights):
     g = with_anisotropic(pile(10, radius=0.01, seed=12, dtype=torch.float64))
-    grid = GridDensityField.over((0.48, 0.52, -0.02, 0.02), 0.004, (0.003, 0.007), min_scale=0.002, cutoff_sigmas=3.0)
+    grid = GridDensityField.over((0.48, 0.52, -0.02, 0.02), 0.004, heights, min_scale=0.002, cutoff_sigmas=3.0)
     hashed = DensityField(grid.points64, min_scale=0.002, cutoff_sigmas=3.0)
     for f in (grid, hashed):
         proj = torch.randn(f.M, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
@@ -192,11 +195,12 @@ def test_gradcheck_all_gaussian_parameters():
         assert torch.autograd.gradcheck(fn, args, eps=1e-7, atol=1e-5, rtol=1e-3)
 
 
-def test_material_query_points_and_near_grid():
+@pytest.mark.parametrize("heights", [(0.003, 0.007), (0.005,)], ids=["2-heights", "1-height"])
+def test_material_query_points_and_near_grid(heights):
     g = pile(50, seed=13)
     t = pile(50, centre=(0.6, 0.1), seed=14)
-    P = material_query_points([g, t], BOUNDS, 0.0075, radius=0.03)
-    full = GridDensityField.over(BOUNDS, 0.0075, (0.003, 0.007))
+    P = material_query_points([g, t], BOUNDS, 0.0075, heights, radius=0.03)
+    full = GridDensityField.over(BOUNDS, 0.0075, heights)
     near = full.near([g, t], radius=0.03)
     assert near.M == P.shape[0] and 0 < near.M < full.M
     assert torch.allclose(near.points, P, atol=1e-7)

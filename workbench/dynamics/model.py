@@ -40,7 +40,10 @@ Network: f_enc (MLP) -> Gamma rounds of mean-aggregation message passing
 q_i <- LN(q_i + f_msg([q_i, mean_{j in N(i)} m(q_j, g_j - g_i)])), with a one-hidden-layer
 message m(q_j, e_ij) = SiLU(A q_j + C e_ij) of width ``message_hidden`` (its output layer is folded
 into f_msg: mean and a linear map commute), so per edge there is only a gather, an add and an
-activation -> f_dec (MLP) plus a linear skip from the push features -> (dg, da) per node.
+activation. The messages sit in a dense (n, k) table of neighbour slots (k = the largest degree,
+empty slots give exactly 0), so the mean is a sum over slots instead of a scatter over edges; the
+planner also precomputes the edge part C e_ij once per plan (:meth:`GaussianDynamics.edges` with
+``messages``) -> f_dec (MLP) plus a linear skip from the push features -> (dg, da) per node.
 Delta g = k_i * delta_scale * dg (metres; the network predicts in cm-ish units);
 Delta r = normalise(1, k_i * rot_scale * da / 2), a unit quaternion near identity (first-order
 exponential map of the axis-angle vector). g' = g + Delta g, r' = normalise(Delta r * r);
@@ -48,6 +51,8 @@ colour, opacity and scale are carried over.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -61,6 +66,28 @@ PUSH_DIM = 16  # start 2, end 2, dir 2, length 1, along/across/along-L 3, inside
 EDGE_DIM = 4
 SCALE_REF = 0.005  # metres; log-scale features are log(s / SCALE_REF)
 SOFT_STEP = 0.003  # metres; softness of the sweep's start edge and side edges
+
+
+_EMPTY_SLOT = -1.0e4  # the message input A q of an empty neighbour slot: SiLU of it is exactly 0
+
+
+class EdgeGraph(NamedTuple):
+    """A radius graph of Gaussians for :class:`GaussianDynamics` (see :meth:`GaussianDynamics.edges`).
+
+    Edges (PyTorch Geometric convention: ``src`` the neighbour j, ``dst`` the target i), grouped by
+    target; ``feats`` (E, EDGE_DIM) their features; ``nbr`` (n, k) the source of each target's
+    neighbour slot (k = the largest degree; n in empty slots), ``eid`` (n, k) the edge in each slot
+    (E in empty ones), ``inv_deg`` (n, 1) 1 / degree (1 for isolated nodes); ``edge_messages`` the precomputed
+    edge part of the messages, :meth:`GaussianDynamics.edge_messages` (frozen weights only), or None.
+    """
+
+    src: torch.Tensor
+    dst: torch.Tensor
+    feats: torch.Tensor
+    nbr: torch.Tensor
+    eid: torch.Tensor
+    inv_deg: torch.Tensor
+    edge_messages: torch.Tensor | None
 
 
 def _mlp(i: int, h: int, o: int) -> nn.Sequential:
@@ -143,20 +170,44 @@ class GaussianDynamics(nn.Module):
         return torch.cat([z.colors, z.opacities[:, None], rot, logs], -1)
 
     # ------------------------------------------------------------------ forward
-    def edges(self, z: Gaussians) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The radius graph of z and its edge features: (src (E,), dst (E,), (E, EDGE_DIM)). They
-        depend on z's means only, so a caller that steps the same state under many pushes (the
-        planner's K candidates over N iterations) can build them once and pass them to
-        :meth:`forward`."""
+    def edges(self, z: Gaussians, messages: bool = False) -> EdgeGraph:
+        """The radius graph of z with its edge features and neighbour table (:class:`EdgeGraph`).
+        It depends on z's means only, so a caller that steps the same state under many pushes (the
+        planner's K candidates over N iterations) can build it once and pass it to :meth:`forward`.
+        ``messages``: also store the edge part of every round's messages, C e_ij -- fixed by the
+        weights, so only for a caller that keeps them frozen while it uses the graph (the planner)."""
         cfg = self.cfg
         edges = radius_graph(z.means, z.batch, cfg.radius, cfg.max_neighbors)
         src, dst = edges[0], edges[1]
         # index_select (backward: index_add) is much faster on CPU than tensor[idx] (index_put).
         rel = (z.means.index_select(0, src) - z.means.index_select(0, dst)) / cfg.radius
-        return src, dst, torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+        feats = torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+        n = len(z)
+        deg = torch.bincount(dst, minlength=n)
+        k = int(deg.max()) if len(dst) else 0
+        order = torch.argsort(dst, stable=True)  # radius_graph lists each target's edges together already
+        src, dst, feats = src[order], dst[order], feats[order]
+        slot = torch.arange(len(dst), device=dst.device) - (torch.cumsum(deg, 0) - deg)[dst]
+        nbr = torch.full((n, k), n, dtype=torch.long, device=dst.device)
+        nbr[dst, slot] = src
+        eid = torch.full((n, k), len(dst), dtype=torch.long, device=dst.device)
+        eid[dst, slot] = torch.arange(len(dst), device=dst.device)
+        inv_deg = (1.0 / deg.clamp_min(1).to(z.dtype))[:, None]
+        g = EdgeGraph(src, dst, feats, nbr, eid, inv_deg, None)
+        if messages and cfg.message_passing_steps > 0:
+            with torch.no_grad():
+                g = g._replace(edge_messages=self.edge_messages(g))
+        return g
+
+    def edge_messages(self, g: EdgeGraph) -> torch.Tensor:
+        """(n, k, steps * message_hidden): C e_ij of every round (round s in columns s * m ..
+        (s + 1) * m) at each target's neighbour slots (0 in empty slots)."""
+        n, k = g.nbr.shape
+        f = torch.cat([g.feats, g.feats.new_zeros(1, EDGE_DIM)]).index_select(0, g.eid.reshape(-1))
+        return self.msg_edge(f).view(n, k, -1)  # empty slots: features 0, no bias -> 0
 
     def forward(self, z: Gaussians, u: torch.Tensor,
-                edges: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> Gaussians:
+                edges: EdgeGraph | None = None) -> Gaussians:
         """One step. ``u`` is (num_scenes, 4) (or (4,) for a single scene); returns Z_{t+1}.
         ``edges``: :meth:`edges` of this very z, if already built."""
         cfg = self.cfg
@@ -175,17 +226,19 @@ class GaussianDynamics(nn.Module):
         q = self.enc_norm(self.encoder(x))
 
         if cfg.message_passing_steps > 0:
-            src, dst, feats = self.edges(z) if edges is None else edges
-            ef = self.msg_edge(feats)  # (E, m * steps)
-            deg = torch.zeros(n, dtype=q.dtype, device=q.device).index_add_(
-                0, dst, torch.ones_like(dst, dtype=q.dtype))
-            inv_deg = (1.0 / deg.clamp_min(1.0))[:, None]
-            m = cfg.message_hidden
-            for g in range(cfg.message_passing_steps):
-                pre = self.msg_node[g](q).index_select(0, src) + ef[:, g * m:(g + 1) * m]
-                msg = torch.nn.functional.silu(pre)
-                agg = q.new_zeros(n, m).index_add_(0, dst, msg) * inv_deg
-                q = self.norms[g](q + self.update[g](torch.cat([q, agg], -1)))
+            g = self.edges(z) if edges is None else edges
+            em = g.edge_messages if g.edge_messages is not None else self.edge_messages(g)
+            k, m = g.nbr.shape[1], cfg.message_hidden
+            nbr = g.nbr.reshape(-1)
+            empty = q.new_full((1, m), _EMPTY_SLOT)
+            for s in range(cfg.message_passing_steps):
+                # mean over each target's neighbour slots of SiLU(A q_j + C e_ij): a dense (n, k, m)
+                # block (a sum over k) instead of a scatter over the edges; an empty slot reads the
+                # extra row n, whose large negative A q makes its SiLU exactly 0
+                a = torch.cat([self.msg_node[s](q), empty])
+                pre = a.index_select(0, nbr).view(n, k, m) + em[..., s * m:(s + 1) * m]
+                agg = torch.nn.functional.silu(pre).sum(1) * g.inv_deg
+                q = self.norms[s](q + self.update[s](torch.cat([q, agg], -1)))
 
         out = self.decoder(q) + self.skip(pf)
         dg = out[:, 0:3] * (cfg.delta_scale * gate[:, None])

@@ -309,6 +309,60 @@ class _BoxKernel(torch.autograd.Function):
         return g_mu, g_prec, g_o, None, None, None, None, None, None, None
 
 
+class _FlatBoxKernel(torch.autograd.Function):
+    """:class:`_BoxKernel` for a grid of one height z (every field of the default planner), with no
+    mask. ax (n, Bx), ay (n, By), z a 0-d tensor, idx (n, Bx, By). With one height the exponent is
+    A_a + B_b + C dx_a dy_b per box point, so the forward builds it as one batched rank-3 product
+    and the backward's reductions over the box are batched products too: about half the passes
+    over the box of the general kernel (same values up to float rounding)."""
+
+    @staticmethod
+    def forward(ctx, mu, prec, opac, ax, ay, z, idx, out_size, floor):
+        pxx, pyy, pzz, pxy, pxz, pyz = (c[:, None] for c in prec.unbind(1))
+        dx = ax - mu[:, 0:1]  # (n, Bx)
+        dy = ay - mu[:, 1:2]  # (n, By)
+        dz = z - mu[:, 2:3]  # (n, 1)
+        a = -0.5 * (dx * (pxx * dx + 2.0 * pxz * dz) + pzz * dz * dz)  # (n, Bx)
+        b = -0.5 * (dy * (pyy * dy + 2.0 * pyz * dz))  # (n, By)
+        one_x, one_y = torch.ones_like(dx), torch.ones_like(dy)
+        left = torch.stack([a, one_x, -pxy * dx], 2)  # (n, Bx, 3)
+        right = torch.stack([one_y, b, dy], 1)  # (n, 3, By)
+        e = torch.bmm(left, right).exp_()  # exp(-m^2 / 2), (n, Bx, By)
+        w = (e - floor).clamp_min_(0.0)
+        val = w * opac[:, None, None]
+        out = torch.zeros(out_size + 1, dtype=mu.dtype, device=mu.device)
+        out.index_add_(0, idx.reshape(-1), val.reshape(-1))
+        ctx.save_for_backward(prec, opac, dx, dy, dz, e, w, idx)
+        return out[:out_size]
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        prec, opac, dx, dy, dz, e, w, idx = ctx.saved_tensors
+        n, bx, by = w.shape
+        gpad = torch.cat([grad_out, grad_out.new_zeros(1)])
+        G = gpad.index_select(0, idx.reshape(-1)).view(n, bx, by)
+        g_o = torch.bmm(G.view(n, 1, -1), w.view(n, -1, 1)).view(n)
+        Ge = (G * e).masked_fill_(w <= 0, 0.0)  # d / d m2 = -opac / 2 * Ge
+        r = torch.bmm(Ge, torch.stack([torch.ones_like(dy), dy], 2))  # (n, Bx, 2): sum_b Ge, sum_b Ge dy
+        Sa, Sady = r[..., 0], r[..., 1]
+        Sb = torch.bmm(torch.ones_like(dx)[:, None, :], Ge).squeeze(1)  # (n, By): sum_a Ge
+        k = -0.5 * opac
+        S0 = Sa.sum(1)
+        Sx, Sxx = (Sa * dx).sum(1), (Sa * dx * dx).sum(1)
+        Sy, Syy = (Sb * dy).sum(1), (Sb * dy * dy).sum(1)
+        Sxy = (Sady * dx).sum(1)
+        dz1 = dz[:, 0]
+        g_prec = torch.stack([Sxx, Syy, dz1 * dz1 * S0, 2.0 * Sxy, 2.0 * dz1 * Sx, 2.0 * dz1 * Sy], 1) * k[:, None]
+        Sz = dz1 * S0
+        pxx, pyy, pzz, pxy, pxz, pyz = prec.unbind(1)
+        g_mu = torch.stack([
+            pxx * Sx + pxy * Sy + pxz * Sz,
+            pyy * Sy + pxy * Sx + pyz * Sz,
+            pxz * Sx + pyz * Sy + pzz * Sz,
+        ], 1) * (-2.0 * k)[:, None]
+        return g_mu, g_prec, g_o, None, None, None, None, None, None
+
+
 # box sizes (grid columns per axis) are rounded up to one of these levels; Gaussians of one level
 # are evaluated together, so one very large Gaussian does not inflate everyone's box
 _BOX_LEVELS = (2, 3, 4, 6, 8, 11, 16, 23, 32, 45, 64, 91, 128, 181, 256, 362, 512, 724, 1024, 1448, 2048)
@@ -454,15 +508,31 @@ class GridDensityField:
             iy = iy0[sel, None] + torch.arange(by, device=dev)  # (n, by)
             ax = (x0 + ix.to(torch.float64) * self.hx).to(dt)
             ay = (y0 + iy.to(torch.float64) * self.hy).to(dt)
-            valid = ((ix < self.nx)[:, :, None] & (iy < self.ny)[:, None, :])[..., None]  # (n, bx, by, 1)
-            idx = ((ix.clamp_max(self.nx - 1) * self.ny)[:, :, None] + iy.clamp_max(self.ny - 1)[:, None, :])
-            idx = idx[..., None] * self.nz + hz  # (n, bx, by, H) grid index
-            if col_map is not None:
-                idx = col_map[idx]
-                valid = valid & (idx >= 0)
-            if g.batch is not None:
-                idx = idx + (g.batch[sel] * self.M)[:, None, None, None]
-            idx = torch.where(valid, idx, torch.full_like(idx, S * self.M))
+            flat = self.nz == 1 and self.cutoff_radius == 0  # the one-height kernel
+            over = bool((ix[:, -1] >= self.nx).any() or (iy[:, -1] >= self.ny).any())  # boxes cut at the grid's edge
+            dummy = S * self.M  # the output slot of box points off the grid
+            if col_map is None:  # the flat index ((ix * ny + iy) * nz + h) + scene * M, in broadcast adds
+                row = ix * (self.ny * self.nz)
+                if g.batch is not None:
+                    row = row + (g.batch[sel] * self.M)[:, None]
+                col = iy * self.nz
+                if over:  # off the grid: at least the dummy slot, then clamped to it
+                    row = torch.where(ix < self.nx, row, dummy)
+                    col = torch.where(iy < self.ny, col, dummy)
+                idx = row[:, :, None] + col[:, None, :]  # (n, bx, by)
+                if not flat:
+                    idx = idx[..., None] + hz  # (n, bx, by, H)
+                if over:
+                    idx.clamp_max_(dummy)
+            else:
+                idx = (ix.clamp_max(self.nx - 1) * self.ny)[:, :, None] + iy.clamp_max(self.ny - 1)[:, None, :]
+                idx = col_map[idx[..., None] * self.nz + hz]  # -1 off the kept columns
+                valid = ((ix < self.nx)[:, :, None] & (iy < self.ny)[:, None, :])[..., None] & (idx >= 0)
+                if g.batch is not None:
+                    idx = idx + (g.batch[sel] * self.M)[:, None, None, None]
+                idx = torch.where(valid, idx, torch.full_like(idx, dummy))
+                if flat:
+                    idx = idx[..., 0]
             mask = None
             if self.cutoff_radius > 0:
                 sm2 = g.scales.detach()[sel].max(1).values ** 2 + self.min_scale**2
@@ -477,7 +547,10 @@ class GridDensityField:
             means = g.means if one else g.means.index_select(0, sel)
             pr = prec if one else prec.index_select(0, sel)
             op = g.opacities if one else g.opacities.index_select(0, sel)
-            out = out + _BoxKernel.apply(means, pr, op, ax, ay, zs, idx, S * self.M, floor, mask)
+            if flat:
+                out = out + _FlatBoxKernel.apply(means, pr, op, ax, ay, zs[0], idx, S * self.M, floor)
+            else:
+                out = out + _BoxKernel.apply(means, pr, op, ax, ay, zs, idx, S * self.M, floor, mask)
         return out.view(S, self.M)
 
 

@@ -740,14 +740,15 @@ class GradientMPC:
             return self._plan(z0, z_target, generator, warm_start)
 
     def _first_step_edges(self, zK: Gaussians):
-        """The graph and edge features of the K copies of Z_0, built once per optimisation when the
-        dynamics can take them (``edges`` method, e.g. :class:`GaussianDynamics`): every first step
+        """The graph, edge features and edge part of the messages of the K copies of Z_0, built once
+        per optimisation when the dynamics can take them (``edges`` method, e.g.
+        :class:`GaussianDynamics`; the weights are frozen while the planner runs): every first step
         of every iterate starts from the same Z_0. None otherwise."""
         build = getattr(self.dynamics, "edges", None)
         if build is None or getattr(getattr(self.dynamics, "cfg", None), "message_passing_steps", 1) == 0:
             return None
         with torch.no_grad():
-            return build(zK)
+            return build(zK, messages=True)
 
     def num_batches(self, k: int) -> int:
         """How many batches ``k`` candidates are optimised in: ``cfg.candidate_groups``, at most one per candidate."""
