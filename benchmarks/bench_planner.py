@@ -32,6 +32,25 @@ from workbench.sim.scene import Scene
 from workbench.sim.tasks import make_task
 
 
+def episode_states(task_name: str, seeds: list[int]):
+    """[(seed, Z_0, Z_target)] of each seed's task, fitted exactly as ``workbench episode`` fits
+    them, and the task's number of target regions (the same for every seed of a task)."""
+    states, n_regions = [], 1
+    for seed in seeds:
+        recipe = load_recipe(overrides=[f"task.name={task_name}", f"task.seed={seed}"])
+        with Scene(recipe.sim, recipe.cameras) as scene:
+            task = make_task(scene, recipe.task, seed)
+            bg = scene.render_background()
+            zt, _ = fit_frame(task.target_obs.rgb, task.target_obs.depth, scene.cameras, recipe.splat,
+                              recipe.sim.workspace, background=(bg.rgb, bg.depth))
+            obs = scene.render()
+            z0, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, recipe.splat, recipe.sim.workspace,
+                              background=(bg.rgb, bg.depth))
+        states.append((seed, z0, zt))
+        n_regions = len(task.regions)
+    return states, n_regions
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="split")
@@ -47,19 +66,7 @@ def main() -> None:
     variants = [("default", [])] + [(s, s.split(",")) for s in sets]
     model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
     model.eval()
-    states = []
-    for seed in args.seeds:
-        recipe = load_recipe(overrides=[f"task.name={args.task}", f"task.seed={seed}"])
-        with Scene(recipe.sim, recipe.cameras) as scene:
-            task = make_task(scene, recipe.task, seed)
-            bg = scene.render_background()
-            zt, _ = fit_frame(task.target_obs.rgb, task.target_obs.depth, scene.cameras, recipe.splat,
-                              recipe.sim.workspace, background=(bg.rgb, bg.depth))
-            obs = scene.render()
-            z0, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, recipe.splat, recipe.sim.workspace,
-                              background=(bg.rgb, bg.depth))
-        states.append((seed, z0, zt))
-        n_regions = len(task.regions)  # the same for every seed of a task
+    states, n_regions = episode_states(args.task, args.seeds)
     planners = []
     for name, ov in variants:
         r = load_recipe(overrides=[f"task.name={args.task}", *ov])

@@ -195,6 +195,26 @@ def test_gradcheck_all_gaussian_parameters(heights):
         assert torch.autograd.gradcheck(fn, args, eps=1e-7, atol=1e-5, rtol=1e-3)
 
 
+def test_one_height_kernel_equals_the_general_kernel():
+    """On a one-height grid the planner's _FlatBoxKernel gives the general _BoxKernel's field and
+    gradients (all Gaussian parameters; several scenes; boxes cut at the grid's edge)."""
+    scenes = [with_anisotropic(pile(30, centre=(0.36, -0.14), seed=15, dtype=torch.float64)),
+              pile(20, seed=16, dtype=torch.float64)]
+    g = Gaussians.collate(scenes)
+    grid = GridDensityField.over(BOUNDS, 0.006, (0.005,), min_scale=0.004, cutoff_sigmas=3.0)
+    proj = torch.randn(2, grid.M, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    out = []
+    for flat in (True, False):
+        grid.one_height_kernel = flat
+        args = [t.clone().requires_grad_(True) for t in (g.means, g.quats, g.scales, g.opacities)]
+        d = grid(Gaussians(*args, g.colors, batch=g.batch, num_scenes=2))
+        (d * proj).sum().backward()
+        out.append([d.detach()] + [a.grad for a in args])
+    for a, b in zip(*out):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12 * float(b.abs().max()))
+    assert out[0][0].abs().sum() > 0
+
+
 @pytest.mark.parametrize("heights", [(0.003, 0.007), (0.005,)], ids=["2-heights", "1-height"])
 def test_material_query_points_and_near_grid(heights):
     g = pile(50, seed=13)

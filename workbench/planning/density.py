@@ -413,6 +413,7 @@ class GridDensityField:
         self.points = pts.to(torch.float32)
         self.M = pts.shape[0]
         self._cache: dict = {}
+        self.one_height_kernel = True  # use _FlatBoxKernel on one-height grids (False: the general kernel, for benchmarks)
 
     @staticmethod
     def over(bounds: Bounds, spacing: float, heights=(0.003, 0.007), margin: float = 0.0, **kw) -> "GridDensityField":
@@ -508,7 +509,7 @@ class GridDensityField:
             iy = iy0[sel, None] + torch.arange(by, device=dev)  # (n, by)
             ax = (x0 + ix.to(torch.float64) * self.hx).to(dt)
             ay = (y0 + iy.to(torch.float64) * self.hy).to(dt)
-            flat = self.nz == 1 and self.cutoff_radius == 0  # the one-height kernel
+            flat = self.one_height_kernel and self.nz == 1 and self.cutoff_radius == 0
             over = bool((ix[:, -1] >= self.nx).any() or (iy[:, -1] >= self.ny).any())  # boxes cut at the grid's edge
             dummy = S * self.M  # the output slot of box points off the grid
             if col_map is None:  # the flat index ((ix * ny + iy) * nz + h) + scene * M, in broadcast adds
