@@ -41,7 +41,8 @@ q_i <- LN(q_i + f_msg([q_i, mean_{j in N(i)} m(q_j, g_j - g_i)])), with a one-hi
 message m(q_j, e_ij) = SiLU(A q_j + C e_ij) of width ``message_hidden`` (its output layer is folded
 into f_msg: mean and a linear map commute), so per edge there is only a gather, an add and an
 activation. The messages sit in a dense (n, k) table of neighbour slots (k = the largest degree,
-empty slots give exactly 0), so the mean is a sum over slots instead of a scatter over edges; the
+empty slots give exactly 0), so the mean is a sum over slots instead of a scatter over edges, computed
+in cache-sized chunks of nodes whose backward recomputes the block (:class:`_MeanMessages`); the
 planner also precomputes the edge part C e_ij once per plan (:meth:`GaussianDynamics.edges` with
 ``messages``) -> f_dec (MLP) plus a linear skip from the push features -> (dg, da) per node.
 Delta g = k_i * delta_scale * dg (metres; the network predicts in cm-ish units);
@@ -78,7 +79,7 @@ class EdgeGraph(NamedTuple):
     target; ``feats`` (E, EDGE_DIM) their features; ``nbr`` (n, k) the source of each target's
     neighbour slot (k = the largest degree; n in empty slots), ``eid`` (n, k) the edge in each slot
     (E in empty ones), ``inv_deg`` (n, 1) 1 / degree (1 for isolated nodes); ``edge_messages`` the precomputed
-    edge part of the messages, :meth:`GaussianDynamics.edge_messages` (frozen weights only), or None.
+    edge part of each round's messages, :meth:`GaussianDynamics.edge_messages` (frozen weights only), or None.
     """
 
     src: torch.Tensor
@@ -87,7 +88,58 @@ class EdgeGraph(NamedTuple):
     nbr: torch.Tensor
     eid: torch.Tensor
     inv_deg: torch.Tensor
-    edge_messages: torch.Tensor | None
+    edge_messages: tuple[torch.Tensor, ...] | None
+
+
+_CHUNK_BYTES = 256 * 1024  # the (nodes, k, m) block of messages one chunk of _MeanMessages works on
+
+
+class _MeanMessages(torch.autograd.Function):
+    """agg_i = inv_deg_i * sum over slots s of SiLU(a[nbr[i, s]] + ef[i, s]): a (n + 1, m) (row n: the
+    empty slots' input), ef (n, k, m), nbr (n, k), inv_deg (n, 1) -> (n, m).
+
+    The same arithmetic as ``silu(a[nbr] + ef).sum(1) * inv_deg`` under autograd (bit for bit), but
+    over chunks of nodes whose (chunk, k, m) block stays in cache, and the backward recomputes the
+    block instead of keeping the whole (n, k, m) pre-activation: on CPU these edge-sized passes are
+    bound by memory traffic, not arithmetic."""
+
+    @staticmethod
+    def forward(ctx, a, ef, nbr, inv_deg):
+        n, k = nbr.shape
+        m = a.shape[1]
+        step = max(1, _CHUNK_BYTES // max(1, k * m * a.element_size()))
+        out = a.new_empty(n, m)
+        for c0 in range(0, n, step):
+            c1 = min(n, c0 + step)
+            pre = a.index_select(0, nbr[c0:c1].reshape(-1)).view(c1 - c0, k, m)
+            pre += ef[c0:c1]
+            torch.sum(torch.nn.functional.silu(pre, inplace=True), 1, out=out[c0:c1])
+        out *= inv_deg
+        ctx.save_for_backward(a, ef, nbr, inv_deg)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        a, ef, nbr, inv_deg = ctx.saved_tensors
+        n, k = nbr.shape
+        m = a.shape[1]
+        need_a, need_ef = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        gs = grad_out * inv_deg
+        grad_a = torch.zeros_like(a) if need_a else None
+        grad_ef = ef.new_empty(n, k, m) if need_ef else None
+        if need_a or need_ef:
+            step = max(1, _CHUNK_BYTES // max(1, k * m * a.element_size()))
+            for c0 in range(0, n, step):
+                c1 = min(n, c0 + step)
+                idx = nbr[c0:c1].reshape(-1)
+                pre = a.index_select(0, idx).view(c1 - c0, k, m)
+                pre += ef[c0:c1]
+                d = torch.ops.aten.silu_backward(gs[c0:c1, None, :].expand(-1, k, -1), pre)
+                if need_a:
+                    grad_a.index_add_(0, idx, d.view(-1, m))
+                if need_ef:
+                    grad_ef[c0:c1] = d
+        return grad_a, grad_ef, None, None
 
 
 def _mlp(i: int, h: int, o: int) -> nn.Sequential:
@@ -199,12 +251,17 @@ class GaussianDynamics(nn.Module):
                 g = g._replace(edge_messages=self.edge_messages(g))
         return g
 
-    def edge_messages(self, g: EdgeGraph) -> torch.Tensor:
-        """(n, k, steps * message_hidden): C e_ij of every round (round s in columns s * m ..
-        (s + 1) * m) at each target's neighbour slots (0 in empty slots)."""
+    def edge_messages(self, g: EdgeGraph) -> tuple[torch.Tensor, ...]:
+        """Per round s, (n, k, message_hidden): C_s e_ij at each target's neighbour slots (0 in
+        empty slots). One linear map per round on its rows of ``msg_edge``'s weight, so that each
+        round's block is contiguous and training's backward never pads a round's gradient to all
+        rounds."""
         n, k = g.nbr.shape
+        m = self.cfg.message_hidden
         f = torch.cat([g.feats, g.feats.new_zeros(1, EDGE_DIM)]).index_select(0, g.eid.reshape(-1))
-        return self.msg_edge(f).view(n, k, -1)  # empty slots: features 0, no bias -> 0
+        w = self.msg_edge.weight  # (steps * m, EDGE_DIM), no bias: empty slots (features 0) -> 0
+        return tuple(torch.nn.functional.linear(f, w[s * m:(s + 1) * m]).view(n, k, m)
+                     for s in range(self.cfg.message_passing_steps))
 
     def forward(self, z: Gaussians, u: torch.Tensor,
                 edges: EdgeGraph | None = None) -> Gaussians:
@@ -228,16 +285,13 @@ class GaussianDynamics(nn.Module):
         if cfg.message_passing_steps > 0:
             g = self.edges(z) if edges is None else edges
             em = g.edge_messages if g.edge_messages is not None else self.edge_messages(g)
-            k, m = g.nbr.shape[1], cfg.message_hidden
-            nbr = g.nbr.reshape(-1)
+            m = cfg.message_hidden
             empty = q.new_full((1, m), _EMPTY_SLOT)
             for s in range(cfg.message_passing_steps):
-                # mean over each target's neighbour slots of SiLU(A q_j + C e_ij): a dense (n, k, m)
-                # block (a sum over k) instead of a scatter over the edges; an empty slot reads the
-                # extra row n, whose large negative A q makes its SiLU exactly 0
+                # mean over each target's neighbour slots of SiLU(A q_j + C e_ij) (an empty slot
+                # reads the extra row n, whose large negative A q makes its SiLU exactly 0)
                 a = torch.cat([self.msg_node[s](q), empty])
-                pre = a.index_select(0, nbr).view(n, k, m) + em[..., s * m:(s + 1) * m]
-                agg = torch.nn.functional.silu(pre).sum(1) * g.inv_deg
+                agg = _MeanMessages.apply(a, em[s], g.nbr, g.inv_deg)
                 q = self.norms[s](q + self.update[s](torch.cat([q, agg], -1)))
 
         out = self.decoder(q) + self.skip(pf)
