@@ -36,7 +36,6 @@ from torch import nn
 
 from workbench.dynamics.graph import radius_graph
 from workbench.dynamics.train import load_checkpoint
-from workbench.perception.gaussians import quat_multiply
 from workbench.planning.episode import DEFAULT_CHECKPOINT
 from workbench.planning.mpc import GradientMPC, frozen_parameters
 from workbench.recipe import load_recipe
@@ -74,13 +73,7 @@ class EdgeByEdgeGNN(nn.Module):
             msg = torch.nn.functional.silu(m.msg_node[s](q).index_select(0, src) + ef[:, s * mh:(s + 1) * mh])
             agg = q.new_zeros(n, mh).index_add_(0, dst, msg) * inv_deg
             q = m.norms[s](q + m.update[s](torch.cat([q, agg], -1)))
-        out = m.decoder(q) + m.skip(pf)
-        dg = out[:, 0:3] * (cfg.delta_scale * gate[:, None])
-        da = out[:, 3:6] * (cfg.rot_scale * gate[:, None])
-        dq = torch.cat([torch.ones_like(da[:, :1]), 0.5 * da], -1)
-        dq = dq / dq.norm(dim=-1, keepdim=True)
-        r = quat_multiply(dq, z.quats)
-        return z.replace(means=z.means + dg, quats=r / r.norm(dim=-1, keepdim=True).clamp_min(1e-12))
+        return m.decode(z, q, pf, gate)
 
 
 def planner(dynamics, recipe, n_regions, general_kernel: bool) -> GradientMPC:

@@ -198,7 +198,7 @@ def _scatter_mean_forward(m: GaussianDynamics, z: Gaussians, u: torch.Tensor) ->
         msg = torch.nn.functional.silu(m.msg_node[s](q)[src] + ef[:, s * mh:(s + 1) * mh])
         agg = torch.zeros(n, mh).index_add_(0, dst, msg) / deg
         q = m.norms[s](q + m.update[s](torch.cat([q, agg], -1)))
-    out = m.decoder(q) + m.skip(pf)
+    out = m.decoder(q) + m.skip(pf)  # the decoder, written out: Delta g = k_i * delta_scale * dg
     return z.means + out[:, :3] * (cfg.delta_scale * gate[:, None])
 
 

@@ -294,6 +294,12 @@ class GaussianDynamics(nn.Module):
                 agg = _MeanMessages.apply(a, em[s], g.nbr, g.inv_deg)
                 q = self.norms[s](q + self.update[s](torch.cat([q, agg], -1)))
 
+        return self.decode(z, q, pf, gate)
+
+    def decode(self, z: Gaussians, q: torch.Tensor, pf: torch.Tensor, gate: torch.Tensor) -> Gaussians:
+        """Z_{t+1} from the node states q after message passing, the gated push features pf and
+        the gate: the decoder plus the linear skip, scaled by the gate, applied to z."""
+        cfg = self.cfg
         out = self.decoder(q) + self.skip(pf)
         dg = out[:, 0:3] * (cfg.delta_scale * gate[:, None])
         da = out[:, 3:6] * (cfg.rot_scale * gate[:, None])
@@ -301,7 +307,7 @@ class GaussianDynamics(nn.Module):
         dq = dq / dq.norm(dim=-1, keepdim=True)
         r = quat_multiply(dq, z.quats)
         r = r / r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        return z.replace(means=means + dg, quats=r)
+        return z.replace(means=z.means + dg, quats=r)
 
     def rollout(self, z: Gaussians, us: torch.Tensor) -> list[Gaussians]:
         """Open-loop rollout: ``us`` (num_scenes, T, 4) (or (T, 4) for one scene); returns the T

@@ -249,6 +249,20 @@ class DensityField:
         return out.view(S, self.M)
 
 
+def _scatter_box(val: torch.Tensor, idx: torch.Tensor, out_size: int) -> torch.Tensor:
+    """(out_size,) sums of the box values ``val`` at their flat output indices ``idx`` (index
+    ``out_size``: a dummy slot for box points off the grid, dropped)."""
+    out = torch.zeros(out_size + 1, dtype=val.dtype, device=val.device)
+    out.index_add_(0, idx.reshape(-1), val.reshape(-1))
+    return out[:out_size]
+
+
+def _gather_box(grad_out: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """The output gradient at every box point (flat; 0 at the dummy slot): the backward of
+    :func:`_scatter_box`."""
+    return torch.cat([grad_out, grad_out.new_zeros(1)]).index_select(0, idx.reshape(-1))
+
+
 class _BoxKernel(torch.autograd.Function):
     """Fused density of n Gaussians over dense (Bx, By, H) boxes of grid points (the grid path).
 
@@ -274,16 +288,13 @@ class _BoxKernel(torch.autograd.Function):
         if mask is not None:
             w = w * mask
         val = w * opac[:, None, None, None]
-        out = torch.zeros(out_size + 1, dtype=mu.dtype, device=mu.device)
-        out.index_add_(0, idx.reshape(-1), val.reshape(-1))
         ctx.save_for_backward(prec, opac, dx, dy, dz, e, w, idx)
-        return out[:out_size]
+        return _scatter_box(val, idx, out_size)
 
     @staticmethod
     def backward(ctx, grad_out):
         prec, opac, dx, dy, dz, e, w, idx = ctx.saved_tensors
-        gpad = torch.cat([grad_out, grad_out.new_zeros(1)])
-        G = gpad.index_select(0, idx.reshape(-1)).view_as(w)
+        G = _gather_box(grad_out, idx).view_as(w)
         g_o = (G * w).sum((1, 2, 3))
         W = G * torch.where(w > 0, e, torch.zeros_like(e)) * (-0.5 * opac)[:, None, None, None]  # d / d m2
         Wq = W.sum(3)  # (n, Bx, By)
@@ -330,17 +341,14 @@ class _FlatBoxKernel(torch.autograd.Function):
         e = torch.bmm(left, right).exp_()  # exp(-m^2 / 2), (n, Bx, By)
         w = (e - floor).clamp_min_(0.0)
         val = w * opac[:, None, None]
-        out = torch.zeros(out_size + 1, dtype=mu.dtype, device=mu.device)
-        out.index_add_(0, idx.reshape(-1), val.reshape(-1))
         ctx.save_for_backward(prec, opac, dx, dy, dz, e, w, idx)
-        return out[:out_size]
+        return _scatter_box(val, idx, out_size)
 
     @staticmethod
     def backward(ctx, grad_out):
         prec, opac, dx, dy, dz, e, w, idx = ctx.saved_tensors
-        n, bx, by = w.shape
-        gpad = torch.cat([grad_out, grad_out.new_zeros(1)])
-        G = gpad.index_select(0, idx.reshape(-1)).view(n, bx, by)
+        n = w.shape[0]
+        G = _gather_box(grad_out, idx).view_as(w)
         g_o = torch.bmm(G.view(n, 1, -1), w.view(n, -1, 1)).view(n)
         Ge = (G * e).masked_fill_(w <= 0, 0.0)  # d / d m2 = -opac / 2 * Ge
         r = torch.bmm(Ge, torch.stack([torch.ones_like(dy), dy], 2))  # (n, Bx, 2): sum_b Ge, sum_b Ge dy
