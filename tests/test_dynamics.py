@@ -233,6 +233,32 @@ def test_dense_neighbour_table_matches_edge_by_edge_message_passing():
     assert results[0][2].abs().sum() > 0
 
 
+def test_chunked_messages_equal_one_block(monkeypatch):
+    """_MeanMessages over many small chunks of nodes gives the one-block result and gradients bit for
+    bit (the edge part with and without a gradient: the planner's and training's cases)."""
+    import workbench.dynamics.model as model_module
+
+    gen = torch.Generator().manual_seed(22)
+    z = Gaussians.collate([random_scene(90, gen), random_scene(50, gen)])
+    u = torch.stack([THROUGH, torch.tensor([0.55, 0.05, 0.47, -0.02])])
+    m = model(seed=4)
+
+    def run():
+        m.zero_grad(set_to_none=True)
+        uu = u.clone().requires_grad_(True)
+        out = m(z, uu)
+        (out.means.sum() + out.quats[:, 2].sum()).backward()
+        return out.means.detach(), uu.grad, m.msg_edge.weight.grad.clone(), m.msg_node[0].weight.grad.clone()
+
+    monkeypatch.setattr(model_module, "_CHUNK_BYTES", 1 << 30)
+    whole = run()  # 140 nodes in one chunk
+    monkeypatch.setattr(model_module, "_CHUNK_BYTES", 7 * m.cfg.max_neighbors * m.cfg.message_hidden * 4)
+    assert model_module._chunk_nodes(torch.zeros(141, m.cfg.message_hidden), m.cfg.max_neighbors) == 7
+    chunked = run()
+    assert all(torch.equal(a, b) for a, b in zip(whole, chunked))
+    assert whole[2].abs().sum() > 0
+
+
 def test_gradient_reaches_every_candidate_push():
     gen = torch.Generator().manual_seed(9)
     z = random_scene(80, gen)

@@ -78,8 +78,9 @@ class EdgeGraph(NamedTuple):
     Edges (PyTorch Geometric convention: ``src`` the neighbour j, ``dst`` the target i), grouped by
     target; ``feats`` (E, EDGE_DIM) their features; ``nbr`` (n, k) the source of each target's
     neighbour slot (k = the largest degree; n in empty slots), ``eid`` (n, k) the edge in each slot
-    (E in empty ones), ``inv_deg`` (n, 1) 1 / degree (1 for isolated nodes); ``edge_messages`` the precomputed
-    edge part of each round's messages, :meth:`GaussianDynamics.edge_messages` (frozen weights only), or None.
+    (E in empty ones), ``inv_deg`` (n, 1) 1 / degree (1 for isolated nodes); ``edge_messages`` the
+    precomputed edge part of each round's messages, :meth:`GaussianDynamics.edge_messages` (frozen
+    weights only), or None.
     """
 
     src: torch.Tensor
@@ -92,6 +93,14 @@ class EdgeGraph(NamedTuple):
 
 
 _CHUNK_BYTES = 256 * 1024  # the (nodes, k, m) block of messages one chunk of _MeanMessages works on
+
+
+def _chunk_nodes(a: torch.Tensor, k: int) -> int:
+    """Nodes per chunk of :class:`_MeanMessages`: a cache-sized block on the CPU; on an accelerator
+    one chunk (its kernels are launched per chunk, and its memory is not the bottleneck)."""
+    if a.device.type != "cpu":
+        return max(1, a.shape[0])
+    return max(1, _CHUNK_BYTES // max(1, k * a.shape[1] * a.element_size()))
 
 
 class _MeanMessages(torch.autograd.Function):
@@ -107,7 +116,7 @@ class _MeanMessages(torch.autograd.Function):
     def forward(ctx, a, ef, nbr, inv_deg):
         n, k = nbr.shape
         m = a.shape[1]
-        step = max(1, _CHUNK_BYTES // max(1, k * m * a.element_size()))
+        step = _chunk_nodes(a, k)
         out = a.new_empty(n, m)
         for c0 in range(0, n, step):
             c1 = min(n, c0 + step)
@@ -128,7 +137,7 @@ class _MeanMessages(torch.autograd.Function):
         grad_a = torch.zeros_like(a) if need_a else None
         grad_ef = ef.new_empty(n, k, m) if need_ef else None
         if need_a or need_ef:
-            step = max(1, _CHUNK_BYTES // max(1, k * m * a.element_size()))
+            step = _chunk_nodes(a, k)
             for c0 in range(0, n, step):
                 c1 = min(n, c0 + step)
                 idx = nbr[c0:c1].reshape(-1)
