@@ -214,7 +214,7 @@ def test_dense_neighbour_table_matches_edge_by_edge_message_passing():
     us = torch.stack([THROUGH, torch.tensor([0.55, 0.05, 0.47, -0.02]), torch.tensor([0.28, 0.12, 0.36, 0.16])])
     m = model(seed=3)
     g = m.edges(z)
-    deg = torch.bincount(g.dst, minlength=len(z))
+    deg = (g.nbr < len(z)).sum(1)  # empty slots point at row n
     assert deg.max() == g.nbr.shape[1] and (deg < deg.max()).any() and (deg == 0).any()  # empty slots, isolated nodes
     with torch.no_grad():
         assert torch.allclose(m(z, us).means, _scatter_mean_forward(m, z, us), atol=1e-6)

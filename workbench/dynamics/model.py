@@ -73,21 +73,16 @@ _EMPTY_SLOT = -1.0e4  # the message input A q of an empty neighbour slot: SiLU o
 
 
 class EdgeGraph(NamedTuple):
-    """A radius graph of Gaussians for :class:`GaussianDynamics` (see :meth:`GaussianDynamics.edges`).
-
-    Edges (PyTorch Geometric convention: ``src`` the neighbour j, ``dst`` the target i), grouped by
-    target; ``feats`` (E, EDGE_DIM) their features; ``nbr`` (n, k) the source of each target's
-    neighbour slot (k = the largest degree; n in empty slots), ``eid`` (n, k) the edge in each slot
-    (E in empty ones), ``inv_deg`` (n, 1) 1 / degree (1 for isolated nodes); ``edge_messages`` the
+    """A radius graph of Gaussians for :class:`GaussianDynamics` (see :meth:`GaussianDynamics.edges`),
+    as a table of neighbour slots: ``nbr`` (n, k) the neighbour j of each target i's slot (k = the
+    largest degree; n in empty slots), ``feats`` (n, k, EDGE_DIM) the slot's edge features (0 in
+    empty slots), ``inv_deg`` (n, 1) 1 / degree (1 for isolated nodes); ``edge_messages`` the
     precomputed edge part of each round's messages, :meth:`GaussianDynamics.edge_messages` (frozen
     weights only), or None.
     """
 
-    src: torch.Tensor
-    dst: torch.Tensor
-    feats: torch.Tensor
     nbr: torch.Tensor
-    eid: torch.Tensor
+    feats: torch.Tensor
     inv_deg: torch.Tensor
     edge_messages: tuple[torch.Tensor, ...] | None
 
@@ -251,10 +246,9 @@ class GaussianDynamics(nn.Module):
         slot = torch.arange(len(dst), device=dst.device) - (torch.cumsum(deg, 0) - deg)[dst]
         nbr = torch.full((n, k), n, dtype=torch.long, device=dst.device)
         nbr[dst, slot] = src
-        eid = torch.full((n, k), len(dst), dtype=torch.long, device=dst.device)
-        eid[dst, slot] = torch.arange(len(dst), device=dst.device)
+        slot_feats = feats.new_zeros(n, k, EDGE_DIM).index_put((dst, slot), feats)
         inv_deg = (1.0 / deg.clamp_min(1).to(z.dtype))[:, None]
-        g = EdgeGraph(src, dst, feats, nbr, eid, inv_deg, None)
+        g = EdgeGraph(nbr, slot_feats, inv_deg, None)
         if messages and cfg.message_passing_steps > 0:
             with torch.no_grad():
                 g = g._replace(edge_messages=self.edge_messages(g))
@@ -262,14 +256,12 @@ class GaussianDynamics(nn.Module):
 
     def edge_messages(self, g: EdgeGraph) -> tuple[torch.Tensor, ...]:
         """Per round s, (n, k, message_hidden): C_s e_ij at each target's neighbour slots (0 in
-        empty slots). One linear map per round on its rows of ``msg_edge``'s weight, so that each
-        round's block is contiguous and training's backward never pads a round's gradient to all
-        rounds."""
-        n, k = g.nbr.shape
+        empty slots: their features are 0 and ``msg_edge`` has no bias). One linear map per round on
+        its rows of ``msg_edge``'s weight, so that each round's block is contiguous and training's
+        backward never pads a round's gradient to all rounds."""
         m = self.cfg.message_hidden
-        f = torch.cat([g.feats, g.feats.new_zeros(1, EDGE_DIM)]).index_select(0, g.eid.reshape(-1))
-        w = self.msg_edge.weight  # (steps * m, EDGE_DIM), no bias: empty slots (features 0) -> 0
-        return tuple(torch.nn.functional.linear(f, w[s * m:(s + 1) * m]).view(n, k, m)
+        w = self.msg_edge.weight  # (steps * m, EDGE_DIM)
+        return tuple(torch.nn.functional.linear(g.feats, w[s * m:(s + 1) * m])
                      for s in range(self.cfg.message_passing_steps))
 
     def forward(self, z: Gaussians, u: torch.Tensor,
