@@ -32,48 +32,12 @@ import time
 
 import torch
 from bench_planner import episode_states
-from torch import nn
 
-from workbench.dynamics.graph import radius_graph
+from workbench.dynamics.reference import EdgeByEdgeDynamics
 from workbench.dynamics.train import load_checkpoint
 from workbench.planning.episode import DEFAULT_CHECKPOINT
 from workbench.planning.mpc import GradientMPC, frozen_parameters
 from workbench.recipe import load_recipe
-
-
-class EdgeByEdgeGNN(nn.Module):
-    """The shipped model's weights, message passing computed edge by edge (index_add over the edge
-    list), the edge features' linear map applied at every forward: the forward before 2026-12-22."""
-
-    def __init__(self, model):
-        super().__init__()
-        self.model = model
-        self.cfg = model.cfg
-
-    def edges(self, z, messages: bool = False):
-        cfg = self.cfg
-        src, dst = radius_graph(z.means, z.batch, cfg.radius, cfg.max_neighbors)
-        rel = (z.means.index_select(0, src) - z.means.index_select(0, dst)) / cfg.radius
-        return src, dst, torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
-
-    def forward(self, z, u, edges=None):
-        m, cfg = self.model, self.cfg
-        if u.dim() == 1:
-            u = u[None]
-        n = len(z)
-        batch = z.batch_vector()
-        pf, gate = m.push_features(z.means, u.to(z.dtype).index_select(0, batch))
-        q = m.enc_norm(m.encoder(torch.cat([m.node_features(z), pf], -1)))
-        src, dst, feats = self.edges(z) if edges is None else edges
-        ef = m.msg_edge(feats)
-        deg = torch.zeros(n, dtype=q.dtype).index_add_(0, dst, torch.ones_like(dst, dtype=q.dtype))
-        inv_deg = (1.0 / deg.clamp_min(1.0))[:, None]
-        mh = cfg.message_hidden
-        for s in range(cfg.message_passing_steps):
-            msg = torch.nn.functional.silu(m.msg_node[s](q).index_select(0, src) + ef[:, s * mh:(s + 1) * mh])
-            agg = q.new_zeros(n, mh).index_add_(0, dst, msg) * inv_deg
-            q = m.norms[s](q + m.update[s](torch.cat([q, agg], -1)))
-        return m.decode(z, q, pf, gate)
 
 
 def planner(dynamics, recipe, n_regions, general_kernel: bool) -> GradientMPC:
@@ -96,7 +60,7 @@ def main() -> None:
     args = ap.parse_args()
     model, _ = load_checkpoint(DEFAULT_CHECKPOINT)
     model.eval()
-    old_gnn = EdgeByEdgeGNN(model)
+    old_gnn = EdgeByEdgeDynamics(model)
     names = ["default", "general density kernel", "GNN edge by edge", "both"]
     times = {n: [] for n in names}
     worst = {n: 0.0 for n in names}

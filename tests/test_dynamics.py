@@ -15,6 +15,7 @@ from workbench.dynamics.dataset import GSDataset
 from workbench.dynamics.graph import radius_graph
 from workbench.dynamics.loss import gaussian_chamfer, gaussian_chamfer_per_scene, position_chamfer
 from workbench.dynamics.model import GaussianDynamics
+from workbench.dynamics.reference import EdgeByEdgeDynamics
 from workbench.errors import DataError
 from workbench.perception.gaussians import Gaussians
 
@@ -80,6 +81,23 @@ def test_radius_graph_identical_scenes_and_edge_cases():
 
 
 # ---------------------------------------------------------------------------- loss
+
+
+def test_gaussians_reject_inconsistent_batches():
+    """A batch vector that names scenes outside 0..num_scenes-1 (or is not integer, or is missing for
+    several scenes) is refused where the Gaussians are made, not deep inside a scatter."""
+    gen = torch.Generator().manual_seed(5)
+    a, b = random_scene(4, gen), random_scene(3, gen)
+    z = Gaussians.collate([a, b])
+    assert z.num_scenes == 2 and z.replace(num_scenes=3).num_scenes == 3  # an empty trailing scene is allowed
+    cases = {"outside 0..1": dict(num_scenes=2, batch=torch.tensor([0, 0, 0, 0, 1, 1, 2])),
+             "outside 0..1 ": dict(num_scenes=2, batch=torch.tensor([0, 0, 0, 0, 1, 1, -1])),
+             "integer scene indices": dict(num_scenes=2, batch=z.batch.float()),
+             "need a batch vector": dict(num_scenes=2, batch=None),
+             "at least 1": dict(num_scenes=0)}
+    for msg, kw in cases.items():
+        with pytest.raises(ValueError, match=msg.strip()):
+            z.replace(**kw)
 
 
 def test_chamfer_zero_for_identical_and_symmetric():
@@ -180,28 +198,6 @@ def test_batched_forward_equals_single_forwards():
         m(Gaussians.collate(scenes), us[:2])
 
 
-def _scatter_mean_forward(m: GaussianDynamics, z: Gaussians, u: torch.Tensor) -> torch.Tensor:
-    """Reference of the model's message passing written edge by edge (scatter-mean over the edge
-    list), as the model computed it before the dense neighbour table: the predicted means."""
-    from workbench.dynamics.graph import radius_graph
-
-    cfg = m.cfg
-    batch = z.batch_vector()
-    pf, gate = m.push_features(z.means, u.index_select(0, batch))
-    q = m.enc_norm(m.encoder(torch.cat([m.node_features(z), pf], -1)))
-    src, dst = radius_graph(z.means, z.batch, cfg.radius, cfg.max_neighbors)
-    rel = (z.means[src] - z.means[dst]) / cfg.radius
-    ef = m.msg_edge(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1))
-    n, mh = len(z), cfg.message_hidden
-    deg = torch.zeros(n).index_add_(0, dst, torch.ones(len(dst))).clamp_min(1.0)[:, None]
-    for s in range(cfg.message_passing_steps):
-        msg = torch.nn.functional.silu(m.msg_node[s](q)[src] + ef[:, s * mh:(s + 1) * mh])
-        agg = torch.zeros(n, mh).index_add_(0, dst, msg) / deg
-        q = m.norms[s](q + m.update[s](torch.cat([q, agg], -1)))
-    out = m.decoder(q) + m.skip(pf)  # the decoder, written out: Delta g = k_i * delta_scale * dg
-    return z.means + out[:, :3] * (cfg.delta_scale * gate[:, None])
-
-
 def test_dense_neighbour_table_matches_edge_by_edge_message_passing():
     """The forward's dense (n, k) neighbour table (empty slots for nodes of fewer neighbours,
     isolated nodes, several scenes) gives the edge-by-edge scatter-mean's result; the graph with
@@ -217,7 +213,21 @@ def test_dense_neighbour_table_matches_edge_by_edge_message_passing():
     deg = (g.nbr < len(z)).sum(1)  # empty slots point at row n
     assert deg.max() == g.nbr.shape[1] and (deg < deg.max()).any() and (deg == 0).any()  # empty slots, isolated nodes
     with torch.no_grad():
-        assert torch.allclose(m(z, us).means, _scatter_mean_forward(m, z, us), atol=1e-6)
+        ref = EdgeByEdgeDynamics(m)(z, us)
+        out = m(z, us)
+        assert torch.allclose(out.means, ref.means, atol=1e-6) and torch.allclose(out.quats, ref.quats, atol=1e-6)
+    # the hand-written backward of the messages against autograd through the edge-by-edge reference:
+    # the gradients of the pushes and of every weight
+    grads = []
+    for net in (m, EdgeByEdgeDynamics(m)):
+        m.zero_grad(set_to_none=True)
+        u = us.clone().requires_grad_(True)
+        out = net(z, u)
+        ((out.means * torch.linspace(-1, 1, 3)).sum() + out.quats[:, 1].sum()).backward()
+        grads.append([u.grad] + [p.grad.clone() for p in m.parameters()])
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+    assert grads[0][0].abs().sum() > 0 and m.msg_edge.weight.grad.abs().sum() > 0
     for p in m.parameters():
         p.requires_grad_(False)
     prepared = m.edges(z, messages=True)

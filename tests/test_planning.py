@@ -228,6 +228,8 @@ def test_material_query_points_and_near_grid(heights):
     d_full, d_near = full(g)[0], near(g)[0]
     keep = torch.nonzero(near.col_map >= 0).squeeze(1)
     assert torch.allclose(d_full[keep], d_near, atol=1e-6)
+    full.one_height_kernel = False  # a restricted grid keeps the kernel switch
+    assert full.near([g, t], radius=0.03).one_height_kernel is False and near.one_height_kernel is True
 
 
 def test_density_slice_image_orientation():

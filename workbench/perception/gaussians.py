@@ -42,8 +42,21 @@ class Gaussians:
             t = getattr(self, name)
             if tuple(t.shape) != shape:
                 raise ValueError(f"Gaussians.{name} has shape {tuple(t.shape)}, expected {shape}")
-        if self.batch is not None and tuple(self.batch.shape) != (n,):
+        if self.num_scenes < 1:
+            raise ValueError(f"Gaussians.num_scenes is {self.num_scenes}, expected at least 1")
+        if self.batch is None:
+            if self.num_scenes != 1:
+                raise ValueError(f"Gaussians of {self.num_scenes} scenes need a batch vector")
+            return
+        if tuple(self.batch.shape) != (n,):
             raise ValueError(f"Gaussians.batch has shape {tuple(self.batch.shape)}, expected ({n},)")
+        if self.batch.dtype.is_floating_point or self.batch.dtype == torch.bool:
+            raise ValueError(f"Gaussians.batch must hold integer scene indices, not {self.batch.dtype}")
+        # the range check reads the values: on CPU only (on an accelerator it would synchronise every construction)
+        if n and self.batch.device.type == "cpu":
+            lo, hi = int(self.batch.min()), int(self.batch.max())
+            if lo < 0 or hi >= self.num_scenes:
+                raise ValueError(f"Gaussians.batch holds scene indices {lo}..{hi}, outside 0..{self.num_scenes - 1}")
 
     # ------------------------------------------------------------------ basics
     def __len__(self) -> int:

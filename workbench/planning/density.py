@@ -443,8 +443,10 @@ class GridDensityField:
         else:
             ok = torch.ones(len(cols), dtype=torch.bool)
         keep = ok[:, None].expand(-1, self.nz).reshape(-1)
-        return GridDensityField(self.xs, self.ys, self.zs, keep=keep, min_scale=self.min_scale,
-                                cutoff_sigmas=self.cutoff_sigmas, cutoff_radius=self.cutoff_radius)
+        sub = GridDensityField(self.xs, self.ys, self.zs, keep=keep, min_scale=self.min_scale,
+                               cutoff_sigmas=self.cutoff_sigmas, cutoff_radius=self.cutoff_radius)
+        sub.one_height_kernel = self.one_height_kernel
+        return sub
 
     def _consts(self, dev, dt):
         key = (str(dev), dt)
