@@ -7,6 +7,7 @@ renamed import or a broken argument definition would only show when someone runs
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -114,3 +115,24 @@ def test_bench_ring_blade_depth_and_push_table():
     assert len(table) == 3
     assert "-3 to -2 cm" in table[1] and "|      2 |" in table[1] and "+  3 -  1" in table[1] and "+  0 -  4" in table[1]
     assert table[2].strip().startswith("over the hole") and "+  0 -  5" in table[2] and "+  2 -  0" in table[2]
+
+
+def test_bench_replan_times_sorts_pushes_by_kind(tmp_path, capsys, monkeypatch):
+    module = _load(BENCH_DIR / "bench_replan_times.py")
+    log = [dict(plan_s=1.0, plan_rounds=1, finish=dict(engaged=False)),
+           dict(plan_s=3.0, plan_rounds=1, finish=dict(engaged=True)),
+           dict(plan_s=5.0, plan_rounds=3, finish=dict(engaged=True)),
+           dict(plan_s=2.0, plan_rounds=1)]  # a policy without the finisher's record
+    kinds = module.push_kinds([dict(log=log)])
+    assert kinds == {"all": [1.0, 3.0, 5.0, 2.0], "one round, finisher idle": [1.0, 2.0],
+                     "one round, finisher engaged": [3.0], "2+ planner rounds": [5.0]}
+    trial = dict(success=True, steps=4, wall_s=20.0, log=log, splat_s=[9.0, 1.0, 1.0, 1.0, 1.0],
+                 sim_s=[2.0, 2.0, 2.0, 2.0])
+    (tmp_path / "trials.jsonl").write_text(json.dumps(trial) + "\n")
+    monkeypatch.setattr(sys, "argv", ["bench_replan_times.py", str(tmp_path)])
+    module.main()
+    out = capsys.readouterr().out
+    assert "1 trials, 1 solved" in out and "median 2.50 s" in out and "fit 1.00 s, push simulation 2.00 s" in out
+    monkeypatch.setattr(sys, "argv", ["bench_replan_times.py", str(tmp_path / "missing")])
+    with pytest.raises(SystemExit, match="trials.jsonl"):
+        module.main()
