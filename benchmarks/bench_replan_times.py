@@ -1,6 +1,7 @@
 """Where the replanning time of evaluation rows goes: per push kind, from their ``trials.jsonl``.
 
     python benchmarks/bench_replan_times.py results/main/mpc-default-policyseed2-redistribute [more dirs]
+    python benchmarks/bench_replan_times.py results/partial/mpc-policyseed2-split --seeds 1000040-1000099
 
 Nothing is re-run: every trial record holds each push's planning time (``plan_s``), how many planner
 rounds it took (``plan_rounds``: the retry rounds add one when no candidate is predicted to beat not
@@ -9,24 +10,17 @@ prints the median replanning per push with its interquartile range and 90th perc
 for one-round pushes where the finisher did not engage, one-round pushes where it engaged, and
 pushes of 2 or more rounds (engaged or not), the median warm-start fit and push simulation per push, and the mean time per trial. The
 medians are of every push of every trial (a long episode weighs more than a short one), as the
-README reports them. Timings only compare within one machine and one load (``--workers``).
+README reports them. Timings only compare within one machine and one load (``--workers``); ``--seeds``
+keeps the trials of those task seeds (e.g. the part of a resumed row that one session made).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
 import numpy as np
-
-
-def load_trials(d: Path) -> list[dict]:
-    path = d / "trials.jsonl"
-    if not path.is_file():
-        sys.exit(f"error: {path} not found (an evaluation directory holds trials.jsonl)")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+from bench_paired import parse_seeds, read_row
 
 
 def push_kinds(trials: list[dict]) -> dict[str, list[float]]:
@@ -58,9 +52,11 @@ def describe(xs: list[float]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("dirs", nargs="+", type=Path)
+    ap.add_argument("--seeds", default="", help="only these task seeds, e.g. 1000040-1000099,1000003")
     args = ap.parse_args()
+    keep = set(parse_seeds(args.seeds)) if args.seeds else None
     for d in args.dirs:
-        trials = load_trials(d)
+        trials = [t for seed, t in sorted(read_row(d).items()) if keep is None or seed in keep]  # errors left out
         if not trials:
             print(f"{d}: no trials")
             continue

@@ -19,6 +19,10 @@ SCRIPTS = sorted(BENCH_DIR.glob("bench_*.py"))
 
 
 def _load(path: Path):
+    # as `python benchmarks/x.py` runs it: the script's folder first on sys.path, so a benchmark can
+    # import another (without this a benchmark's import of a sibling passed only after one that sets the path)
+    if str(BENCH_DIR) not in sys.path:
+        sys.path.insert(0, str(BENCH_DIR))
     spec = importlib.util.spec_from_file_location(f"_bench_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -126,13 +130,18 @@ def test_bench_replan_times_sorts_pushes_by_kind(tmp_path, capsys, monkeypatch):
     kinds = module.push_kinds([dict(log=log)])
     assert kinds == {"all": [1.0, 3.0, 5.0, 2.0], "one round, finisher idle": [1.0, 2.0],
                      "one round, finisher engaged": [3.0], "2+ planner rounds": [5.0]}
-    trial = dict(success=True, steps=4, wall_s=20.0, log=log, splat_s=[9.0, 1.0, 1.0, 1.0, 1.0],
+    trial = dict(seed=1000000, success=True, steps=4, wall_s=20.0, log=log, splat_s=[9.0, 1.0, 1.0, 1.0, 1.0],
                  sim_s=[2.0, 2.0, 2.0, 2.0])
-    (tmp_path / "trials.jsonl").write_text(json.dumps(trial) + "\n")
-    monkeypatch.setattr(sys, "argv", ["bench_replan_times.py", str(tmp_path)])
+    other = dict(trial, seed=1000001, success=False, log=[dict(plan_s=9.0, plan_rounds=1)])
+    failed = dict(trial=2, seed=1000002, error="PushError: ...")  # a trial that raised: left out
+    (tmp_path / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in (trial, other, failed)))
+    monkeypatch.setattr(sys, "argv", ["bench_replan_times.py", str(tmp_path), "--seeds", "1000000"])
     module.main()
     out = capsys.readouterr().out
     assert "1 trials, 1 solved" in out and "median 2.50 s" in out and "fit 1.00 s, push simulation 2.00 s" in out
+    monkeypatch.setattr(sys, "argv", ["bench_replan_times.py", str(tmp_path)])
+    module.main()
+    assert "2 trials, 1 solved" in capsys.readouterr().out
     monkeypatch.setattr(sys, "argv", ["bench_replan_times.py", str(tmp_path / "missing")])
     with pytest.raises(SystemExit, match="trials.jsonl"):
         module.main()
