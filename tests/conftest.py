@@ -1,6 +1,7 @@
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,17 @@ def run_cli(*args, check=True, timeout=600, env=None):
     if check and p.returncode != 0:
         raise AssertionError(f"workbench {' '.join(map(str, args))} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
     return p
+
+
+@pytest.fixture(scope="session", autouse=True)
+def checkout_left_clean():
+    """No test writes into the checkout's runs/ or data/, the CLI's default output folders (a smoke
+    test that forgets --record or --out would otherwise leave, or overwrite, a user's files there)."""
+    start = time.time() - 1.0
+    yield
+    new = sorted(str(p.relative_to(ROOT)) for d in ("runs", "data") if (ROOT / d).is_dir()
+                 for p in (ROOT / d).rglob("*") if p.is_file() and p.stat().st_mtime >= start)
+    assert not new, f"the tests wrote into the checkout: {new[:5]}"
 
 
 def assert_rrd_verifies(path) -> None:

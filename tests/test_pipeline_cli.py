@@ -265,7 +265,8 @@ def test_oracle_episode(pipeline):
     out2 = root / "oracle-skip.json"
     run_cli("episode", "--task", "collect", "--seed", 1, "--policy", "oracle", "--checkpoint", root / "runA",
             *TINY, *SPLAT_TINY, *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
-            "--set", "plan.finish_candidates=2", "--set", "plan.finish_skip_mpc=true", "--summary", out2)
+            "--set", "plan.finish_candidates=2", "--set", "plan.finish_skip_mpc=true", "--summary", out2,
+            "--record", root / "oracle-skip.rrd")
     e = json.loads(out2.read_text())["log"][0]
     assert e["finish"]["engaged"] and e["predicted_cost"] is None  # no MPC plan this push
     assert 0 <= e["oracle"]["index"] <= 2 and e["oracle"]["score"] <= e["oracle"]["mpc_score"]
