@@ -87,6 +87,13 @@ class EdgeGraph(NamedTuple):
     edge_messages: tuple[torch.Tensor, ...] | None
 
 
+def edge_features(means: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, radius: float) -> torch.Tensor:
+    """(E, EDGE_DIM) features of the edges src -> dst: (g_j - g_i) / radius and its norm."""
+    # index_select (backward: index_add) is much faster on CPU than tensor[idx] (index_put)
+    rel = (means.index_select(0, src) - means.index_select(0, dst)) / radius
+    return torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+
+
 _CHUNK_BYTES = 256 * 1024  # the (nodes, k, m) block of messages one chunk of _MeanMessages works on
 
 
@@ -235,9 +242,7 @@ class GaussianDynamics(nn.Module):
         cfg = self.cfg
         edges = radius_graph(z.means, z.batch, cfg.radius, cfg.max_neighbors)
         src, dst = edges[0], edges[1]
-        # index_select (backward: index_add) is much faster on CPU than tensor[idx] (index_put).
-        rel = (z.means.index_select(0, src) - z.means.index_select(0, dst)) / cfg.radius
-        feats = torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+        feats = edge_features(z.means, src, dst, cfg.radius)
         n = len(z)
         deg = torch.bincount(dst, minlength=n)
         k = int(deg.max()) if len(dst) else 0

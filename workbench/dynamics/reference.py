@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from workbench.dynamics.graph import radius_graph
-from workbench.dynamics.model import GaussianDynamics
+from workbench.dynamics.model import GaussianDynamics, edge_features
 from workbench.perception.gaussians import Gaussians
 
 
@@ -33,8 +33,7 @@ class EdgeByEdgeDynamics(nn.Module):
     def edges(self, z: Gaussians, messages: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         cfg = self.cfg
         src, dst = radius_graph(z.means, z.batch, cfg.radius, cfg.max_neighbors)
-        rel = (z.means.index_select(0, src) - z.means.index_select(0, dst)) / cfg.radius
-        return src, dst, torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+        return src, dst, edge_features(z.means, src, dst, cfg.radius)
 
     def forward(self, z: Gaussians, u: torch.Tensor, edges=None) -> Gaussians:
         m, cfg = self.model, self.cfg

@@ -54,7 +54,7 @@ class Gaussians:
             raise ValueError(f"Gaussians.batch must hold integer scene indices, not {self.batch.dtype}")
         # the range check reads the values: on CPU only (on an accelerator it would synchronise every construction)
         if n and self.batch.device.type == "cpu":
-            lo, hi = int(self.batch.min()), int(self.batch.max())
+            lo, hi = (int(v) for v in torch.aminmax(self.batch))
             if lo < 0 or hi >= self.num_scenes:
                 raise ValueError(f"Gaussians.batch holds scene indices {lo}..{hi}, outside 0..{self.num_scenes - 1}")
 

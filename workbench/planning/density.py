@@ -512,6 +512,7 @@ class GridDensityField:
         lvl = torch.where(ok, lvl, torch.full_like(lvl, -1))
         hz = torch.arange(self.nz, device=dev)
         x0, y0 = float(self.xs[0]), float(self.ys[0])
+        flat = self.one_height_kernel and self.nz == 1 and self.cutoff_radius == 0  # the one-height kernel
         for L in torch.unique(lvl[ok]).tolist():
             sel = torch.nonzero(lvl == L).squeeze(1)
             bx, by = int(wx[sel].max()), int(wy[sel].max())
@@ -519,7 +520,6 @@ class GridDensityField:
             iy = iy0[sel, None] + torch.arange(by, device=dev)  # (n, by)
             ax = (x0 + ix.to(torch.float64) * self.hx).to(dt)
             ay = (y0 + iy.to(torch.float64) * self.hy).to(dt)
-            flat = self.one_height_kernel and self.nz == 1 and self.cutoff_radius == 0
             over = bool((ix[:, -1] >= self.nx).any() or (iy[:, -1] >= self.ny).any())  # boxes cut at the grid's edge
             dummy = S * self.M  # the output slot of box points off the grid
             if col_map is None:  # the flat index ((ix * ny + iy) * nz + h) + scene * M, in broadcast adds
