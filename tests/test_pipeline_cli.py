@@ -4,6 +4,7 @@ The recordings each stage writes are read back and must hold the entities the st
 """
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -234,6 +235,41 @@ def test_baseline_episode(pipeline, policy):
                 "--record", root / f"{policy}.rrd")
     s = json.loads((root / f"{policy}.json").read_text())
     assert s["policy"] == policy and s["checkpoint"] is None
+
+
+def test_interrupted_episode_keeps_a_partial_summary_and_a_valid_recording(tmp_path):
+    """SIGTERM (or Ctrl-C) during an episode: exit 130, the recording closed with its footer, and a
+    summary of the pushes done so far, marked ``"interrupted": true``, written where the full one goes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).parent / "workbench"
+    rec, out = tmp_path / "ep.rrd", tmp_path / "ep.json"
+    args = ["episode", "--task", "collect", "--seed", 1, "--policy", "random", *TINY, *SPLAT_TINY,
+            "--set", "episode.max_pushes=50", "--record", rec, "--summary", out]
+    proc = subprocess.Popen([str(exe), *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=dict(os.environ, RERUN_ANALYTICS="0"))
+    try:
+        while True:  # wait for the second push's line: one push is logged by then
+            line = proc.stdout.readline()
+            assert line, "the episode ended before it could be interrupted"
+            if line.startswith("push  2:"):
+                break
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted after" in err and "Traceback" not in err and "--resume" not in err
+    s = json.loads(out.read_text())
+    assert s["interrupted"] is True and s["steps"] >= 2 and len(s["log"]) == s["steps"] and not s["success"]
+    assert len(s["plan_s"]) >= s["steps"] and s["task"] == "collect"
+    assert (tmp_path / "ep.config.toml").is_file()
+    assert_rrd_verifies(rec)
+    r = read_rrd(rec)
+    assert r.has("world/splats", "Ellipsoids3D:centers") and r.has("metrics/episode/cost_after")
 
 
 def test_sweep_baseline_eval(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import inspect
 import signal
 from pathlib import Path
 
@@ -44,6 +45,8 @@ def stage(fn):
     Context managers inside the stage (recordings, temp files) unwind normally in both cases,
     so ``.rrd`` files get their footer and partial outputs are never left under final names."""
 
+    resumable = "resume" in inspect.signature(fn).parameters  # the command has --resume
+
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         old = signal.signal(signal.SIGTERM, _sigterm)
@@ -52,7 +55,8 @@ def stage(fn):
         except WorkbenchError as e:
             fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
         except KeyboardInterrupt:
-            typer.echo("interrupted: outputs so far are complete and resumable (--resume)", err=True)
+            typer.echo("interrupted: the outputs written so far are complete"
+                       + (" (--resume continues)" if resumable else ""), err=True)
             raise typer.Exit(130) from None
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
             fail(f"{e.strerror}: {e.filename}")

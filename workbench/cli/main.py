@@ -194,7 +194,7 @@ def episode(
 ):
     """Run one closed-loop MPC episode: observe, fit, plan, push, repeat."""
     from workbench.data.atomic import write_json_atomic
-    from workbench.planning.episode import run_episode
+    from workbench.planning.episode import EpisodeInterrupted, run_episode
     from workbench.recipe import save_resolved
     from workbench.recording.layout import Recorder
     from workbench.sim.cameras import make_rig
@@ -206,9 +206,16 @@ def episode(
     draw = f"-ps{r.episode.policy_seed}" if r.episode.policy_seed else ""  # another draw: not over seed 0's files
     rec_path = r.record.path or f"runs/episodes/{r.task.name}-seed{r.task.seed}{draw}.rrd"
     sum_path = Path(r.episode.summary or Path(rec_path).with_suffix(".json"))
-    with Recorder(rec_path, "episode", r.record, name=f"episode {r.task.name} seed {r.task.seed}",
-                  cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
-        s = run_episode(r, r.episode.checkpoint or None, recorder=rec, policy=r.episode.policy)
+    try:
+        with Recorder(rec_path, "episode", r.record, name=f"episode {r.task.name} seed {r.task.seed}",
+                      cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
+            s = run_episode(r, r.episode.checkpoint or None, recorder=rec, policy=r.episode.policy)
+    except EpisodeInterrupted as e:  # keep what was done: a partial summary next to the closed recording
+        write_json_atomic(sum_path, e.summary)
+        save_resolved(r, sum_path.parent, name=sum_path.stem + ".config.toml")
+        typer.echo(f"interrupted after {e.summary['steps']} push(es): partial summary {sum_path} "
+                   f"(\"interrupted\": true), recording {rec_path}", err=True)
+        raise typer.Exit(130) from None
     write_json_atomic(sum_path, s)
     save_resolved(r, sum_path.parent, name=sum_path.stem + ".config.toml")
     plan_s = s["plan_s"]
