@@ -142,6 +142,9 @@ class EpisodeInterrupted(KeyboardInterrupt):
         super().__init__(f"episode interrupted after {summary['steps']} push(es)")
         self.summary = summary
 
+    def __reduce__(self):  # crosses process pools (eval's workers) with its summary
+        return type(self), (self.summary,)
+
 
 def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, progress: bool = True,
                 policy: str = "mpc") -> dict:
