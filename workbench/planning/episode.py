@@ -157,6 +157,10 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     candidates are each tried in the simulator itself and the one with the best true outcome is kept;
     an upper bound of what the planner's proposals allow with perfect foresight of one push; where
     the finisher chose without the MPC, ``plan.finish_skip_mpc``, its own candidates instead of the K).
+
+    Ctrl-C / SIGTERM (a ``KeyboardInterrupt``) ends the episode after the pushes done so far: the
+    scene and the recording are closed normally and :class:`EpisodeInterrupted` is raised with their
+    summary (``"interrupted": true``).
     """
     from workbench.dynamics.analytic import SweepDynamics
     from workbench.dynamics.train import load_checkpoint
