@@ -12,7 +12,7 @@ import torch
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
 from workbench.planning.finisher import (PhysicsFinisher, TargetSupport, estimate_objects, finishing_candidates,
-                                         relax_overlaps, support_score)
+                                         relax_overlaps, support_score, transfer_candidates)
 from workbench.sim.config import SimConfig
 from workbench.threads import cpu_share
 
@@ -201,6 +201,81 @@ def test_support_parts_and_share_shortfall_of_a_split_target():
     assert support_score(a, sup, 0.0, (), 0.1, 0.1) == pytest.approx(s0 + 0.1 * (t_b - 0.1))
     one = TargetSupport(cube_surface(a, seed=4), (0.35, 0.65, -0.15, 0.15), PlanConfig())
     assert one.labels.max() == 1 and one.share_shortfall(b[:, :2], 0.1) == 0.0
+
+
+def _split_target():
+    """Two discs of cubes, a (3 x 3, left) and b (3 x 2, right): shares 0.6 / 0.4."""
+    a, b = grid_centres((0.42, -0.02), 3, 3), grid_centres((0.56, 0.0), 3, 2)
+    sup = TargetSupport(cube_surface(np.concatenate([a, b]), seed=4), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    return a, b, sup, sup.labels_at(a[:1, :2])[0], sup.labels_at(b[:1, :2])[0]
+
+
+def test_short_parts_and_the_nearest_deep_column_of_one_part():
+    a, b, sup, ka, kb = _split_target()
+    assert sup.short_parts(np.concatenate([a, b])[:, :2], 0.1) == []
+    assert sup.short_parts(np.concatenate([a, b[:2]])[:, :2], 0.1) == [kb]  # b: 2/11 < 0.4 - 0.1
+    assert np.allclose(sup.part_fractions(np.concatenate([a, b[:2]])[:, :2])[[ka - 1, kb - 1]], [9 / 11, 2 / 11])
+    p = a[:1, :2]  # a point of disc a: its nearest deep column is in a, the nearest of b's is in b
+    assert sup.labels_at(sup.nearest_deep(p, 0.004))[0] == ka
+    q = sup.nearest_deep(p, 0.004, part=kb)
+    assert sup.labels_at(q)[0] == kb and sup.signed_distance(q)[0] <= -0.004
+    assert np.array_equal(sup.nearest_deep(p, 0.004), sup.nearest_deep(p, 0.004, part=None))
+    with pytest.raises(ValueError, match="no part 7"):
+        sup.nearest_deep(p, 0.004, part=7)
+
+
+def test_transfer_candidates_carry_objects_into_the_part_short_of_its_share():
+    sim = SimConfig()
+    a, b, sup, ka, kb = _split_target()
+    stray = np.array([[0.485, 0.06, 0.005]])  # outside both discs, nearer to a
+    objs = np.concatenate([a, b[:3], stray])  # b holds 3/13 < 0.4 - 0.1: short
+    assert sup.labels_at(stray[:, :2])[0] == 0
+    # the finishing pushes carry the stray to the nearest disc, a
+    fin = finishing_candidates(objs, sup, sim, 0.007, 0.0)
+    assert len(fin) and np.all(sup.labels_at(fin[:, 2:]) != kb)
+    c = transfer_candidates(objs, sup, sim, depth=0.004, slack=0.1, per_part=3)
+    # donors: the stray and a's objects, a holding 9/13 > its share; the 3 nearest b, 6 pushes each
+    assert c.shape == (18, 4)
+    d = c[:, 2:] - c[:, :2]
+    b_centre = b[:, :2].mean(0)
+    # every push heads for disc b and ends nearer it than it started
+    assert np.all(np.einsum("ij,ij->i", d, b_centre - c[:, :2]) > 0)
+    assert np.all(np.linalg.norm(c[:, 2:] - b_centre, axis=1) < np.linalg.norm(c[:, :2] - b_centre, axis=1))
+    assert np.all(np.linalg.norm(d, axis=1) <= sim.max_push_length + 1e-9)
+    # nothing short: nothing to transfer; a one-part target never has a short part
+    assert len(transfer_candidates(np.concatenate([a, b]), sup, sim, 0.004, 0.1)) == 0
+    one = TargetSupport(cube_surface(a, seed=4), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    assert len(transfer_candidates(objs, one, sim, 0.004, 0.1)) == 0
+    assert len(transfer_candidates(objs, sup, sim, 0.004, 0.1, max_candidates=5)) == 5
+
+
+def test_finisher_with_transfers_engages_on_a_short_disc_and_fills_it():
+    """Every object inside a support part, but disc b short of its share: only with ``finish_transfers``
+    does the finisher engage, and its simulated choice moves an object from a into b."""
+    from workbench.config import from_dict
+    from workbench.errors import ConfigError
+    from workbench.sim.config import CameraConfig
+
+    a, b, _, _, _ = _split_target()
+    zt = cube_surface(np.concatenate([a, b]), seed=4)
+    objs = np.concatenate([a, b[:3]])  # 9 / 3: b holds 0.25 < 0.4 - 0.1
+    z = cube_surface(objs, seed=5)
+    sim = SimConfig(num_particles=len(objs))
+    with pytest.raises(ConfigError, match="finish_share_weight"):
+        from_dict(PlanConfig, {"finish_transfers": True})
+    cfg = PlanConfig(finish_stray=3, finish_share_weight=0.1, finish_transfers=True, finish_candidates=6)
+    u_none = np.array([0.40, -0.12, 0.42, -0.12])  # the "MPC's" push: touches nothing
+    with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
+        info = fin.assess(z, zt)
+        assert info["stray"] == 0 and info["short_parts"] == 1 and info["engaged"]
+        u, info = fin.finish(info, zt, u_none)
+        assert info["index"] > 0 and info["score"] < info["mpc_score"]  # a transfer beats doing nothing
+        assert u[2] > u[0]  # toward b (to the right of a)
+        # simulated: doing nothing leaves b 0.4 - 0.1 - 3/12 short (0.1 m per unit), the chosen push
+        # moves an object into b (4/12 >= 0.3) and leaves every object inside a disc
+        assert info["mpc_score"] == pytest.approx(0.1 * (0.3 - 3 / 12), abs=3e-3) and info["score"] < 1e-4
+        fin.cfg = PlanConfig(finish_stray=3, finish_share_weight=0.1)  # without transfers: not engaged
+        assert not fin.assess(z, zt)["engaged"]
 
 
 def test_estimate_yaws_of_rotated_cubes():

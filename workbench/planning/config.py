@@ -262,6 +262,13 @@ class PlanConfig:
                                       "the target support's parts to the simulated score (split: a disc holding less "
                                       "than the target's share less balance_slack of the objects); the finisher "
                                       "otherwise fills the nearest disc and can leave the other short. 0 = off")
+    finish_transfers: bool = spec(False, help="finisher, with finish_share_weight > 0 on a target of several "
+                                  "parts (split's discs): also proposes pushes that carry the objects nearest a "
+                                  "part short of its share (outside every part, or in a part over its share) into "
+                                  "it, and engages also when no object is out but a part is short (at most "
+                                  "finish_stray out). Its finishing pushes otherwise carry each stray object to the "
+                                  "nearest disc only, and a split that ends 0.68 / 0.28 with two cubes out stays "
+                                  "there. Off by default")
     finish_yaw: bool = spec(False, help="finisher: simulate the objects at yaws estimated from the fit (the rotation "
                             "of each cluster's smallest outline) instead of random ones. A median 0.3 deg off "
                             "on synthetic cube surfaces of 24 points, but 16 deg on fitted ring end states (~6 "
@@ -315,6 +322,8 @@ class PlanConfig:
                                                           "hole)" if self.init_nudge > 0 else ""))
         if not self.query_heights:
             return "query_heights needs at least one height"
+        if self.finish_transfers and self.finish_share_weight <= 0:
+            return "finish_transfers needs finish_share_weight > 0 (the shares are what its pushes are scored on)"
         return None
 
 

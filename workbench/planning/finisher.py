@@ -235,7 +235,7 @@ class TargetSupport:
                 nb_out |= ~sh
         self._edge_in = cols[(self.inside & nb_out).reshape(-1)]
         self._edge_out = cols[(~self.inside & nb_in).reshape(-1)]
-        self._deep: dict[float, np.ndarray] = {}
+        self._deep: dict[tuple, np.ndarray] = {}
         # its parts (8-connected components: split's two discs) and the target's share of each, the
         # opacity-weighted fraction of the target's Gaussians over it; parts with less than
         # balance_min_share of it (stray fitted Gaussians) are not counted
@@ -258,6 +258,35 @@ class TargetSupport:
     def labels_at(self, xy: np.ndarray) -> np.ndarray:
         """(n,) the support part each point's grid column lies in (1, 2, ...; 0 = outside)."""
         return self.labels[self._index(np.asarray(xy, dtype=np.float64).reshape(-1, 2))]
+
+    def part_fractions(self, xy: np.ndarray) -> np.ndarray:
+        """(P,) the fraction of the points ``xy`` inside each part 1..P of the support."""
+        lab = self.labels_at(xy)
+        return np.array([(lab == k).mean() if len(lab) else 0.0 for k in range(1, len(self.shares) + 1)])
+
+    def short_parts(self, xy: np.ndarray, slack: float) -> list[int]:
+        """The counted parts (1-based labels; at least two counted) holding a fraction of the points
+        ``xy`` below the target's share less ``slack``: those :meth:`share_shortfall` charges."""
+        if int((self.shares > 0).sum()) < 2 or len(xy) == 0:
+            return []
+        f = self.part_fractions(xy)
+        return [k + 1 for k in range(len(f)) if self.shares[k] > 0 and f[k] < self.shares[k] - slack]
+
+    def nearest_deep(self, xy: np.ndarray, depth: float, part: int | None = None) -> np.ndarray:
+        """(n, 2) the nearest support column at least ``depth`` inside the edge (the deepest column
+        where none is that deep); with ``part``, the nearest such column of that part (1-based)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        cols = self.inside_cols
+        if part is not None:
+            cols = cols[self.labels_at(cols) == part]
+            if len(cols) == 0:
+                raise ValueError(f"the support has no part {part}")
+        key = (depth, part)
+        deep = self._deep.get(key)
+        if deep is None:
+            sd = self.signed_distance(cols)
+            deep = self._deep[key] = cols[sd <= -depth] if (sd <= -depth).any() else cols[[int(sd.argmin())]]
+        return deep[np.sqrt(((xy[:, None] - deep[None]) ** 2).sum(-1)).argmin(1)]
 
     def share_shortfall(self, xy: np.ndarray, slack: float) -> float:
         """Sum over the support's counted parts (at least two) of how far the fraction of the points
@@ -299,38 +328,17 @@ class TargetSupport:
             out[mask] = sign * (d - h).clip(min=0.0)
         return out
 
-    def nearest_deep(self, xy: np.ndarray, depth: float) -> np.ndarray:
-        """(n, 2) the nearest support column at least ``depth`` inside the edge (the deepest column
-        where none is that deep)."""
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        deep = self._deep.get(depth)
-        if deep is None:
-            sd = self.signed_distance(self.inside_cols)
-            deep = self._deep[depth] = (self.inside_cols[sd <= -depth] if (sd <= -depth).any()
-                                        else self.inside_cols[[int(sd.argmin())]])
-        return deep[np.sqrt(((xy[:, None] - deep[None]) ** 2).sum(-1)).argmin(1)]
 
-
-def finishing_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: float, margin: float,
-                         offsets=(0.0, 0.03, -0.03), backs=(0.012, 0.02), max_candidates: int = 24) -> np.ndarray:
-    """(C, 4) pushes that carry each estimated object outside the support (signed distance > -``margin``)
-    toward the nearest column ``depth`` inside it: the blade put down ``back`` behind the object,
-    shifted ``offset`` along the blade, pushed until the object's centre reaches that column (the
-    blade's face and half an object lie ``pusher_thickness / 2 + size / 2`` ahead of its centre line).
-    Objects farthest out first; at most ``max_candidates`` pushes (clipped to the simulator's limits)."""
+def _carry_pushes(starts: np.ndarray, goals: np.ndarray, sim, offsets, backs) -> list[np.ndarray]:
+    """Pushes that carry an object at each of ``starts`` (n, 2) to the matching ``goals`` (n, 2): the
+    blade put down ``back`` behind it, shifted ``offset`` along the blade, pushed until the object's
+    centre reaches the goal (the blade's face and half an object lie ``pusher_thickness / 2 + size / 2``
+    ahead of its centre line); clipped to the simulator's limits (so at most ``max_push_length``)."""
     from workbench.planning.episode import clip_push
 
-    if len(objs) == 0:
-        return np.zeros((0, 4))
-    sd = support.signed_distance(objs[:, :2])
-    out = np.flatnonzero(sd > -margin)
-    out = out[np.argsort(-sd[out])]
-    if len(out) == 0:
-        return np.zeros((0, 4))
-    goal = support.nearest_deep(objs[out, :2], depth)
     ahead = 0.5 * sim.pusher_thickness + 0.5 * sim.particle_size
-    cands = []
-    for p, q in zip(objs[out, :2], goal):
+    out = []
+    for p, q in zip(starts, goals):
         v = q - p
         dist = float(np.linalg.norm(v))
         if dist < 1e-6:
@@ -341,7 +349,54 @@ def finishing_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: f
             for back in backs:
                 s = p - back * e + off * side
                 length = max(dist + back - ahead, sim.min_push_length)
-                cands.append(clip_push(np.concatenate([s, s + length * e]), sim))
+                out.append(clip_push(np.concatenate([s, s + length * e]), sim))
+    return out
+
+
+def finishing_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: float, margin: float,
+                         offsets=(0.0, 0.03, -0.03), backs=(0.012, 0.02), max_candidates: int = 24) -> np.ndarray:
+    """(C, 4) pushes that carry each estimated object outside the support (signed distance > -``margin``)
+    toward the nearest column ``depth`` inside it (:func:`_carry_pushes`). Objects farthest out first;
+    at most ``max_candidates`` pushes (clipped to the simulator's limits)."""
+    if len(objs) == 0:
+        return np.zeros((0, 4))
+    sd = support.signed_distance(objs[:, :2])
+    out = np.flatnonzero(sd > -margin)
+    out = out[np.argsort(-sd[out])]
+    if len(out) == 0:
+        return np.zeros((0, 4))
+    goal = support.nearest_deep(objs[out, :2], depth)
+    cands = _carry_pushes(objs[out, :2], goal, sim, offsets, backs)
+    return np.asarray(cands[:max_candidates]).reshape(-1, 4)
+
+
+def transfer_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: float, slack: float,
+                        per_part: int = 3, offsets=(0.0, 0.03, -0.03), backs=(0.012, 0.025),
+                        max_candidates: int = 24) -> np.ndarray:
+    """(C, 4) pushes into the support's parts that hold too few of the objects (:meth:`TargetSupport.
+    short_parts`, split's disc below the target's share less ``slack``): for each such part, the
+    ``per_part`` objects nearest to it among those outside every part and those of parts holding more
+    than their share, each carried toward the nearest column ``depth`` inside the short part
+    (:func:`_carry_pushes`; a push is at most ``max_push_length``, so a far object moves part of the
+    way). The finishing candidates carry a stray object to the *nearest* part only; these fill the
+    short one. Empty when no part is short; at most ``max_candidates`` pushes."""
+    if len(objs) == 0:
+        return np.zeros((0, 4))
+    xy = objs[:, :2]
+    short = support.short_parts(xy, slack)
+    if not short:
+        return np.zeros((0, 4))
+    lab = support.labels_at(xy)
+    f = support.part_fractions(xy)
+    over = [k + 1 for k in range(len(f)) if f[k] > support.shares[k]]
+    donors = np.flatnonzero((lab == 0) | np.isin(lab, over))
+    cands: list[np.ndarray] = []
+    for part in short:
+        if len(donors) == 0:
+            break
+        goal = support.nearest_deep(xy[donors], depth, part=part)
+        near = np.argsort(np.linalg.norm(goal - xy[donors], axis=1), kind="stable")[:per_part]
+        cands += _carry_pushes(xy[donors[near]], goal[near], sim, offsets, backs)
     return np.asarray(cands[:max_candidates]).reshape(-1, 4)
 
 
@@ -456,6 +511,10 @@ class PhysicsFinisher:
         sup = self.goal_support(z_target)
         cands = finishing_candidates(objs, sup, self.sim, c.finish_depth, c.finish_margin,
                                      max_candidates=c.finish_candidates)
+        if c.finish_transfers:  # and pushes that fill a part short of its share
+            more = transfer_candidates(objs, sup, self.sim, c.finish_depth, max(c.balance_slack, 0.0),
+                                       max_candidates=c.finish_candidates)
+            cands = np.concatenate([cands.reshape(-1, 4), more])
         if extra is not None and len(extra):
             cands = np.concatenate([np.asarray(extra, dtype=np.float64).reshape(-1, 4), cands])
         scores = np.zeros((len(cands),))
@@ -482,6 +541,9 @@ class PhysicsFinisher:
         objs, n = self.stray(z, z_target)
         info = {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
                 "candidates": np.zeros((0, 4))}
+        if self.cfg.finish_transfers:  # a part short of its share engages it too (at most finish_stray out)
+            info["short_parts"] = len(self.support(z_target).short_parts(objs[:, :2], max(self.cfg.balance_slack, 0.0)))
+            info["engaged"] = info["engaged"] or (n <= self.cfg.finish_stray and info["short_parts"] > 0)
         if self.cfg.finish_goal_level > 0:  # nothing out of the counting support: aim for the tighter one
             info["goal_stray"] = self.goal_stray(objs, z_target)
             info["engaged"] = info["engaged"] or (n == 0 and info["goal_stray"] > 0)
