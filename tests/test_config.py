@@ -103,7 +103,7 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
     assert (load_recipe(old).plan.init_nudge, load_recipe(old).plan.init_nudge_where) == (0.5, "always")
     del data["plan"]["init_nudge"]
     # schema 1-4 outputs ran without the finisher; one that had it on ran the full twin on every target
-    assert (r.plan.finish_stray, r.plan.finish_lift, r.plan.finish_max_regions) == (3, 0.025, 1)
+    assert (r.plan.finish_stray, r.plan.finish_lift, r.plan.finish_max_regions) == (3, 0.025, 0)
     fin = ("finish_stray", "finish_samples", "finish_lift", "finish_iterations", "finish_max_regions")
     for k in fin:
         del data["plan"][k]
@@ -116,6 +116,14 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
     old.write_text(tomli_w.dumps(data))
     assert (load_recipe(old).plan.finish_stray, load_recipe(old).plan.finish_lift) == (8, 0.0)
     del data["plan"]["finish_stray"]
+    # schema 5 outputs ran the finisher on one-region targets only, without shares or transfers
+    for k in ("finish_share_weight", "finish_transfers"):
+        del data["plan"][k]
+    data["schema"] = 5
+    old.write_text(tomli_w.dumps(data))
+    got = load_recipe(old).plan
+    assert (got.finish_max_regions, got.finish_share_weight, got.finish_transfers) == (1, 0.0, False)
+    assert (r.plan.finish_max_regions, r.plan.finish_share_weight, r.plan.finish_transfers) == (0, 0.1, True)
     data["schema"] = 1
     old.write_text(tomli_w.dumps(data))
     # an explicit value in an old file is kept; a hand-written recipe (no schema) gets today's default

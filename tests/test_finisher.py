@@ -3,6 +3,7 @@ the choice by simulation on the perceived state."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -252,8 +253,6 @@ def test_transfer_candidates_carry_objects_into_the_part_short_of_its_share():
 def test_finisher_with_transfers_engages_on_a_short_disc_and_fills_it():
     """Every object inside a support part, but disc b short of its share: only with ``finish_transfers``
     does the finisher engage, and its simulated choice moves an object from a into b."""
-    from workbench.config import from_dict
-    from workbench.errors import ConfigError
     from workbench.sim.config import CameraConfig
 
     a, b, _, _, _ = _split_target()
@@ -261,8 +260,6 @@ def test_finisher_with_transfers_engages_on_a_short_disc_and_fills_it():
     objs = np.concatenate([a, b[:3]])  # 9 / 3: b holds 0.25 < 0.4 - 0.1
     z = cube_surface(objs, seed=5)
     sim = SimConfig(num_particles=len(objs))
-    with pytest.raises(ConfigError, match="finish_share_weight"):
-        from_dict(PlanConfig, {"finish_transfers": True})
     cfg = PlanConfig(finish_stray=3, finish_share_weight=0.1, finish_transfers=True, finish_candidates=6)
     u_none = np.array([0.40, -0.12, 0.42, -0.12])  # the "MPC's" push: touches nothing
     with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
@@ -274,8 +271,9 @@ def test_finisher_with_transfers_engages_on_a_short_disc_and_fills_it():
         # simulated: doing nothing leaves b 0.4 - 0.1 - 3/12 short (0.1 m per unit), the chosen push
         # moves an object into b (4/12 >= 0.3) and leaves every object inside a disc
         assert info["mpc_score"] == pytest.approx(0.1 * (0.3 - 3 / 12), abs=3e-3) and info["score"] < 1e-4
-        fin.cfg = PlanConfig(finish_stray=3, finish_share_weight=0.1)  # without transfers: not engaged
-        assert not fin.assess(z, zt)["engaged"]
+        for off in ({"finish_transfers": False}, {"finish_share_weight": 0.0}):  # either off: not engaged
+            fin.cfg = dataclasses.replace(cfg, **off)
+            assert not fin.assess(z, zt)["engaged"]
 
 
 def test_estimate_yaws_of_rotated_cubes():

@@ -767,23 +767,28 @@ def test_nudge_tries_keep_the_draw_whose_blade_lands_on_the_least_material():
     assert (((a - tried[:, :2]) * d / d.norm(dim=1, keepdim=True)).sum(1) > 0.005).all()  # the blade put down behind it: it is carried
 
 
-def test_retry_rounds_and_finisher_only_for_targets_of_few_regions():
-    """PlanConfig.for_regions: the retry rounds and the finisher run on one-region targets (collect,
-    redistribute) and are dropped for split's two discs; retry_max_regions = 0 / finish_max_regions = 0
-    keep them everywhere. The balance term is dropped for one region (where it is constant) and kept for two."""
+def test_retry_rounds_only_for_one_region_targets_and_the_finisher_everywhere():
+    """PlanConfig.for_regions: the retry rounds run on one-region targets (collect, redistribute) and are
+    dropped for split's two discs (retry_max_regions = 0 keeps them everywhere); the finisher runs on every
+    target (finish_max_regions = 0, schema 6; 1 drops it on split). The balance term and the finisher's
+    shares and transfers are dropped for one region (where they are constant) and kept for two."""
     cfg = PlanConfig()
     assert cfg.retry_rounds == 2 and cfg.retry_max_regions == 1 and cfg.balance_weight == 8.0
-    assert cfg.finish_stray == 3 and cfg.finish_max_regions == 1
+    assert cfg.finish_stray == 3 and cfg.finish_max_regions == 0
+    assert cfg.finish_share_weight == 0.1 and cfg.finish_transfers
     one = cfg.for_regions(1)
     assert one.retry_rounds == 2 and one.balance_weight == 0.0 and one.num_samples == cfg.num_samples
-    assert one.finish_stray == 3
+    assert one.finish_stray == 3 and one.finish_share_weight == 0.0 and not one.finish_transfers
     two = cfg.for_regions(2)
     assert two.retry_rounds == 0 and two.num_samples == cfg.num_samples and cfg.retry_rounds == 2
-    assert two.balance_weight == 8.0 and two.finish_stray == 0 and cfg.finish_stray == 3
-    assert dataclasses.replace(one, balance_weight=cfg.balance_weight) == cfg  # nothing else changes
-    assert dataclasses.replace(two, retry_rounds=2, finish_stray=3) == cfg
-    always = PlanConfig(retry_max_regions=0, finish_max_regions=0)
-    assert always.for_regions(2).retry_rounds == 2 and always.for_regions(2).finish_stray == 3
+    assert two.balance_weight == 8.0 and two.finish_stray == 3 and two.finish_transfers
+    assert dataclasses.replace(one, balance_weight=cfg.balance_weight, finish_share_weight=0.1,
+                               finish_transfers=True) == cfg  # nothing else changes
+    assert dataclasses.replace(two, retry_rounds=2) == cfg
+    schema5 = PlanConfig(finish_max_regions=1)
+    assert schema5.for_regions(2).finish_stray == 0 and schema5.for_regions(1).finish_stray == 3
+    always = PlanConfig(retry_max_regions=0)
+    assert always.for_regions(2).retry_rounds == 2
     assert PlanConfig(retry_rounds=0).for_regions(1).retry_rounds == 0
 
 
@@ -995,12 +1000,16 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("collect", "plan.retry_rounds=0") == sig("collect", "plan.retry_rounds=0", "plan.retry_max_regions=0")
     assert sig("collect") == sig("collect", "plan.retry_max_regions=0")  # one region: the rounds run either way
     assert sig("split") != sig("split", "plan.retry_max_regions=0") and "retry_max_regions" not in sig("split")
-    # the finisher likewise: off on split (none of its settings count), on for one region, where its
-    # settings count but not where its candidates are simulated
-    assert sig("split") == sig("split", "plan.finish_stray=0", "plan.finish_lift=0")
-    assert not any(k.startswith("finish_") for k in sig("split"))
+    # the finisher likewise: where it is off (split with finish_max_regions = 1, schema 5) none of its
+    # settings count; where it runs they do, but not where its candidates are simulated, and on one
+    # region not its shares (for_regions drops them)
+    assert sig("split", "plan.finish_max_regions=1") == sig("split", "plan.finish_stray=0", "plan.finish_lift=0")
+    assert not any(k.startswith("finish_") for k in sig("split", "plan.finish_max_regions=1"))
+    assert sig("split") != sig("split", "plan.finish_max_regions=1") and sig("split")["finish_transfers"]
+    assert sig("split") != sig("split", "plan.finish_transfers=false")
+    assert sig("collect") == sig("collect", "plan.finish_share_weight=0", "plan.finish_transfers=false")
     assert sig("collect") != sig("collect", "plan.finish_stray=0") and "finish_max_regions" not in sig("collect")
-    assert sig("collect") == sig("collect", "plan.finish_max_regions=0", "plan.finish_workers=1")
+    assert sig("collect") == sig("collect", "plan.finish_max_regions=1", "plan.finish_workers=1")
     assert sig("collect") != sig("collect", "plan.finish_lift=0")
     assert sig("collect", "plan.finish_stray=0") == sig("collect", "plan.finish_stray=0", "plan.finish_lift=0")
     # without nudges, where they would go is no part of the experiment (a row made before the field resumes)

@@ -10,7 +10,7 @@ config beside every output.
 A resolved config carries ``schema = SCHEMA_VERSION``. When a new field's default would change
 what an older output did (the leak term, on by default since schema 2), reading a config of an
 older schema first fills that field with the value the output ran with (:data:`MIGRATIONS`; the
-end-game finisher, on by default since schema 5), so
+end-game finisher, on by default since schema 5, on split too since schema 6), so
 ``eval --resume``, the report and the benchmarks re-read old result directories as they ran. A
 file without ``schema`` is a hand-written recipe and gets the current defaults.
 """
@@ -37,7 +37,7 @@ from workbench.sim.config import CameraConfig, CollectConfig, SimConfig, TaskCon
 
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 """Layout version of the resolved configs that :func:`save_resolved` writes. Bump it whenever a new
 field's default is not what older outputs did, and add the step to :data:`MIGRATIONS`."""
 
@@ -75,7 +75,16 @@ def _v4_to_v5(data: dict) -> None:
         plan.setdefault(k, v)
 
 
-MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5}
+def _v5_to_v6(data: dict) -> None:
+    # schema 6 runs the finisher on every target (split too), with split's shares in its score and its
+    # transfer pushes; every output before it ran on one-region targets only (unless the config says
+    # otherwise) and without the transfers, and a finisher it ran on split scored without shares unless set
+    plan = data.setdefault("plan", {})
+    for k, v in (("finish_max_regions", 1), ("finish_share_weight", 0.0), ("finish_transfers", False)):
+        plan.setdefault(k, v)
+
+
+MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6}
 """``MIGRATIONS[v]`` turns a resolved config of schema v into one of schema v + 1 (in place)."""
 
 

@@ -234,11 +234,10 @@ class PlanConfig:
                       "the stray cubes, ~0.15 s). 8: 72/100 at a median 7.5 s (full twin), 70/100 at 4.4 s (cheap "
                       "twin; recipes/eval-finisher.toml, eval-finisher-cheap.toml). 0 = off: the gradient MPC alone")
     finish_max_regions: int = spec(
-        1, ge=0, help="the finisher runs only where the task's target has at most this many regions (0 = always): "
-                      "collect's disc, redistribute's line, corner and ring. On split (two discs) its score "
-                      "ignores the per-disc share, so it can fill the nearer disc and leave the other short "
-                      "(seeds 0-7, finish_stray = 8: 3/8 against 4/8 without), and its object estimate put the "
-                      "demo's median replanning over 2 s (split seed 0, the same day: 2.05 s against 1.84 s)")
+        0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
+                      "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
+                      "finish_share_weight and finish_transfers its score ignores the per-disc share and it "
+                      "fills the nearer disc (seeds 0-7, finish_stray = 8: 3/8 against 4/8 without)")
     finish_candidates: int = spec(24, ge=1, help="finisher: at most this many finishing pushes per step "
                                   "(6 per stray object, farthest first), besides the MPC's choice")
     finish_spacing: float = spec(0.0025, gt=0.0, help="finisher: pitch (m) of the grid of the target's support "
@@ -258,17 +257,19 @@ class PlanConfig:
                                 "a few mm wider than the region). 0.003 counted 10-20 cubes of finished rings "
                                 "as stray, more than finish_stray, so the finisher seldom engaged (2/11 rings "
                                 "vs 5/11 at 0)")
-    finish_share_weight: float = spec(0.0, ge=0.0, help="finisher: > 0 adds this (m) times the share shortfall of "
+    finish_share_weight: float = spec(0.1, ge=0.0, help="finisher: > 0 adds this (m) times the share shortfall of "
                                       "the target support's parts to the simulated score (split: a disc holding less "
                                       "than the target's share less balance_slack of the objects); the finisher "
-                                      "otherwise fills the nearest disc and can leave the other short. 0 = off")
-    finish_transfers: bool = spec(False, help="finisher, with finish_share_weight > 0 on a target of several "
+                                      "otherwise fills the nearest disc and can leave the other short. Only on "
+                                      "targets of several regions (for_regions drops it on one). 0 = off")
+    finish_transfers: bool = spec(True, help="finisher, with finish_share_weight > 0 (the shares its pushes are "
+                                  "scored on; without it they do nothing) on a target of several "
                                   "parts (split's discs): also proposes pushes that carry the objects nearest a "
                                   "part short of its share (outside every part, or in a part over its share) into "
                                   "it, and engages also when no object is out but a part is short (at most "
                                   "finish_stray out). Its finishing pushes otherwise carry each stray object to the "
                                   "nearest disc only, and a split that ends 0.68 / 0.28 with two cubes out stays "
-                                  "there. Off by default")
+                                  "there. Only on targets of several regions (for_regions drops it on one)")
     finish_yaw: bool = spec(False, help="finisher: simulate the objects at yaws estimated from the fit (the rotation "
                             "of each cluster's smallest outline) instead of random ones. A median 0.3 deg off "
                             "on synthetic cube surfaces of 24 points, but 16 deg on fitted ring end states (~6 "
@@ -304,8 +305,8 @@ class PlanConfig:
     def for_regions(self, num_regions: int) -> "PlanConfig":
         """This section as the planner runs it on a target of ``num_regions`` regions: the retry rounds
         are dropped when there are more than ``retry_max_regions`` (> 0) of them, the finisher when there
-        are more than ``finish_max_regions`` (> 0), the balance term when there is only one (it is
-        constant there)."""
+        are more than ``finish_max_regions`` (> 0), the balance term and the finisher's shares
+        (``finish_share_weight``, ``finish_transfers``) when there is only one (they are constant there)."""
         out = self
         if self.retry_rounds and 0 < self.retry_max_regions < num_regions:
             out = dataclasses.replace(out, retry_rounds=0)
@@ -313,6 +314,8 @@ class PlanConfig:
             out = dataclasses.replace(out, finish_stray=0)
         if self.balance_weight and num_regions <= 1:
             out = dataclasses.replace(out, balance_weight=0.0)
+        if (self.finish_share_weight or self.finish_transfers) and num_regions <= 1:  # no shares to keep
+            out = dataclasses.replace(out, finish_share_weight=0.0, finish_transfers=False)
         return out
 
     def check(self) -> str | None:
@@ -322,8 +325,6 @@ class PlanConfig:
                                                           "hole)" if self.init_nudge > 0 else ""))
         if not self.query_heights:
             return "query_heights needs at least one height"
-        if self.finish_transfers and self.finish_share_weight <= 0:
-            return "finish_transfers needs finish_share_weight > 0 (the shares are what its pushes are scored on)"
         return None
 
 

@@ -14,7 +14,10 @@ them. This module closes that gap without reading the true state: it
    of its peak, closed by ``hole_seal``; signed distance to its edge);
 3. proposes **finishing pushes** for the objects outside it (:func:`finishing_candidates`: the blade
    put down behind the object, centred on it or shifted along the blade, carried toward the nearest
-   point well inside the support, long enough to leave it ``finish_depth`` inside the edge);
+   point well inside the support, long enough to leave it ``finish_depth`` inside the edge), and on a
+   target of several parts (split's discs) with ``finish_transfers`` **transfer pushes** into a part
+   short of its share (:func:`transfer_candidates`: the objects nearest to it, stray or in a part
+   over its share, carried into it);
 4. **simulates** every candidate (and the MPC's own push) on a physics scene built from the estimated
    objects and keeps the one whose simulated outcome is closest to the support
    (:meth:`PhysicsFinisher.choose`; the twin scenes, one per ``finish_workers`` process, are
@@ -22,14 +25,17 @@ them. This module closes that gap without reading the true state: it
 
 It uses the same simulator as the task (a twin: same cube size, friction, pusher), which is what a
 "physics model of the perceived state" means here; a real robot would need a calibrated simulator.
-It engages only when at most ``plan.finish_stray`` objects are estimated outside the support, and
+It engages only when at most ``plan.finish_stray`` objects are estimated outside the support (and,
+with ``finish_transfers``, at least one is or a part is short of its share; the share shortfall is
+part of the score with ``finish_share_weight``), and
 costs one simulated push (a median 0.65 s under ``eval --workers 2`` on this machine) per candidate
 and copy; its twin may be cheaper than the task's simulator (``finish_lift``, ``finish_iterations``: a
 lower approach and fewer solver iterations, 0.35x the time, as close to the full twin's choice as the
 full twin is to itself started 0.1 mm higher; ``benchmarks/bench_finisher_twin.py``; in closed loop
 0.18 s per candidate and 70/100 *redistribute* trials against the full twin's 72/100). The default
-recipe (schema 5) engages it at ``finish_stray = 3`` on the cheap twin, and only on one-region targets
-(``finish_max_regions``: :meth:`PlanConfig.for_regions` drops it on *split*).
+recipe engages it at ``finish_stray = 3`` on the cheap twin, on one-region targets since schema 5 and
+on *split* too, with its shares and transfers, since schema 6 (``finish_max_regions = 1`` is the
+former; :meth:`PlanConfig.for_regions` drops the shares where the target is one region).
 """
 
 from __future__ import annotations
@@ -511,7 +517,7 @@ class PhysicsFinisher:
         sup = self.goal_support(z_target)
         cands = finishing_candidates(objs, sup, self.sim, c.finish_depth, c.finish_margin,
                                      max_candidates=c.finish_candidates)
-        if c.finish_transfers:  # and pushes that fill a part short of its share
+        if c.finish_transfers and c.finish_share_weight > 0:  # and pushes that fill a part short of its share
             more = transfer_candidates(objs, sup, self.sim, c.finish_depth, max(c.balance_slack, 0.0),
                                        max_candidates=c.finish_candidates)
             cands = np.concatenate([cands.reshape(-1, 4), more])
@@ -541,7 +547,7 @@ class PhysicsFinisher:
         objs, n = self.stray(z, z_target)
         info = {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
                 "candidates": np.zeros((0, 4))}
-        if self.cfg.finish_transfers:  # a part short of its share engages it too (at most finish_stray out)
+        if self.cfg.finish_transfers and self.cfg.finish_share_weight > 0:  # a short part engages it too
             info["short_parts"] = len(self.support(z_target).short_parts(objs[:, :2], max(self.cfg.balance_slack, 0.0)))
             info["engaged"] = info["engaged"] or (n <= self.cfg.finish_stray and info["short_parts"] > 0)
         if self.cfg.finish_goal_level > 0:  # nothing out of the counting support: aim for the tighter one
