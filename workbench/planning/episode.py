@@ -279,9 +279,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                     pick = "none" if k < 0 else "the MPC's push" if j == 0 else f"finishing push {j} of {n}"
                     out = (f"{finish['stray']}" if not finish.get("goal_stray") or finish["stray"]
                            else f"0 (of its tighter goal: {finish['goal_stray']})")
-                    if finish.get("short_parts"):
-                        out += f" ({finish['short_parts']} part(s) short of their share)"
-                    print(f"         finisher: {out} cube(s) estimated outside the target, {n} "
+                    short = (f", {finish['short_parts']} region(s) short of their share" if finish.get("short_parts")
+                             else "")
+                    print(f"         finisher: {out} cube(s) estimated outside the target{short}, {n} "
                           f"finishing push(es) simulated in {finish.get('finish_s', 0.0):.1f} s, chose {pick}", flush=True)
                 if rec and plan is not None:
                     hist = np.asarray(plan.cost_history)  # (N+1, K); NaN after a shorter retry round's last step
