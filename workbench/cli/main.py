@@ -211,13 +211,13 @@ def episode(
                       cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
             s = run_episode(r, r.episode.checkpoint or None, recorder=rec, policy=r.episode.policy)
     except EpisodeInterrupted as e:  # keep what was done: a partial summary next to the closed recording
-        write_json_atomic(sum_path, e.summary)
-        save_resolved(r, sum_path.parent, name=sum_path.stem + ".config.toml")
-        typer.echo(f"interrupted after {e.summary['steps']} push(es): partial summary {sum_path} "
-                   f"(\"interrupted\": true), recording {rec_path}", err=True)
-        raise typer.Exit(130) from None
+        s = e.summary
     write_json_atomic(sum_path, s)
     save_resolved(r, sum_path.parent, name=sum_path.stem + ".config.toml")
+    if s.get("interrupted"):
+        typer.echo(f"interrupted after {s['steps']} push(es): partial summary {sum_path} "
+                   f"(\"interrupted\": true), recording {rec_path}", err=True)
+        raise typer.Exit(130)
     plan_s = s["plan_s"]
     echo_kv(f"episode {s['task']} seed {s['seed']}: {'SUCCESS' if s['success'] else 'not solved'}", {
         "fraction_in_target": s["fraction_in_target"], "state_error_m": s["state_error"], "pushes": s["steps"],

@@ -282,14 +282,14 @@ class TargetSupport:
         """(n, 2) the nearest support column at least ``depth`` inside the edge (the deepest column
         where none is that deep); with ``part``, the nearest such column of that part (1-based)."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        cols = self.inside_cols
-        if part is not None:
-            cols = cols[self.labels_at(cols) == part]
-            if len(cols) == 0:
-                raise ValueError(f"the support has no part {part}")
         key = (depth, part)
         deep = self._deep.get(key)
         if deep is None:
+            cols = self.inside_cols
+            if part is not None:
+                cols = cols[self.labels_at(cols) == part]
+                if len(cols) == 0:
+                    raise ValueError(f"the support has no part {part}")
             sd = self.signed_distance(cols)
             deep = self._deep[key] = cols[sd <= -depth] if (sd <= -depth).any() else cols[[int(sd.argmin())]]
         return deep[np.sqrt(((xy[:, None] - deep[None]) ** 2).sum(-1)).argmin(1)]
@@ -300,8 +300,7 @@ class TargetSupport:
         form, on object counts); 0 for a target in one part."""
         if int((self.shares > 0).sum()) < 2 or len(xy) == 0:
             return 0.0
-        lab = self.labels_at(xy)
-        f = np.array([(lab == k).mean() for k in range(1, len(self.shares) + 1)])
+        f = self.part_fractions(xy)
         return float(np.clip(self.shares - slack - f, 0.0, None)[self.shares > 0].sum())
 
     def _index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -442,6 +441,16 @@ class PhysicsFinisher:
         self._goal: tuple[torch.Tensor, TargetSupport] | None = None
         self.yaws: np.ndarray | None = None  # the last estimate's yaws (finish_yaw)
 
+    @property
+    def share_slack(self) -> float:
+        """The share a part may lack before the score charges it (the balance term's hinge, >= 0)."""
+        return max(self.cfg.balance_slack, 0.0)
+
+    @property
+    def transfers(self) -> bool:
+        """Whether transfer pushes are proposed, and a short part engages: they are scored on the shares."""
+        return self.cfg.finish_transfers and self.cfg.finish_share_weight > 0
+
     def support(self, z_target: Gaussians) -> TargetSupport:
         """The counting support (``leak_level``): objects outside it are the stray ones that engage the finisher."""
         return self._cached_support("_support", z_target, self.cfg)
@@ -517,8 +526,8 @@ class PhysicsFinisher:
         sup = self.goal_support(z_target)
         cands = finishing_candidates(objs, sup, self.sim, c.finish_depth, c.finish_margin,
                                      max_candidates=c.finish_candidates)
-        if c.finish_transfers and c.finish_share_weight > 0:  # and pushes that fill a part short of its share
-            more = transfer_candidates(objs, sup, self.sim, c.finish_depth, max(c.balance_slack, 0.0),
+        if self.transfers:  # and pushes that fill a part short of its share
+            more = transfer_candidates(objs, sup, self.sim, c.finish_depth, self.share_slack,
                                        max_candidates=c.finish_candidates)
             cands = np.concatenate([cands.reshape(-1, 4), more])
         if extra is not None and len(extra):
@@ -526,7 +535,7 @@ class PhysicsFinisher:
         scores = np.zeros((len(cands),))
         score_now = 0.0
         variants = self.variants(objs, quats, yaws)
-        share = (c.finish_share_weight, max(c.balance_slack, 0.0))
+        share = (c.finish_share_weight, self.share_slack)
         for pos, quat in variants:
             start, ends, issues = self.pool.run(pos, quat, cands)
             score_now += support_score(start, sup, c.finish_margin, (), *share) / len(variants)
@@ -547,8 +556,8 @@ class PhysicsFinisher:
         objs, n = self.stray(z, z_target)
         info = {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
                 "candidates": np.zeros((0, 4))}
-        if self.cfg.finish_transfers and self.cfg.finish_share_weight > 0:  # a short part engages it too
-            info["short_parts"] = len(self.support(z_target).short_parts(objs[:, :2], max(self.cfg.balance_slack, 0.0)))
+        if self.transfers:  # a part short of its share engages it too
+            info["short_parts"] = len(self.support(z_target).short_parts(objs[:, :2], self.share_slack))
             info["engaged"] = info["engaged"] or (n <= self.cfg.finish_stray and info["short_parts"] > 0)
         if self.cfg.finish_goal_level > 0:  # nothing out of the counting support: aim for the tighter one
             info["goal_stray"] = self.goal_stray(objs, z_target)
