@@ -792,6 +792,16 @@ def test_retry_rounds_only_for_one_region_targets_and_the_finisher_everywhere():
     assert PlanConfig(retry_rounds=0).for_regions(1).retry_rounds == 0
 
 
+def test_finish_stray_hole_only_on_targets_with_a_hole():
+    """PlanConfig.for_target: finish_stray_hole replaces finish_stray on a target with a hole and
+    nowhere else; 0 (or the finisher off) leaves the section as it is."""
+    cfg = PlanConfig(finish_stray_hole=8)
+    assert cfg.for_target(True).finish_stray == 8 and cfg.for_target(False).finish_stray == 3
+    assert dataclasses.replace(cfg.for_target(True), finish_stray=3) == cfg  # nothing else changes
+    assert PlanConfig().for_target(True) == PlanConfig()
+    assert PlanConfig(finish_stray=0, finish_stray_hole=8).for_target(True).finish_stray == 0
+
+
 def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):
     """fallback_coarse_scale: when no candidate beats not pushing (at z0 == target none can), one
     more round on the cost plus the coarse term runs and its best is executed; the result reports that
@@ -1012,6 +1022,13 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("collect") == sig("collect", "plan.finish_max_regions=1", "plan.finish_workers=1")
     assert sig("collect") != sig("collect", "plan.finish_lift=0")
     assert sig("collect", "plan.finish_stray=0") == sig("collect", "plan.finish_stray=0", "plan.finish_lift=0")
+    # finish_stray_hole acts only where a target can have a hole: not on collect's or split's discs
+    assert sig("split") == sig("split", "plan.finish_stray_hole=8") and "finish_stray_hole" not in sig("split")
+    assert sig("redistribute") != sig("redistribute", "plan.finish_stray_hole=8")
+    assert sig("redistribute", "task.pattern=line") == sig("redistribute", "task.pattern=line",
+                                                              "plan.finish_stray_hole=8")  # a rectangle has none
+    assert sig("redistribute", "task.pattern=corner") != sig("redistribute", "task.pattern=corner",
+                                                                "plan.finish_stray_hole=8")  # a polyline may close
     # without nudges, where they would go is no part of the experiment (a row made before the field resumes)
     off = ("plan.init_nudge=0", "plan.hole_weight=0")
     assert sig("redistribute", *off) == sig("redistribute", *off, "plan.init_nudge_where=always")

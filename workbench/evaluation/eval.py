@@ -145,7 +145,7 @@ def _rewrite_trials(path: Path, records: list[dict]) -> None:
 def _signature(recipe) -> dict:
     """The parts of a recipe that change what a trial does (not where it is written or how fast)."""
     from workbench.planning.episode import checkpoint_field
-    from workbench.sim.tasks import num_target_regions
+    from workbench.sim.tasks import num_target_regions, target_may_have_hole
 
     d = recipe_to_dict(recipe)
     # the [plan] the episodes run with: retry rounds that do not apply to this task's target are not part of it
@@ -154,6 +154,8 @@ def _signature(recipe) -> dict:
     d["plan"].pop("finish_workers", None)  # nor where the finisher's candidates are simulated
     d["plan"].pop("retry_max_regions", None)  # for_regions has applied it: retry_rounds holds its effect
     d["plan"].pop("finish_max_regions", None)  # and finish_stray this one's
+    if not target_may_have_hole(recipe.task):  # no target of this task has a hole: finish_stray_hole never acts
+        d["plan"].pop("finish_stray_hole", None)
     if not d["plan"].get("finish_stray"):  # without the finisher its settings mean nothing
         for k in [k for k in d["plan"] if k.startswith("finish_")]:
             d["plan"].pop(k)

@@ -233,6 +233,14 @@ class PlanConfig:
                       "pushes, median replanning 1.07x the plain MPC's pushes (the object estimate that counts "
                       "the stray cubes, ~0.15 s). 8: 72/100 at a median 7.5 s (full twin), 70/100 at 4.4 s (cheap "
                       "twin; recipes/eval-finisher.toml, eval-finisher-cheap.toml). 0 = off: the gradient MPC alone")
+    finish_stray_hole: int = spec(
+        0, ge=0, help="> 0: on a target whose fitted support has a hole (redistribute's ring; the test of "
+                      "hole_weight and init_nudge_where = 'holes'), the finisher engages with up to this many "
+                      "objects estimated out instead of finish_stray. The ring's failures plateau with 4-13 cubes "
+                      "out and the estimate counts ~2 more than are truly out there (4.5 where 2-3 are), so at "
+                      "finish_stray = 3 it engages on a fifth of the ring's near misses (lines / corners: 70-90 %); "
+                      "finish_stray = 8 solved 18/87 rings over three draws against 11/87 at 3, and 65/71 lines "
+                      "and corners against 68/71. 0 = finish_stray everywhere")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
@@ -317,6 +325,14 @@ class PlanConfig:
         if (self.finish_share_weight or self.finish_transfers) and num_regions <= 1:  # no shares to keep
             out = dataclasses.replace(out, finish_share_weight=0.0, finish_transfers=False)
         return out
+
+    def for_target(self, has_hole: bool) -> "PlanConfig":
+        """This section as the finisher runs it on a fitted target with (``has_hole``) or without a
+        hole: ``finish_stray_hole`` (> 0) replaces ``finish_stray`` on a target with one (the finisher
+        off stays off)."""
+        if self.finish_stray and self.finish_stray_hole and has_hole:
+            return dataclasses.replace(self, finish_stray=self.finish_stray_hole)
+        return self
 
     def check(self) -> str | None:
         always = self.init_nudge if self.init_nudge_where == "always" else 0.0

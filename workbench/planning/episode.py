@@ -232,7 +232,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
         finisher = None
         if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
-            finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, pcfg))
+            fcfg = pcfg.for_target(planner.target_has_hole(z_target))  # finish_stray_hole on a ring
+            finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, fcfg))
         centers = np.array([r.center() for r in task.regions])
         iter_base = 0
         pos, quat = scene.particle_states()
@@ -393,6 +394,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "checkpoint": ckpt_id,
             "plan": {"K": pcfg.num_samples, "N": pcfg.num_iters, "T": pcfg.horizon, "lr": pcfg.lr,
                      "retry_rounds": pcfg.retry_rounds, "batches": batches,
+                     # at most this many objects out engage the finisher on this target (0 = off)
+                     "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
                      # threads that ran the batches (the plan_s above depend on it, the pushes do not)
                      "batch_threads": planner.group_threads(batches)},
             "log": steps_log,

@@ -250,6 +250,15 @@ def num_target_regions(cfg: TaskConfig) -> int:
     return 2 if cfg.name == "split" else 1
 
 
+def target_may_have_hole(cfg: TaskConfig) -> bool:
+    """Whether :func:`task_regions` can draw a target with a hole for ``cfg`` (a redistribute pattern
+    in play with a ring or a polyline shape; collect's and split's discs have none)."""
+    if cfg.name != "redistribute":
+        return False
+    pats = [p for p in cfg.patterns if cfg.pattern in ("random", p.name)]
+    return any(s.kind in ("ring", "polyline") for p in pats for s in p.shapes)
+
+
 def arrange_in_regions(regions: list[Region], n: int, size: float, rng: np.random.Generator, z0: float
                        ) -> np.ndarray:
     """Non-overlapping particle centres spread over the regions (split evenly by area)."""
