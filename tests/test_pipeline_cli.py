@@ -315,9 +315,11 @@ def test_finisher_episode(pipeline):
     out, rrd = root / "finish.json", root / "finish.rrd"
     p = run_cli("episode", "--task", "collect", "--seed", 1, "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
                 *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
+                "--set", "plan.finish_stray_hole=4",  # acts on targets with a hole only: not collect's disc
                 "--set", "plan.finish_candidates=2", "--summary", out, "--record", rrd)
     assert "finisher:" in p.stdout and "2 finishing push(es) simulated" in p.stdout  # the console says what it did
     s = json.loads(out.read_text())
+    assert s["plan"]["finish_stray"] == 12 and not s["target_hole"]
     f = s["log"][0]["finish"]
     assert 1 <= f["stray"] <= 12 and f["engaged"] and f["num_candidates"] == 2  # the pile starts off the target
     assert 0 <= f["index"] <= 2 and f["score"] <= f["mpc_score"] and f["finish_s"] > 0
