@@ -265,17 +265,19 @@ class TargetSupport:
         """(n,) the support part each point's grid column lies in (1, 2, ...; 0 = outside)."""
         return self.labels[self._index(np.asarray(xy, dtype=np.float64).reshape(-1, 2))]
 
-    def part_fractions(self, xy: np.ndarray) -> np.ndarray:
-        """(P,) the fraction of the points ``xy`` inside each part 1..P of the support."""
-        lab = self.labels_at(xy)
+    def part_fractions(self, xy: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
+        """(P,) the fraction of the points ``xy`` inside each part 1..P of the support (``labels``: their
+        :meth:`labels_at`, where the caller has them)."""
+        lab = self.labels_at(xy) if labels is None else labels
         return np.array([(lab == k).mean() if len(lab) else 0.0 for k in range(1, len(self.shares) + 1)])
 
-    def short_parts(self, xy: np.ndarray, slack: float) -> list[int]:
+    def short_parts(self, xy: np.ndarray, slack: float, fractions: np.ndarray | None = None) -> list[int]:
         """The counted parts (1-based labels; at least two counted) holding a fraction of the points
-        ``xy`` below the target's share less ``slack``: those :meth:`share_shortfall` charges."""
+        ``xy`` below the target's share less ``slack``: those :meth:`share_shortfall` charges
+        (``fractions``: their :meth:`part_fractions`, where the caller has them)."""
         if int((self.shares > 0).sum()) < 2 or len(xy) == 0:
             return []
-        f = self.part_fractions(xy)
+        f = self.part_fractions(xy) if fractions is None else fractions
         return [k + 1 for k in range(len(f)) if self.shares[k] > 0 and f[k] < self.shares[k] - slack]
 
     def nearest_deep(self, xy: np.ndarray, depth: float, part: int | None = None) -> np.ndarray:
@@ -388,11 +390,11 @@ def transfer_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: fl
     if len(objs) == 0:
         return np.zeros((0, 4))
     xy = objs[:, :2]
-    short = support.short_parts(xy, slack)
+    lab = support.labels_at(xy)  # one lookup for the fractions, the short parts and the donors
+    f = support.part_fractions(xy, labels=lab)
+    short = support.short_parts(xy, slack, fractions=f)
     if not short:
         return np.zeros((0, 4))
-    lab = support.labels_at(xy)
-    f = support.part_fractions(xy)
     over = [k + 1 for k in range(len(f)) if f[k] > support.shares[k]]
     donors = np.flatnonzero((lab == 0) | np.isin(lab, over))
     cands: list[np.ndarray] = []
