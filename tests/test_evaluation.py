@@ -252,8 +252,10 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     # the views sweep's 4-view point and the cube row, each on the sweep's seeds
     main = _fake_result(tmp_path, "mpc-collect", "collect", [], 4, 6)
     other = _fake_result(tmp_path, "mpc-collect-K8", "collect", ["plan.num_samples=8", "eval.label=K8"], 0, 4)
+    # another draw of the main row's samples is not the sweep's 4-view point (its peers ran policy seed 0)
+    draw = _fake_result(tmp_path, "mpc-collect-draw1", "collect", ["episode.policy_seed=1"], 0, 6)
     out = tmp_path / "report"
-    p = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, "--out", out)
+    p = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, draw, "--out", out)
     md = (out / "report.md").read_text()
     assert "views.png" in p.stdout
     assert "## Table I" in md and "## Table II" in md
@@ -274,7 +276,7 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     assert "![views](views.png)" in md and "| 1 | 0.25 [" in views and "| 2 | 0.75 [" in views
     # 4 views comes from the main run (collect only); the K=8 run differs in more than views
     assert "| 4 | 1.00 [" in views and "(4) |" in views and f"4 (collect) = `{main}` (the 4 of its 6" in views
-    assert "K8" not in views
+    assert "K8" not in views and "draw1" not in views
     # the paired tables: every collect row on the 2 seeds the heuristic ran
     paired = md.split("(paired comparison)")[1].split("## ")[0]
     row = next(line for line in paired.splitlines() if line.startswith(f"| mpc (ck), ≤ {n} pushes |"))
@@ -288,7 +290,7 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     sources = md.split("## Sources")[1]
     assert "| shape=sphere |" in sources and "| views=2 |" in sources  # a shape point is named, not numbered
     # re-running over a glob that now also catches the last report folder: it is skipped, same report
-    again = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, out, "--out", out)
+    again = run_cli("report", evals["heur"], random_eval, *sweep, *shapes, main, other, draw, out, "--out", out)
     assert again.returncode == 0 and (out / "report.md").read_text() == md
 
 

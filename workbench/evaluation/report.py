@@ -133,6 +133,8 @@ def _same_but(a: dict, b: dict, name: str) -> bool:
     sec_swept, key_swept = SWEEP_SETTINGS[name]
     if a.get("policy") != b.get("policy") or a["task"] != b["task"]:
         return False
+    if (a.get("policy_seed") or 0) != (b.get("policy_seed") or 0):  # another draw of the samples
+        return False
     if name != "mp_steps" and a.get("checkpoint") != b.get("checkpoint"):
         return False
     for sec in ("setting", "model_config"):
