@@ -240,9 +240,9 @@ class PlanConfig:
                       "out and the estimate counts ~2 more than are truly out there (4.5 where 2-3 are), so at "
                       "finish_stray = 3 it engages on a fifth of the ring's near misses (lines / corners: 70-90 %); "
                       "finish_stray = 8 solved 18/87 rings over three draws against 11/87 at 3, and 65/71 lines "
-                      "and corners against 68/71. Rings only, with the default elsewhere (policy seed 2): 5/29 "
-                      "against the default's 5/29 on the same seeds, 0.7 fewer cubes out, ring median replanning "
-                      "3.25 s against 2.11 s. 0 = finish_stray everywhere")
+                      "and corners against 68/71. Rings only, with the default elsewhere (two draws): 7/58 rings "
+                      "against the default's 10/58 on the same seeds, ~1 cube fewer out, ring median replanning "
+                      "3.2 s against 2.1 s. 0 = finish_stray everywhere")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
