@@ -230,9 +230,11 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 rec.log_image(f"{TARGET}/observation/{cam.name}", task.target_obs.rgb[v], jpeg=True, static=True)
 
         heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
+        # the fitted target has a hole (plan.hole_weight, plan.init_nudge_where = "holes" act on it)
+        target_hole = planner.target_has_hole(z_target)
         finisher = None
         if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
-            fcfg = pcfg.for_target(planner.target_has_hole(z_target))  # finish_stray_hole on a ring
+            fcfg = pcfg.for_target(target_hole)  # finish_stray_hole on a ring
             finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, fcfg))
         centers = np.array([r.center() for r in task.regions])
         iter_base = 0
@@ -382,8 +384,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "state_error": metrics["state_error"],
             "region_fractions": metrics["region_fractions"],
             "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
-            # the fitted target has a hole (plan.hole_weight, plan.init_nudge_where = "holes" act on it)
-            "target_hole": planner.target_has_hole(z_target),
+            "target_hole": target_hole,
             "outside": outside,
             "steps": len([s for s in steps_log if "error" not in s]),
             "pushes_moving_nothing": sum(1 for s in steps_log if s.get("moved_count", 1) == 0),
