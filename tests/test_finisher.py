@@ -216,6 +216,9 @@ def test_short_parts_and_the_nearest_deep_column_of_one_part():
     assert sup.short_parts(np.concatenate([a, b])[:, :2], 0.1) == []
     assert sup.short_parts(np.concatenate([a, b[:2]])[:, :2], 0.1) == [kb]  # b: 2/11 < 0.4 - 0.1
     assert np.allclose(sup.part_fractions(np.concatenate([a, b[:2]])[:, :2])[[ka - 1, kb - 1]], [9 / 11, 2 / 11])
+    xy = np.concatenate([a, b[:2]])[:, :2]  # the label-level steps agree with the point-level ones
+    assert np.array_equal(sup.fractions_of(sup.labels_at(xy)), sup.part_fractions(xy))
+    assert sup.short_of(sup.part_fractions(xy), 0.1) == sup.short_parts(xy, 0.1) and sup.short_parts(xy[:0], 0.1) == []
     p = a[:1, :2]  # a point of disc a: its nearest deep column is in a, the nearest of b's is in b
     assert sup.labels_at(sup.nearest_deep(p, 0.004))[0] == ka
     q = sup.nearest_deep(p, 0.004, part=kb)

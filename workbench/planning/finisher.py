@@ -265,20 +265,25 @@ class TargetSupport:
         """(n,) the support part each point's grid column lies in (1, 2, ...; 0 = outside)."""
         return self.labels[self._index(np.asarray(xy, dtype=np.float64).reshape(-1, 2))]
 
-    def part_fractions(self, xy: np.ndarray, labels: np.ndarray | None = None) -> np.ndarray:
-        """(P,) the fraction of the points ``xy`` inside each part 1..P of the support (``labels``: their
-        :meth:`labels_at`, where the caller has them)."""
-        lab = self.labels_at(xy) if labels is None else labels
-        return np.array([(lab == k).mean() if len(lab) else 0.0 for k in range(1, len(self.shares) + 1)])
+    def part_fractions(self, xy: np.ndarray) -> np.ndarray:
+        """(P,) the fraction of the points ``xy`` inside each part 1..P of the support."""
+        return self.fractions_of(self.labels_at(xy))
 
-    def short_parts(self, xy: np.ndarray, slack: float, fractions: np.ndarray | None = None) -> list[int]:
+    def fractions_of(self, labels: np.ndarray) -> np.ndarray:
+        """(P,) the fraction of the points with these :meth:`labels_at` inside each part 1..P."""
+        labels = np.asarray(labels)
+        return np.array([(labels == k).mean() if len(labels) else 0.0 for k in range(1, len(self.shares) + 1)])
+
+    def short_parts(self, xy: np.ndarray, slack: float) -> list[int]:
         """The counted parts (1-based labels; at least two counted) holding a fraction of the points
-        ``xy`` below the target's share less ``slack``: those :meth:`share_shortfall` charges
-        (``fractions``: their :meth:`part_fractions`, where the caller has them)."""
-        if int((self.shares > 0).sum()) < 2 or len(xy) == 0:
+        ``xy`` below the target's share less ``slack``: those :meth:`share_shortfall` charges."""
+        return self.short_of(self.part_fractions(xy), slack) if len(xy) else []
+
+    def short_of(self, fractions: np.ndarray, slack: float) -> list[int]:
+        """:meth:`short_parts` from the parts' fractions (:meth:`part_fractions`) of a non-empty set."""
+        if int((self.shares > 0).sum()) < 2:
             return []
-        f = self.part_fractions(xy) if fractions is None else fractions
-        return [k + 1 for k in range(len(f)) if self.shares[k] > 0 and f[k] < self.shares[k] - slack]
+        return [k + 1 for k in range(len(fractions)) if self.shares[k] > 0 and fractions[k] < self.shares[k] - slack]
 
     def nearest_deep(self, xy: np.ndarray, depth: float, part: int | None = None) -> np.ndarray:
         """(n, 2) the nearest support column at least ``depth`` inside the edge (the deepest column
@@ -391,8 +396,8 @@ def transfer_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: fl
         return np.zeros((0, 4))
     xy = objs[:, :2]
     lab = support.labels_at(xy)  # one lookup for the fractions, the short parts and the donors
-    f = support.part_fractions(xy, labels=lab)
-    short = support.short_parts(xy, slack, fractions=f)
+    f = support.fractions_of(lab)
+    short = support.short_of(f, slack)
     if not short:
         return np.zeros((0, 4))
     over = [k + 1 for k in range(len(f)) if f[k] > support.shares[k]]
