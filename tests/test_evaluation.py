@@ -306,6 +306,33 @@ def test_report_mp_steps_sweep_is_one_line_over_checkpoints(tmp_path):
     assert (out / "mp_steps.png").is_file()
 
 
+def test_report_generalisation_rows_of_two_methods_stay_apart(tmp_path):
+    """Shape and count rows of two planners (the older shape rows label themselves by their shape
+    only) are separate rows of the generalisation table, each cube x 50 row taken from its own
+    planner's main run; without the method in the row names the second planner's rows were dropped."""
+    old = [_fake_result(tmp_path, "shape-sphere", "split", ["eval.sweep_name=shape", "eval.sweep_value=1",
+                                                            "eval.label=sphere", "sim.particle_shape=sphere"], 1, 4),
+           _fake_result(tmp_path, "particles-25", "split", ["eval.sweep_name=particles", "eval.sweep_value=25",
+                                                            "sim.num_particles=25"], 2, 4),
+           _fake_result(tmp_path, "main", "split", [], 3, 4)]
+    new = [_fake_result(tmp_path, "shape-sphere-new", "split", ["eval.sweep_name=shape", "eval.sweep_value=1",
+                                                                "eval.label=new", "sim.particle_shape=sphere",
+                                                                "plan.num_samples=8"], 0, 4),
+           _fake_result(tmp_path, "particles-25-new", "split", ["eval.sweep_name=particles", "eval.sweep_value=25",
+                                                                "eval.label=new", "sim.num_particles=25",
+                                                                "plan.num_samples=8"], 4, 4),
+           _fake_result(tmp_path, "main-new", "split", ["plan.num_samples=8"], 1, 4)]
+    out = tmp_path / "r"
+    report(old + new, out)
+    gen = (out / "report.md").read_text().split("## Zero-shot generalisation")[1].split("## ")[0]
+    succ = gen.split("State error")[0]
+    for row, rate in (("sphere × 50 · mpc (ck)", "0.25"), ("sphere × 50 · new", "0.00"),
+                      ("cube × 25 · mpc (ck)", "0.50"), ("cube × 25 · new", "1.00"),
+                      ("cube × 50 · mpc (ck)", "0.75"), ("cube × 50 · new", "0.25")):
+        assert f"| {row} | – | {rate} [" in succ, row
+    assert f"cube (split) = `{tmp_path / 'main'}`" in gen and f"cube (split) = `{tmp_path / 'main-new'}`" in gen
+
+
 def test_report_rehashes_settings_from_each_config(tmp_path):
     """A summary written before a recipe field existed hashed a recipe without it; the report
     recomputes the setting hashes from the result's config.toml, so such a row still pairs with a

@@ -223,17 +223,14 @@ def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[
             member_seeds = {int(x) for r in peers for x in (r.get("seeds") or [])}
             if member_seeds and m.get("seeds") and member_seeds < {int(x) for x in m["seeds"]}:
                 m = restrict_to_seeds(m, member_seeds) or m
-            if name == GENERALISATION:
-                if v not in SHAPES:
-                    continue
-                point = {**m, "sweep": {"name": name, "value": float(SHAPES.index(v))}, "label": str(v)}
-            else:
-                if not isinstance(v, (int, float)):
-                    continue
-                # drawn as a point of the sweep's own curve: it takes the label its peers carry
-                labels = {str(r.get("label") or "") for r in peers}
-                point = {**m, "sweep": {"name": name, "value": float(v)},
-                         "label": labels.pop() if len(labels) == 1 else m.get("label", "")}
+            if name == GENERALISATION and v not in SHAPES or name != GENERALISATION and not isinstance(v, (int, float)):
+                continue
+            value = float(SHAPES.index(v)) if name == GENERALISATION else float(v)
+            # a point of the sweep's own curve (row): it takes the label its peers carry (a shape row's
+            # label that only names its shape is not a method's)
+            labels = {"" if str(r.get("label") or "") in SHAPES else str(r.get("label") or "") for r in peers}
+            point = {**m, "sweep": {"name": name, "value": value},
+                     "label": labels.pop() if len(labels) == 1 else m.get("label", "")}
             point["inferred"] = True
             out.setdefault(name, []).append(point)
     return out
@@ -419,7 +416,7 @@ def _inferred_note(rs: list[dict], name: str) -> list[str]:
     inf = [s for s in rs if s.get("inferred")]
     if not inf:
         return []
-    items = ", ".join(f"{_num(float(s['sweep']['value'])) if name != GENERALISATION else s['label']} "
+    items = ", ".join(f"{_num(float(s['sweep']['value'])) if name != GENERALISATION else _shape_of(s)} "
                       f"({s['task']}) = `{s['_dir']}`"
                       + (f" (the {s['n']} of its {s['restricted_from']} seeds that the sweep ran)"
                          if s.get("restricted_from") else "") for s in inf)
@@ -498,17 +495,38 @@ def _sweep_text(s: dict) -> str:
     return f"{sw['name']}={shape or _num(float(sw['value']))}"
 
 
+def _shape_of(s: dict) -> str | None:
+    """The particle shape a result ran (its setting; older shape rows name it in their label)."""
+    shape = (s.get("setting") or {}).get("particle_shape")
+    if shape:
+        return str(shape)
+    if s.get("sweep", {}).get("name") == GENERALISATION:
+        if s.get("label") in SHAPES:
+            return str(s["label"])
+        v = int(float(s["sweep"]["value"]))
+        return SHAPES[v] if 0 <= v < len(SHAPES) else None
+    return None
+
+
+def _generalisation_method(s: dict) -> str:
+    """The method of a generalisation row; a label that only names the row's shape is not one."""
+    return sweep_method_label({**s, "label": ""} if s.get("label") in SHAPES else s)
+
+
 def _generalisation_section(sweeps: dict[str, list[dict]]) -> list[str]:
-    """One table over particle shapes and counts: the shape sweep and the particles sweep together."""
-    rs = sorted(sweeps.get(GENERALISATION, []), key=lambda s: float(s["sweep"]["value"]))
-    rs += sorted(sweeps.get("particles", []), key=lambda s: float(s["sweep"]["value"]))
+    """One table over particle shapes and counts: the shape sweep and the particles sweep together,
+    one row per shape, count and (where the rows ran more than one) method."""
+    order = lambda s: (_generalisation_method(s), float(s["sweep"]["value"]))  # noqa: E731
+    rs = sorted(sweeps.get(GENERALISATION, []), key=order)
+    rs += sorted(sweeps.get("particles", []), key=order)
+    multi = len({_generalisation_method(s) for s in rs}) > 1
 
     def key(s):
         st = s.get("setting") or {}
-        shape = st.get("particle_shape") or (s.get("label") if s["sweep"]["name"] == GENERALISATION else None)
-        shape = shape or f"shape {_num(float(s['sweep']['value']))}"
+        shape = _shape_of(s) or f"shape {_num(float(s['sweep']['value']))}"
         n = st.get("num_particles")
-        return f"{shape} × {n}" if n else str(shape)
+        k = f"{shape} × {n}" if n else str(shape)
+        return f"{k} · {_generalisation_method(s)}" if multi else k
 
     seen, uniq = set(), []
     for s in rs:  # the training setting may appear in both sweeps
