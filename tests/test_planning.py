@@ -800,6 +800,10 @@ def test_finish_stray_hole_only_on_targets_with_a_hole():
     assert dataclasses.replace(cfg.for_target(True), finish_stray=3) == cfg  # nothing else changes
     assert PlanConfig().for_target(True) == PlanConfig()
     assert PlanConfig(finish_stray=0, finish_stray_hole=8).for_target(True).finish_stray == 0
+    full = PlanConfig(finish_full_twin_hole=True)  # the full twin on a ring only
+    assert (full.for_target(True).finish_lift, full.for_target(True).finish_iterations) == (0.0, 0)
+    assert full.for_target(False) == full and full.for_target(True).finish_stray == 3
+    assert dataclasses.replace(full.for_target(True), finish_lift=0.025, finish_iterations=20) == full
 
 
 def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):
@@ -1025,6 +1029,8 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     # finish_stray_hole acts only where a target can have a hole: not on collect's or split's discs
     assert sig("split") == sig("split", "plan.finish_stray_hole=8") and "finish_stray_hole" not in sig("split")
     assert sig("redistribute") != sig("redistribute", "plan.finish_stray_hole=8")
+    assert sig("split") == sig("split", "plan.finish_full_twin_hole=true")  # nor the full twin on a ring
+    assert sig("redistribute") != sig("redistribute", "plan.finish_full_twin_hole=true")
     assert sig("redistribute", "task.pattern=line") == sig("redistribute", "task.pattern=line",
                                                               "plan.finish_stray_hole=8")  # a rectangle has none
     assert sig("redistribute", "task.pattern=corner") != sig("redistribute", "task.pattern=corner",

@@ -243,6 +243,12 @@ class PlanConfig:
                       "and corners against 68/71. Rings only, with the default elsewhere (two draws): 7/58 rings "
                       "against the default's 10/58 on the same seeds, ~1 cube fewer out, ring median replanning "
                       "3.2 s against 2.1 s. 0 = finish_stray everywhere")
+    finish_full_twin_hole: bool = spec(
+        False, help="on a target whose fitted support has a hole (the ring), the finisher's twin is the full "
+                    "simulator (finish_lift and finish_iterations as 0: the simulator's 6 cm lift and 50 solver "
+                    "iterations) instead of the cheap one; every other target keeps the cheap twin. The rows "
+                    "with the full twin had solved 7/29 and 7/29 rings at finish_stray = 8 against 2-5/29 with "
+                    "the cheap one, at a median replanning of 7.5-10 s")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
@@ -330,11 +336,16 @@ class PlanConfig:
 
     def for_target(self, has_hole: bool) -> "PlanConfig":
         """This section as the finisher runs it on a fitted target with (``has_hole``) or without a
-        hole: ``finish_stray_hole`` (> 0) replaces ``finish_stray`` on a target with one (the finisher
-        off stays off)."""
-        if self.finish_stray and self.finish_stray_hole and has_hole:
-            return dataclasses.replace(self, finish_stray=self.finish_stray_hole)
-        return self
+        hole: on a target with one, ``finish_stray_hole`` (> 0) replaces ``finish_stray`` and
+        ``finish_full_twin_hole`` sets the full twin (the finisher off stays off)."""
+        out = self
+        if not (self.finish_stray and has_hole):
+            return out
+        if self.finish_stray_hole:
+            out = dataclasses.replace(out, finish_stray=self.finish_stray_hole)
+        if self.finish_full_twin_hole:
+            out = dataclasses.replace(out, finish_lift=0.0, finish_iterations=0)
+        return out
 
     def check(self) -> str | None:
         always = self.init_nudge if self.init_nudge_where == "always" else 0.0
