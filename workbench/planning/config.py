@@ -246,9 +246,10 @@ class PlanConfig:
     finish_full_twin_hole: bool = spec(
         False, help="on a target whose fitted support has a hole (the ring), the finisher's twin is the full "
                     "simulator (finish_lift and finish_iterations as 0: the simulator's 6 cm lift and 50 solver "
-                    "iterations) instead of the cheap one; every other target keeps the cheap twin. The rows "
-                    "with the full twin had solved 7/29 and 7/29 rings at finish_stray = 8 against 2-5/29 with "
-                    "the cheap one, at a median replanning of 7.5-10 s")
+                    "iterations) instead of the cheap one; every other target keeps the cheap twin. With "
+                    "finish_stray_hole = 8, two draws of the 29 rings of redistribute seeds 0-99: 8/29 and 4/29 "
+                    "against the default's 5/29 and 5/29 (rows 77 and 72 of 100 against 74 and 73), at 1.5-2x "
+                    "the ring's replanning time, so it is off")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
