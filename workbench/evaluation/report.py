@@ -223,12 +223,16 @@ def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[
             member_seeds = {int(x) for r in peers for x in (r.get("seeds") or [])}
             if member_seeds and m.get("seeds") and member_seeds < {int(x) for x in m["seeds"]}:
                 m = restrict_to_seeds(m, member_seeds) or m
-            if name == GENERALISATION and v not in SHAPES or name != GENERALISATION and not isinstance(v, (int, float)):
+            if name == GENERALISATION:
+                if v not in SHAPES:
+                    continue
+                value = float(SHAPES.index(v))
+            elif isinstance(v, (int, float)):
+                value = float(v)
+            else:
                 continue
-            value = float(SHAPES.index(v)) if name == GENERALISATION else float(v)
-            # a point of the sweep's own curve (row): it takes the label its peers carry (a shape row's
-            # label that only names its shape is not a method's)
-            labels = {"" if str(r.get("label") or "") in SHAPES else str(r.get("label") or "") for r in peers}
+            # a point of the sweep's own curve (row): it takes the method label its peers carry
+            labels = {_method_label_field(r) for r in peers}
             point = {**m, "sweep": {"name": name, "value": value},
                      "label": labels.pop() if len(labels) == 1 else m.get("label", "")}
             point["inferred"] = True
@@ -508,9 +512,16 @@ def _shape_of(s: dict) -> str | None:
     return None
 
 
+def _method_label_field(s: dict) -> str:
+    """A result's label as the name of a method: '' where it only names the row's particle shape
+    (the shape rows of ``recipes/generalisation-*.toml`` label themselves so)."""
+    label = str(s.get("label") or "")
+    return "" if label in SHAPES else label
+
+
 def _generalisation_method(s: dict) -> str:
-    """The method of a generalisation row; a label that only names the row's shape is not one."""
-    return sweep_method_label({**s, "label": ""} if s.get("label") in SHAPES else s)
+    """The method of a generalisation row (:func:`_method_label_field`, else policy and checkpoint)."""
+    return sweep_method_label({**s, "label": _method_label_field(s)})
 
 
 def _generalisation_section(sweeps: dict[str, list[dict]]) -> list[str]:

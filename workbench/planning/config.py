@@ -339,9 +339,9 @@ class PlanConfig:
         """This section as the finisher runs it on a fitted target with (``has_hole``) or without a
         hole: on a target with one, ``finish_stray_hole`` (> 0) replaces ``finish_stray`` and
         ``finish_full_twin_hole`` sets the full twin (the finisher off stays off)."""
-        out = self
         if not (self.finish_stray and has_hole):
-            return out
+            return self
+        out = self
         if self.finish_stray_hole:
             out = dataclasses.replace(out, finish_stray=self.finish_stray_hole)
         if self.finish_full_twin_hole:
