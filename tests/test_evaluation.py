@@ -378,7 +378,9 @@ def test_report_names_another_draw_of_a_policy():
     base = {"policy": "mpc", "checkpoint": "ck", "label": ""}
     assert method_label(base) == "mpc (ck)" == method_label({**base, "policy_seed": 0})
     assert method_label({**base, "policy_seed": 2}) == "mpc (ck), policy seed 2"
-    assert method_label({**base, "policy_seed": 2, "label": "second draw"}) == "second draw"
+    # a labelled row names its draw too, unless its label does
+    assert method_label({**base, "policy_seed": 2, "label": "ours"}) == "ours, policy seed 2"
+    assert method_label({**base, "policy_seed": 2, "label": "ours, policy seed 2"}) == "ours, policy seed 2"
 
 
 def test_report_bad_input(tmp_path):
@@ -434,3 +436,28 @@ def test_failure_stats_counts_near_misses(tmp_path):
     assert f["region_short"] == 3 and f["split_only"] == 1
     (tmp_path / "trials.jsonl").write_text(json.dumps(_record(OFFSET, False, 0.02)) + "\n")  # no 'outside'
     assert failure_stats(s) is None and _failure_section([s]) == []
+
+
+def test_pushes_to_success_counts_within_the_budget(tmp_path):
+    """The 'pushes to success' table: solved trials by the pushes they took (cumulative), up to the
+    row's push budget; failed and errored trials count in n only; rows without a solved trial are left out."""
+    from workbench.evaluation.report import _pushes_section, pushes_to_success
+
+    recs = [_record(OFFSET + i, ok, 0.01, plan=(0.1,) * steps)
+            for i, (ok, steps) in enumerate([(True, 3), (True, 5), (True, 12), (True, 20), (False, 20), (True, 0)])]
+    recs.append({"trial": 6, "seed": OFFSET + 6, "task": "collect", "policy": "mpc", "error": "PhysicsError: x"})
+    (tmp_path / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    s = {"_dir": str(tmp_path), "task": "collect", "policy": "mpc", "checkpoint": "ck", "label": "",
+         "setting": {"max_pushes": 20}}
+    p = pushes_to_success(s)
+    assert p["n"] == 6 and p["solved"] == 5 and p["median"] == 5.0
+    assert p["within"] == {5: 3, 10: 3, 15: 4, 20: 5}
+    md = "\n".join(_pushes_section([s]))
+    assert "| ≤ 5 | ≤ 10 | ≤ 15 | ≤ 20 | median pushes (solved) |" in md and "| 6 | 3 | 3 | 4 | 5 | 5 |" in md
+    # a 30-push row adds its column; the 20-push row has none there
+    s30 = dict(s, label="thirty", setting={"max_pushes": 30})
+    assert pushes_to_success(s30)["within"][30] == 5
+    md = "\n".join(_pushes_section([s, s30]))
+    assert "| 6 | 3 | 3 | 4 | 5 | – | 5 |" in md and "| thirty, ≤ 30 pushes | Collection | 6 | 3 | 3 | 4 | 5 | 5 | 5 |" in md
+    (tmp_path / "trials.jsonl").write_text(json.dumps(_record(OFFSET, False, 0.02)) + "\n")  # nothing solved
+    assert pushes_to_success(s) is None and _pushes_section([s]) == []

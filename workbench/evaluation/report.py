@@ -13,6 +13,8 @@
   line per task (per task and method when a sweep holds several methods), with interval bars.
 * when the methods of a task ran different seeds (50 MPC trials, 20 per baseline): Tables I/II
   again on the seeds all of them ran (a paired comparison);
+* **why trials failed** (how far outside the target their particles ended) and **pushes to success**
+  (the trials solved within 5, 10, ... pushes), from each result's ``trials.jsonl``;
 * the **generalisation** table (zero-shot): one row per particle shape (the ``shape`` sweep) and
   per particle count (the ``particles`` sweep), ``shape × count``.
 
@@ -243,23 +245,58 @@ def infer_sweep_points(main: list[dict], sweeps: dict[str, list[dict]]) -> dict[
 # ---------------------------------------------------------------------------- why trials failed
 
 NEAR_MISS_MM = (2.0, 5.0, 10.0)
+PUSH_MARKS = (5, 10, 15, 20, 30)
+
+
+def _trials(s: dict) -> list[dict]:
+    """The finished trials (no ``error`` record) of result ``s``, from its ``trials.jsonl``; [] without one."""
+    from workbench.evaluation.eval import TRIALS_FILE, read_trials
+
+    path = Path(s["_dir"]) / TRIALS_FILE
+    return [t for t in read_trials(path)[0] if "error" not in t] if path.is_file() else []
+
+
+def pushes_to_success(s: dict) -> dict | None:
+    """How many pushes result ``s``'s solved trials took: the trials solved within k pushes for each k
+    of ``PUSH_MARKS`` up to the row's push budget (cumulative), and the median over the solved ones.
+    None where no trial records ``steps`` or none succeeded."""
+    trials = [t for t in _trials(s) if "steps" in t]
+    solved = sorted(int(t["steps"]) for t in trials if t["success"])
+    if not solved:
+        return None
+    budget = _budget(s) or max(int(t["steps"]) for t in trials)
+    marks = [k for k in PUSH_MARKS if k < budget] + [int(budget)]
+    return {"n": len(trials), "solved": len(solved), "within": {k: sum(1 for x in solved if x <= k) for k in marks},
+            "median": float(statistics.median(solved))}
+
+
+def _pushes_section(main: list[dict]) -> list[str]:
+    name = main_row_key(main)
+    stats = [(s, pushes_to_success(s)) for s in main]
+    stats = [(s, p) for s, p in stats if p is not None]
+    if not stats:
+        return []
+    marks = sorted({k for _, p in stats for k in p["within"]})
+    rows = [[name(s), TASK_TITLES.get(s["task"], s["task"]), str(p["n"]),
+             *[str(p["within"][k]) if k in p["within"] else "–" for k in marks], _num(p["median"])]
+            for s, p in stats]
+    return ["## Pushes to success", "",
+            "Trials solved within k pushes (cumulative; – past the row's push budget) and the median number "
+            "of pushes of the solved ones. Only results with a solved trial.", "",
+            _table(["Method", "Task", "n", *[f"≤ {k}" for k in marks], "median pushes (solved)"], rows), ""]
 
 
 def failure_stats(s: dict) -> dict | None:
     """How the failed trials of result ``s`` ended, from the ``outside`` lists in its ``trials.jsonl``
     (episodes record, per particle left outside the target, its distance to the region and to the
     nearest Gaussian of the last fit). None where no trial records it (results made before it existed)."""
-    from workbench.evaluation.eval import TRIALS_FILE, read_trials
-
-    path = Path(s["_dir"]) / TRIALS_FILE
-    if not path.is_file():
-        return None
-    trials = [t for t in read_trials(path)[0] if "error" not in t and "outside" in t]
+    trials = [t for t in _trials(s) if "outside" in t]
     if not trials:
         return None
+    path = Path(s["_dir"])
     failed = [t for t in trials if not t["success"]]
     far = [max((o["distance"] for o in t["outside"]), default=0.0) * 1000 for t in failed]
-    floor = _split_floor(path.parent) if s.get("task") == "split" else None
+    floor = _split_floor(path) if s.get("task") == "split" else None
     short = sum(1 for t in failed if floor is not None and min(t.get("region_fractions") or [1.0]) < floor - 1e-9)
     parts = [o for t in failed for o in t["outside"]]
     return {
@@ -316,12 +353,11 @@ def _failure_section(main: list[dict]) -> list[str]:
 
 
 def method_label(s: dict) -> str:
-    if s.get("label"):
-        return str(s["label"])
     ck = s.get("checkpoint")
-    name = f"{s['policy']} ({ck})" if ck else str(s["policy"])
-    # another draw of the same policy's samples is another row, not the same method twice
-    return f"{name}, policy seed {s['policy_seed']}" if s.get("policy_seed") else name
+    name = str(s["label"]) if s.get("label") else f"{s['policy']} ({ck})" if ck else str(s["policy"])
+    # another draw of the same policy's samples is another row, not the same method twice (a label
+    # may say so itself)
+    return f"{name}, policy seed {s['policy_seed']}" if s.get("policy_seed") and "policy seed" not in name else name
 
 
 def _budget(s: dict):
@@ -607,6 +643,7 @@ def report(result_dirs: list[Path], out_dir: Path) -> ReportOutput:
                "(no results outside ablation sweeps)", ""]
 
     md += _failure_section(main)
+    md += _pushes_section(main)
 
     images = []
     for name, rs in sweeps.items():
