@@ -30,6 +30,7 @@ import json
 import math
 import re
 import statistics
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -486,7 +487,10 @@ def plot_sweep(name: str, results: list[dict], path: Path) -> Path:
         key = TASK_TITLES.get(s["task"], s["task"]) + (f" – {sweep_method_label(s)}" if len(methods) > 1 else "")
         lines.setdefault(key, []).append(s)
     xlabel = SWEEP_TITLES.get(name, (name, name))[1]
-    fig = Figure(figsize=(9.0, 3.6))
+    # the legend below both panels, long method labels wrapped: inside a panel it covered the points
+    legend = [textwrap.fill(k, 110) for k in lines]
+    legend_h = 0.1 + 0.16 * sum(t.count("\n") + 1 for t in legend) if lines else 0.0
+    fig = Figure(figsize=(9.0, 3.6 + legend_h))
     ax_s, ax_e = fig.subplots(1, 2)
     xs_all = sorted({float(s["sweep"]["value"]) for s in results})
     span = (xs_all[-1] - xs_all[0]) if len(xs_all) > 1 else 1.0
@@ -512,10 +516,10 @@ def plot_sweep(name: str, results: list[dict], path: Path) -> Path:
         ax.set_xticklabels([_num(v) for v in xs_all])
         ax.grid(alpha=0.3)
     if lines:
-        ax_s.legend(fontsize=8)
+        fig.legend(ax_s.get_legend_handles_labels()[0], legend, loc="lower center", fontsize=8, frameon=False)
     conf = results[0].get("confidence", 0.95)
     fig.suptitle(f"{SWEEP_TITLES.get(name, (name,))[0]} (bars: {conf:.0%} intervals)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, legend_h / (3.6 + legend_h), 1.0, 1.0))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp, dpi=120)
