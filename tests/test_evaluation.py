@@ -461,3 +461,76 @@ def test_pushes_to_success_counts_within_the_budget(tmp_path):
     assert "| 6 | 3 | 3 | 4 | 5 | – | 5 |" in md and "| thirty, ≤ 30 pushes | Collection | 6 | 3 | 3 | 4 | 5 | 5 | 5 |" in md
     (tmp_path / "trials.jsonl").write_text(json.dumps(_record(OFFSET, False, 0.02)) + "\n")  # nothing solved
     assert pushes_to_success(s) is None and _pushes_section([s]) == []
+
+
+# ---------------------------------------------------------------------------- workbench extend
+
+
+def _row(root: Path, name: str, recs: list[dict], budget: int) -> Path:
+    r = load_recipe(overrides=["task.name=collect", f"episode.max_pushes={budget}"])
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "summary.json").write_text(json.dumps(summarize(recs, r, "ck", len(recs))))
+    (d / "trials.jsonl").write_text("".join(json.dumps(x) + "\n" for x in recs))
+    (d / "config.toml").write_text(recipe_to_toml(r))
+    return d
+
+
+def test_compose_extended_checks_the_reruns(tmp_path):
+    """The extended row: the base's solved trials as they are, its failures replaced by re-runs that
+    repeat their pushes; a re-run that diverges, a missing one or another recipe is refused."""
+    from workbench.evaluation.extend import compose_extended, first_divergence
+
+    def rec(seed, ok, pushes):
+        return dict(_record(seed, ok, 0.01, plan=(0.1,) * len(pushes)), log=[{"push": p} for p in pushes])
+
+    a, b, c = [0.4, 0.0, 0.5, 0.0], [0.45, 0.01, 0.5, 0.05], [0.5, 0.02, 0.4, 0.0]
+    base = _row(tmp_path, "base", [rec(OFFSET, True, [a]), rec(OFFSET + 1, False, [a, b]),
+                                   rec(OFFSET + 2, False, [b, c])], budget=2)
+    reruns = _row(tmp_path, "reruns", [rec(OFFSET + 1, True, [a, b, c]), rec(OFFSET + 2, False, [b, c, a])], budget=3)
+    s = compose_extended(base, reruns, tmp_path / "ext")
+    lines = _lines(tmp_path / "ext")
+    assert [x["seed"] for x in lines] == [OFFSET, OFFSET + 1, OFFSET + 2] and [x["steps"] for x in lines] == [1, 3, 3]
+    assert [x["trial"] for x in lines] == [0, 1, 2] and s["successes"] == 2 and s["n"] == 3 and s["reruns"] == 2
+    assert s["setting"]["max_pushes"] == 3 and load_recipe(tmp_path / "ext" / "config.toml").episode.max_pushes == 3
+    assert first_divergence(rec(0, False, [a, b]), rec(0, False, [a, c, c])) == 1
+    assert first_divergence(rec(0, False, [a, b]), rec(0, False, [a])) == 1  # ran fewer pushes than the base
+
+    bad = _row(tmp_path, "diverged", [rec(OFFSET + 1, True, [a, c, c]), rec(OFFSET + 2, False, [b, c, a])], budget=3)
+    with pytest.raises(DataError, match=r"1 of 2 re-runs .* differs at push 1"):
+        compose_extended(base, bad, tmp_path / "ext2")
+    short = _row(tmp_path, "short", [rec(OFFSET + 1, True, [a, b, c])], budget=3)
+    with pytest.raises(DataError, match="1 of the 2 failures"):
+        compose_extended(base, short, tmp_path / "ext2")
+    same = _row(tmp_path, "same-budget", [rec(OFFSET + 1, True, [a, b])], budget=2)
+    with pytest.raises(DataError, match="not more than"):
+        compose_extended(base, same, tmp_path / "ext2")
+    other = tmp_path / "other"
+    shutil.copytree(reruns, other)
+    r = load_recipe(overrides=["task.name=collect", "episode.max_pushes=3", "plan.num_samples=4"])
+    (other / "config.toml").write_text(recipe_to_toml(r))
+    with pytest.raises(DataError, match="another recipe"):
+        compose_extended(base, other, tmp_path / "ext2")
+    with pytest.raises(DataError, match="already holds another evaluation"):  # never overwrites another row
+        compose_extended(base, reruns, reruns)
+    assert not (tmp_path / "ext2").exists()
+
+
+def test_extend_cli_reruns_only_the_failures(evals, tmp_path):
+    base = evals["heur"]
+    failed = [x["seed"] for x in _lines(base) if not x["success"]]
+    assert failed  # one heuristic push does not solve the tiny collect task
+    p = run_cli("extend", base, "--max-pushes", 2, "--out", tmp_path / "ext")
+    lines = _lines(tmp_path / "ext")
+    assert [x["seed"] for x in lines] == [OFFSET, OFFSET + 1]
+    assert [x["seed"] for x in _lines(tmp_path / "ext" / "reruns")] == failed
+    for x, b in zip(lines, _lines(base)):
+        if x["seed"] in failed:  # the same first push (the heuristic on the same fit), then one more
+            assert x["log"][0]["push"] == b["log"][0]["push"] and x["steps"] == 2
+        else:
+            assert x == b
+    s = json.loads((tmp_path / "ext" / "summary.json").read_text())
+    assert s["extended_from"] == str(base) and s["reruns"] == len(failed) and s["setting"]["max_pushes"] == 2
+    assert "extended" in p.stdout and "solved" in p.stdout
+    p = run_cli("extend", base, "--max-pushes", 1, "--out", tmp_path / "ext3", check=False)
+    assert p.returncode == 2 and "must exceed" in p.stderr and "Traceback" not in p.stderr

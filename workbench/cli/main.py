@@ -266,6 +266,27 @@ def eval_cmd(
         "errors": len(s["errors"]), "complete": s["complete"], "summary": f"{s['out']}/summary.json"})
 
 
+@app.command("extend")
+@stage
+def extend_cmd(
+    base: Path = typer.Argument(..., help="a complete `workbench eval` result directory (the base row)"),
+    max_pushes: int = typer.Option(..., "--max-pushes", help="episode.max_pushes of the extended row (more than "
+                                                             "the base row's)"),
+    out: Path = typer.Option(..., "--out", help="eval.out of the extended row; the re-runs go to OUT/reruns"),
+    workers: int = typer.Option(None, help="eval.workers (parallel re-runs; default: the base row's)"),
+):
+    """The base row at a larger push budget: re-run only its failures (resumable), check that each
+    repeats its base trial push for push, and write the extended row to OUT."""
+    from workbench.evaluation.extend import extend
+
+    s = extend(base, max_pushes, out, workers)
+    echo_kv(f"extended {base} to {max_pushes} pushes: {s['successes']}/{s['n']} solved "
+            f"({s['reruns']} failures re-run)", {
+                "success_rate": s["success_rate"], "success_ci": f"[{s['success_ci'][0]:.4g}, {s['success_ci'][1]:.4g}]",
+                "state_error_m": s["state_error_mean"], "pushes_mean": s["steps_mean"],
+                "summary": f"{s['out']}/summary.json"})
+
+
 @app.command("report")
 @stage
 def report_cmd(
