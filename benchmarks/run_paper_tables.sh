@@ -18,9 +18,11 @@
 #   SECTIONS="tables views particles mp shapes"   (add "finisher" for the rows without the end-game physics
 #                        finisher, on by default for one-region targets since schema 5 (plan.finish_stray = 0: the
 #                        paper's planner), and with its costlier variants, recipes/eval-finisher.toml and
-#                        eval-finisher-cheap.toml: finish_stray = 8, ~2x / ~1.4x the time per trial)
+#                        eval-finisher-cheap.toml: finish_stray = 8, ~2x / ~1.4x the time per trial; add "budget"
+#                        for the MPC rows at EXTEND_PUSHES pushes, `workbench extend`: only their failures re-run)
 #   CHECKPOINT=          checkpoint of the method rows ('' = the shipped model)
 #   EXTRA=               extra workbench arguments for every eval, e.g. "--set episode.max_pushes=5"
+#   EXTEND_PUSHES=30     the push budget of the "budget" section's rows (QUICK: 5)
 #   QUICK=1              a small version: TRIALS=2, tasks collect and split, cheap planning/fitting
 # Example of the small version:  QUICK=1 OUT=results/quick benchmarks/run_paper_tables.sh
 set -euo pipefail
@@ -32,6 +34,7 @@ QUICK=${QUICK:-0}
 if [ "$QUICK" = 1 ]; then
   TRIALS=${TRIALS:-2}
   TASKS=${TASKS:-"collect split"}
+  EXTEND_PUSHES=${EXTEND_PUSHES:-5}
   EXTRA=${EXTRA:-"--set episode.max_pushes=3 --set plan.num_samples=8 --set plan.num_iters=8 --set splat.iters_cold=60 --set splat.iters_warm=20"}
 fi
 TRIALS=${TRIALS:-20}
@@ -40,6 +43,7 @@ OUT=${OUT:-results}
 TASKS=${TASKS:-"collect split redistribute"}
 SECTIONS=${SECTIONS:-"tables views particles mp shapes"}
 CHECKPOINT=${CHECKPOINT:-}
+EXTEND_PUSHES=${EXTEND_PUSHES:-30}
 EXTRA=${EXTRA:-}
 # shellcheck disable=SC2206
 EXTRA_ARGS=($EXTRA)
@@ -65,6 +69,11 @@ for task in $TASKS; do
       --set plan.finish_stray=0 --set 'eval.label="GS-MPC without the finisher (the paper planner)"'
     ev "table-mpc-finisher-$task" "$task" --recipe recipes/eval-finisher.toml "${CKPT_ARGS[@]}"
     ev "table-mpc-finisher-cheap-$task" "$task" --recipe recipes/eval-finisher-cheap.toml "${CKPT_ARGS[@]}"
+  fi
+  if has budget; then
+    echo "== table-mpc-$task-push$EXTEND_PUSHES"
+    "$WB" extend "$OUT/table-mpc-$task" --max-pushes "$EXTEND_PUSHES" --workers "$WORKERS" \
+      --out "$OUT/table-mpc-$task-push$EXTEND_PUSHES"
   fi
   if has views; then
     for v in 1 2 3 4; do ev "views-$v-$task" "$task" --recipe "recipes/ablation-views-$v.toml" "${CKPT_ARGS[@]}"; done

@@ -459,6 +459,11 @@ def test_pushes_to_success_counts_within_the_budget(tmp_path):
     assert pushes_to_success(s30)["within"][30] == 5
     md = "\n".join(_pushes_section([s, s30]))
     assert "| 6 | 3 | 3 | 4 | 5 | – | 5 |" in md and "| thirty, ≤ 30 pushes | Collection | 6 | 3 | 3 | 4 | 5 | 5 | 5 |" in md
+    # a budget off the marks is a column of its own, filled for every row that ran that far
+    s12 = dict(s, label="twelve", setting={"max_pushes": 12})
+    md = "\n".join(_pushes_section([s, s12]))
+    assert "| ≤ 5 | ≤ 10 | ≤ 12 | ≤ 15 | ≤ 20 |" in md and "| 6 | 3 | 3 | 4 | 4 | 5 | 5 |" in md
+    assert "| twelve, ≤ 12 pushes | Collection | 6 | 3 | 3 | 4 | – | – | 5 |" in md
     (tmp_path / "trials.jsonl").write_text(json.dumps(_record(OFFSET, False, 0.02)) + "\n")  # nothing solved
     assert pushes_to_success(s) is None and _pushes_section([s]) == []
 

@@ -257,27 +257,29 @@ def _trials(s: dict) -> list[dict]:
     return [t for t in read_trials(path)[0] if "error" not in t] if path.is_file() else []
 
 
-def pushes_to_success(s: dict) -> dict | None:
+def pushes_to_success(s: dict, marks=PUSH_MARKS) -> dict | None:
     """How many pushes result ``s``'s solved trials took: the trials solved within k pushes for each k
-    of ``PUSH_MARKS`` up to the row's push budget (cumulative), and the median over the solved ones.
-    None where no trial records ``steps`` or none succeeded."""
+    of ``marks`` up to the row's push budget, and for the budget itself (cumulative), and the median
+    over the solved ones. None where no trial records ``steps`` or none succeeded."""
     trials = [t for t in _trials(s) if "steps" in t]
     solved = sorted(int(t["steps"]) for t in trials if t["success"])
     if not solved:
         return None
-    budget = _budget(s) or max(int(t["steps"]) for t in trials)
-    marks = [k for k in PUSH_MARKS if k < budget] + [int(budget)]
-    return {"n": len(trials), "solved": len(solved), "within": {k: sum(1 for x in solved if x <= k) for k in marks},
-            "median": float(statistics.median(solved))}
+    budget = int(_budget(s) or max(int(t["steps"]) for t in trials))
+    ks = sorted({int(k) for k in marks if k < budget} | {budget})
+    return {"n": len(trials), "solved": len(solved), "budget": budget,
+            "within": {k: sum(1 for x in solved if x <= k) for k in ks}, "median": float(statistics.median(solved))}
 
 
 def _pushes_section(main: list[dict]) -> list[str]:
     name = main_row_key(main)
-    stats = [(s, pushes_to_success(s)) for s in main]
+    budgets = {int(_budget(s)) for s in main if _budget(s) is not None}
+    marks = sorted(set(PUSH_MARKS) | budgets)
+    stats = [(s, pushes_to_success(s, marks)) for s in main]
     stats = [(s, p) for s, p in stats if p is not None]
     if not stats:
         return []
-    marks = sorted({k for _, p in stats for k in p["within"]})
+    marks = [k for k in marks if k <= max(p["budget"] for _, p in stats)]
     rows = [[name(s), TASK_TITLES.get(s["task"], s["task"]), str(p["n"]),
              *[str(p["within"][k]) if k in p["within"] else "–" for k in marks], _num(p["median"])]
             for s, p in stats]
