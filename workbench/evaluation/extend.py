@@ -31,7 +31,7 @@ RERUNS = "reruns"
 
 
 def _load_row(d: Path):
-    """(recipe, summary, records) of a complete ``workbench eval`` result directory."""
+    """(recipe, summary, records) of a ``workbench eval`` result directory (finished or not)."""
     d = Path(d)
     cfg, summ = d / "config.toml", d / SUMMARY_FILE
     if not cfg.is_file() or not summ.is_file() or not (d / TRIALS_FILE).is_file():
