@@ -226,6 +226,11 @@ def episode(
         "recording": rec_path, "summary": str(sum_path)})
 
 
+def _interval(v) -> str:
+    """A summary's confidence interval as the console prints it."""
+    return f"[{v[0]:.4g}, {v[1]:.4g}]" if v else "-"
+
+
 @app.command("eval")
 @stage
 def eval_cmd(
@@ -253,14 +258,11 @@ def eval_cmd(
     s = evaluate(r, r.episode.checkpoint or None, r.episode.policy, r.eval.out, r.eval.trials, r.eval.workers,
                  r.eval.resume, r.eval.record_dir or None)
 
-    def ci(v):
-        return f"[{v[0]:.4g}, {v[1]:.4g}]" if v else "-"
-
     title = f"eval {s['task']} ({s['policy']}{', ' + s['checkpoint'] if s['checkpoint'] else ''}): " \
             f"{s['successes']}/{s['n']} solved"
     echo_kv(title, {
-        "success_rate": s["success_rate"], "success_ci": ci(s["success_ci"]),
-        "state_error_m": s["state_error_mean"], "state_error_ci": ci(s["state_error_ci"]),
+        "success_rate": s["success_rate"], "success_ci": _interval(s["success_ci"]),
+        "state_error_m": s["state_error_mean"], "state_error_ci": _interval(s["state_error_ci"]),
         "fraction_in_target": s["fraction_in_target_mean"], "pushes_mean": s["steps_mean"],
         "s_per_trial": s["time_per_trial_s"], "median_plan_s": s["plan_s_median"],
         "errors": len(s["errors"]), "complete": s["complete"], "summary": f"{s['out']}/summary.json"})
@@ -282,7 +284,7 @@ def extend_cmd(
     s = extend(base, max_pushes, out, workers)
     echo_kv(f"extended {base} to {max_pushes} pushes: {s['successes']}/{s['n']} solved "
             f"({s['reruns']} failures re-run)", {
-                "success_rate": s["success_rate"], "success_ci": f"[{s['success_ci'][0]:.4g}, {s['success_ci'][1]:.4g}]",
+                "success_rate": s["success_rate"], "success_ci": _interval(s["success_ci"]),
                 "state_error_m": s["state_error_mean"], "pushes_mean": s["steps_mean"],
                 "summary": f"{s['out']}/summary.json"})
 

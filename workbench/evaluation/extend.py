@@ -141,4 +141,5 @@ def extend(base_dir, max_pushes: int, out_dir, workers: int | None = None, progr
     recipe = dataclasses.replace(recipe, eval=dataclasses.replace(base.eval, seeds=tuple(todo), out=str(reruns)))
     evaluate(recipe, recipe.episode.checkpoint or None, recipe.episode.policy, reruns, None,
              workers if workers is not None else base.eval.workers, True, None, progress=progress)
-    return compose_extended(base_dir, reruns, out_dir)
+    rerun_recipe, _, rerun_records = _load_row(reruns)
+    return _compose(base_dir, base, summary, records, rerun_recipe, rerun_records, reruns, out_dir)
