@@ -806,6 +806,31 @@ def test_finish_stray_hole_only_on_targets_with_a_hole():
     assert dataclasses.replace(full.for_target(True), finish_lift=0.025, finish_iterations=20) == full
 
 
+def test_hole_max_push_length_limits_the_planned_pushes_on_a_ring_only(toy_problem):
+    """plan.hole_max_push_length: the planner's limit on a target with a hole (the simulator's elsewhere,
+    or where it is longer); a limited planner's candidates, before and after optimisation, keep it."""
+    cfg = PlanConfig(hole_max_push_length=0.06)
+    assert cfg.max_push_length_for(True, MAX_LEN) == 0.06 and cfg.max_push_length_for(False, MAX_LEN) == MAX_LEN
+    assert PlanConfig().max_push_length_for(True, MAX_LEN) == MAX_LEN  # 0 = off
+    assert PlanConfig(hole_max_push_length=0.5).max_push_length_for(True, MAX_LEN) == MAX_LEN
+    dyn, z0, zt, _ = toy_problem
+    base = dict(num_samples=8, num_iters=5, landing_weight=0.0, leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0,
+                candidate_groups=1)
+    free = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
+    r_free = free.plan(z0, zt, torch.Generator().manual_seed(0))
+    assert float((r_free.final_actions[..., 2:] - r_free.final_actions[..., :2]).norm(dim=-1).max()) > 0.07
+    short = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
+    short.limit_push_length(0.06)
+    assert short.max_push_length == 0.06
+    r = short.plan(z0, zt, torch.Generator().manual_seed(0))
+    for u in (r.initial_actions, r.final_actions, r.actions):
+        assert pushes_feasible(u, BOUNDS, 0.06, MIN_LEN)
+    short.limit_push_length(1.0)  # never longer than the simulator's limit, never shorter than its minimum
+    assert short.max_push_length == 0.06
+    short.limit_push_length(0.0)
+    assert short.max_push_length == MIN_LEN
+
+
 def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):
     """fallback_coarse_scale: when no candidate beats not pushing (at z0 == target none can), one
     more round on the cost plus the coarse term runs and its best is executed; the result reports that

@@ -157,6 +157,7 @@ def _signature(recipe) -> dict:
     if not target_may_have_hole(recipe.task):  # no target of this task has a hole: finish_stray_hole never acts
         d["plan"].pop("finish_stray_hole", None)
         d["plan"].pop("finish_full_twin_hole", None)
+        d["plan"].pop("hole_max_push_length", None)
     if not d["plan"].get("finish_stray"):  # without the finisher its settings mean nothing
         for k in [k for k in d["plan"] if k.startswith("finish_")]:
             d["plan"].pop(k)

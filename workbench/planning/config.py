@@ -166,6 +166,12 @@ class PlanConfig:
                               "targets without a hole")
     hole_seal: float = spec(0.01, ge=0.0, help="the target's support is closed by a box of this half-width (m) "
                             "before its holes are found, so a hole is not lost through a narrow break in the band")
+    hole_max_push_length: float = spec(
+        0.0, ge=0.0, help="> 0: on a target whose fitted support has a hole (redistribute's ring), the planner's "
+                          "pushes are at most this long (m; the simulator's max_push_length elsewhere, and where "
+                          "this is longer). The model over-promises long pushes: on the ring, pushes at the 15 cm "
+                          "limit lost cubes for the target in half the cases after the sixth push (a mean 3.7 "
+                          "cubes each), 4-8 cm pushes gained (three draws of the 29 rings). 0 = off")
 
     candidate_groups: int = spec(
         2, ge=1, le=64, help="the K candidates are optimised as this many independent batches (K split evenly), "
@@ -347,6 +353,13 @@ class PlanConfig:
         if self.finish_full_twin_hole:
             out = dataclasses.replace(out, finish_lift=0.0, finish_iterations=0)
         return out
+
+    def max_push_length_for(self, has_hole: bool, sim_max: float) -> float:
+        """The planner's push-length limit on a fitted target with (``has_hole``) or without a hole:
+        ``hole_max_push_length`` (> 0) on a ring where it is shorter than the simulator's ``sim_max``."""
+        if has_hole and 0 < self.hole_max_push_length < sim_max:
+            return self.hole_max_push_length
+        return sim_max
 
     def check(self) -> str | None:
         always = self.init_nudge if self.init_nudge_where == "always" else 0.0

@@ -232,6 +232,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
         # the fitted target has a hole (plan.hole_weight, plan.init_nudge_where = "holes" act on it)
         target_hole = planner.target_has_hole(z_target)
+        planner.limit_push_length(pcfg.max_push_length_for(target_hole, sim.max_push_length))  # shorter on a ring
         finisher = None
         if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
             fcfg = pcfg.for_target(target_hole)  # finish_stray_hole on a ring
@@ -398,7 +399,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                      # at most this many objects out engage the finisher on this target (0 = off)
                      "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
                      # threads that ran the batches (the plan_s above depend on it, the pushes do not)
-                     "batch_threads": planner.group_threads(batches)},
+                     "batch_threads": planner.group_threads(batches),
+                     # the planner's push-length limit on this target (plan.hole_max_push_length on a ring)
+                     "max_push_length": planner.max_push_length},
             "log": steps_log,
         }
         if interrupted:  # only the pushes logged above; the summary says so

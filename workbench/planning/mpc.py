@@ -340,6 +340,13 @@ class GradientMPC:
         return GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
                                      min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
 
+    def limit_push_length(self, max_push_length: float) -> None:
+        """Plan pushes at most ``max_push_length`` long from now on (``plan.hole_max_push_length`` on a ring).
+        A call only ever lowers the limit, and never below ``min_push_length``; the fallback round's too."""
+        self.max_push_length = max(min(self.max_push_length, float(max_push_length)), self.min_push_length)
+        if self.fallback is not None:
+            self.fallback.limit_push_length(max_push_length)
+
     def target_has_hole(self, z_target: Gaussians) -> bool:
         """Whether the target has a hole on the leak grid (a grid of the leak field's settings is built
         for this when the cost has no leak field: it must not join the cost's fields)."""
