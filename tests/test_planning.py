@@ -807,11 +807,17 @@ def test_finish_stray_hole_only_on_targets_with_a_hole():
 
 
 def test_hole_max_push_length_limits_the_planned_pushes_on_a_ring_only(toy_problem):
-    """plan.hole_max_push_length: the planner's limit on a target with a hole (the simulator's elsewhere,
-    or where it is longer); a limited planner's candidates, before and after optimisation, keep it."""
-    cfg = PlanConfig(hole_max_push_length=0.06)
+    """plan.hole_max_push_length: the planner's limit on a target with a hole where at most hole_cap_stray
+    objects are estimated out (the simulator's elsewhere, or where it is longer); a limited planner's
+    candidates, before and after optimisation, keep it."""
+    cfg = PlanConfig(hole_max_push_length=0.06, hole_cap_stray=12)
     assert cfg.max_push_length_for(True, MAX_LEN) == 0.06 and cfg.max_push_length_for(False, MAX_LEN) == MAX_LEN
-    assert PlanConfig().max_push_length_for(True, MAX_LEN) == MAX_LEN  # 0 = off
+    assert cfg.max_push_length_for(True, MAX_LEN, stray=12) == 0.06
+    assert cfg.max_push_length_for(True, MAX_LEN, stray=13) == MAX_LEN  # many out: long pushes still spread the pile
+    assert cfg.max_push_length_for(False, MAX_LEN, stray=2) == MAX_LEN
+    always = dataclasses.replace(cfg, hole_cap_stray=0)
+    assert always.max_push_length_for(True, MAX_LEN, stray=40) == 0.06
+    assert PlanConfig().max_push_length_for(True, MAX_LEN, stray=0) == MAX_LEN  # 0 = off
     assert PlanConfig(hole_max_push_length=0.5).max_push_length_for(True, MAX_LEN) == MAX_LEN
     dyn, z0, zt, _ = toy_problem
     base = dict(num_samples=8, num_iters=5, landing_weight=0.0, leak_weight=0.0, hole_weight=0.0, coarse_scale=0.0,
@@ -820,14 +826,14 @@ def test_hole_max_push_length_limits_the_planned_pushes_on_a_ring_only(toy_probl
     r_free = free.plan(z0, zt, torch.Generator().manual_seed(0))
     assert float((r_free.final_actions[..., 2:] - r_free.final_actions[..., :2]).norm(dim=-1).max()) > 0.07
     short = GradientMPC(dyn, PlanConfig(**base), BOUNDS, MAX_LEN, MIN_LEN)
-    short.limit_push_length(0.06)
+    short.set_push_length_limit(0.06)
     assert short.max_push_length == 0.06
     r = short.plan(z0, zt, torch.Generator().manual_seed(0))
     for u in (r.initial_actions, r.final_actions, r.actions):
         assert pushes_feasible(u, BOUNDS, 0.06, MIN_LEN)
-    short.limit_push_length(1.0)  # never longer than the simulator's limit, never shorter than its minimum
-    assert short.max_push_length == 0.06
-    short.limit_push_length(0.0)
+    short.set_push_length_limit(1.0)  # back to the simulator's limit, never beyond it, never below its minimum
+    assert short.max_push_length == MAX_LEN
+    short.set_push_length_limit(0.0)
     assert short.max_push_length == MIN_LEN
 
 

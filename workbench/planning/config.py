@@ -168,11 +168,18 @@ class PlanConfig:
                             "before its holes are found, so a hole is not lost through a narrow break in the band")
     hole_max_push_length: float = spec(
         0.0, ge=0.0, help="> 0: on a target whose fitted support has a hole (redistribute's ring), the planner's "
-                          "pushes are at most this long (m; the simulator's max_push_length elsewhere, and where "
-                          "this is longer). The model over-promises long pushes: on the ring, pushes at the 15 cm "
-                          "limit lost cubes for the target in half the cases after the sixth push (a mean 3.7 "
-                          "cubes each), 4-8 cm pushes gained (three draws of the 29 rings). 0 = off")
-
+                          "pushes are at most this long (m) on the pushes where the finisher's object estimate "
+                          "counts at most hole_cap_stray objects outside the target (the simulator's "
+                          "max_push_length otherwise, elsewhere, and where this is longer). The model over-promises "
+                          "long pushes through a nearly built ring: over three draws of the 29 rings, pushes of "
+                          ">= 10 cm with <= 12 cubes estimated out lost a mean 4.4 cubes each for the target, "
+                          "4-8 cm ones gained; with more out, long pushes gained. 0 = off")
+    hole_cap_stray: int = spec(
+        12, ge=0, help="hole_max_push_length applies where the finisher's object estimate counts at most this many "
+                       "objects outside the target; 0 = on every push (also where the finisher is off: "
+                       "finish_stray = 0 leaves no estimate). On every push, 8 cm: 0/6 rings of policy seed 2, "
+                       "0.88 in target against 1/6 and 0.92 (stopped): the pile is spread into the band by "
+                       "long pushes")
     candidate_groups: int = spec(
         2, ge=1, le=64, help="the K candidates are optimised as this many independent batches (K split evenly), "
                              "run side by side on up to group_threads threads. Every candidate's maths is the same; "
@@ -354,10 +361,13 @@ class PlanConfig:
             out = dataclasses.replace(out, finish_lift=0.0, finish_iterations=0)
         return out
 
-    def max_push_length_for(self, has_hole: bool, sim_max: float) -> float:
-        """The planner's push-length limit on a fitted target with (``has_hole``) or without a hole:
-        ``hole_max_push_length`` (> 0) on a ring where it is shorter than the simulator's ``sim_max``."""
-        if has_hole and 0 < self.hole_max_push_length < sim_max:
+    def max_push_length_for(self, has_hole: bool, sim_max: float, stray: int | None = None) -> float:
+        """The planner's push-length limit on a fitted target with (``has_hole``) or without a hole, at a
+        push where the finisher's estimate counts ``stray`` objects out (None: no estimate):
+        ``hole_max_push_length`` (> 0) on a ring where it is shorter than the simulator's ``sim_max``, when
+        ``stray`` <= ``hole_cap_stray`` (or that is 0, or there is no estimate)."""
+        late = self.hole_cap_stray == 0 or stray is None or stray <= self.hole_cap_stray
+        if has_hole and late and 0 < self.hole_max_push_length < sim_max:
             return self.hole_max_push_length
         return sim_max
 

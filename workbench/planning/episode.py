@@ -232,7 +232,6 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
         # the fitted target has a hole (plan.hole_weight, plan.init_nudge_where = "holes" act on it)
         target_hole = planner.target_has_hole(z_target)
-        planner.limit_push_length(pcfg.max_push_length_for(target_hole, sim.max_push_length))  # shorter on a ring
         finisher = None
         if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
             fcfg = pcfg.for_target(target_hole)  # finish_stray_hole on a ring
@@ -268,6 +267,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                         if finish["engaged"] and pcfg.finish_skip_mpc:
                             u, finish = finisher.finish(finish, z_target, None)
                     if u is None:  # the gradient MPC (also when the finisher has no candidate of its own)
+                        # shorter pushes on a nearly built ring (plan.hole_max_push_length, hole_cap_stray)
+                        planner.set_push_length_limit(pcfg.max_push_length_for(
+                            target_hole, sim.max_push_length, None if finish is None else finish["stray"]))
                         plan = planner.plan(z, z_target, gen)
                         u = clip_push(plan.action, sim)
                         if finish is not None and "index" not in finish:  # not yet simulated: with the MPC's push
@@ -357,6 +359,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                     entry["plan_rounds"] = int(plan.timings.get("rounds", 1))
                     entry["plan_fallback"] = bool(plan.timings.get("fallback", 0))
                     entry["plan_kind"] = plan.init_kinds[plan.best_index]  # the sampler kind that seeded the push
+                    if planner.max_push_length < sim.max_push_length:  # planned under a ring's shorter limit
+                        entry["plan_max_length"] = planner.max_push_length
                 if oracle is not None:  # which candidate the simulator preferred, and where the MPC's choice ranked
                     entry["oracle"] = oracle
                 if finish is not None:  # the finisher's estimate and choice (plan.finish_stray)
@@ -400,8 +404,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                      "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
                      # threads that ran the batches (the plan_s above depend on it, the pushes do not)
                      "batch_threads": planner.group_threads(batches),
-                     # the planner's push-length limit on this target (plan.hole_max_push_length on a ring)
-                     "max_push_length": planner.max_push_length},
+                     # the planner's push-length limit on this target where it is shortened (a ring's
+                     # plan.hole_max_push_length; each push's log says which limit it was planned under)
+                     "max_push_length": pcfg.max_push_length_for(target_hole, sim.max_push_length)},
             "log": steps_log,
         }
         if interrupted:  # only the pushes logged above; the summary says so

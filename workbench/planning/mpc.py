@@ -231,6 +231,7 @@ class GradientMPC:
         self.cfg = cfg if cfg is not None else PlanConfig()
         self.bounds = tuple(float(b) for b in bounds)
         self.max_push_length = float(max_push_length)
+        self.sim_max_push_length = self.max_push_length  # set_push_length_limit never goes beyond it
         self.min_push_length = float(min_push_length)
         c = self.cfg
         self.field = GridDensityField.over(self.bounds, c.query_spacing, c.query_heights, c.query_margin,
@@ -340,12 +341,12 @@ class GradientMPC:
         return GridDensityField.over(self.bounds, c.leak_spacing, c.query_heights, c.query_margin,
                                      min_scale=c.leak_scale, cutoff_sigmas=c.leak_cutoff_sigmas)
 
-    def limit_push_length(self, max_push_length: float) -> None:
-        """Plan pushes at most ``max_push_length`` long from now on (``plan.hole_max_push_length`` on a ring).
-        A call only ever lowers the limit, and never below ``min_push_length``; the fallback round's too."""
-        self.max_push_length = max(min(self.max_push_length, float(max_push_length)), self.min_push_length)
+    def set_push_length_limit(self, max_push_length: float) -> None:
+        """Plan pushes at most ``max_push_length`` long from now on (``plan.hole_max_push_length`` on a ring),
+        within [``min_push_length``, the simulator's limit given at construction]; the fallback round's too."""
+        self.max_push_length = min(max(float(max_push_length), self.min_push_length), self.sim_max_push_length)
         if self.fallback is not None:
-            self.fallback.limit_push_length(max_push_length)
+            self.fallback.set_push_length_limit(max_push_length)
 
     def target_has_hole(self, z_target: Gaussians) -> bool:
         """Whether the target has a hole on the leak grid (a grid of the leak field's settings is built
