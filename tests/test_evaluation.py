@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from workbench.errors import DataError
-from workbench.evaluation.eval import read_trials, summarize
+from workbench.evaluation.eval import read_result_recipe, read_trials, summarize
 from workbench.evaluation.report import report
 from workbench.evaluation.stats import bootstrap_mean_interval, fisher_exact, mcnemar_exact, wilson_interval
 from workbench.planning.config import EpisodeConfig
@@ -539,3 +539,19 @@ def test_extend_cli_reruns_only_the_failures(evals, tmp_path):
     assert "extended" in p.stdout and "solved" in p.stdout
     p = run_cli("extend", base, "--max-pushes", 1, "--out", tmp_path / "ext3", check=False)
     assert p.returncode == 2 and "must exceed" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_read_result_recipe_reads_a_config_or_says_in_one_line_why_not(tmp_path):
+    """The one reader of a result's config.toml (eval --resume, extend, report): the recipe it ran with,
+    or a DataError naming the file and, where given, what cannot be done."""
+    r = load_recipe(None, ["episode.max_pushes=7"])
+    (tmp_path / "config.toml").write_text(recipe_to_toml(r))
+    assert read_result_recipe(tmp_path).episode.max_pushes == 7
+    with pytest.raises(DataError, match=r"nope.config\.toml: cannot be read .*; cannot --resume$"):
+        read_result_recipe(tmp_path / "nope", "cannot --resume")
+    (tmp_path / "config.toml").write_text("[plan\nnum_samples = ")
+    with pytest.raises(DataError, match=r"config\.toml: unreadable \(TOMLDecodeError\)$"):
+        read_result_recipe(tmp_path)
+    (tmp_path / "config.toml").write_text("[plan]\nnum_samples = -3\n")
+    with pytest.raises(DataError, match=r"config\.toml: unreadable \(.*num_samples.*\)"):
+        read_result_recipe(tmp_path)

@@ -203,15 +203,25 @@ def _first_difference(a, b, where: str = "") -> str:
     return f"{where}: {a!r} then, {b!r} now"
 
 
+def read_result_recipe(d: str | Path, consequence: str = ""):
+    """The resolved recipe that the result directory ``d`` ran with (its ``config.toml``, read with the
+    migrations of older schemas). Missing or unreadable: a one-line :class:`DataError` naming the file,
+    followed by ``consequence`` where given (e.g. "cannot --resume")."""
+    p = Path(d) / "config.toml"
+    tail = f"; {consequence}" if consequence else ""
+    try:
+        return recipe_from_toml_text(p.read_text(), str(p))
+    except OSError as e:
+        raise DataError(f"{p}: cannot be read ({e.strerror or type(e).__name__}){tail}") from None
+    except WorkbenchError as e:
+        raise DataError(f"{p}: unreadable ({e}){tail}") from None
+    except Exception as e:  # noqa: BLE001  (malformed TOML)
+        raise DataError(f"{p}: unreadable ({type(e).__name__}){tail}") from None
+
+
 def _check_resumable(out: Path, recipe, records: list[dict], ckpt_id) -> None:
-    cfg_path = out / "config.toml"
-    if cfg_path.is_file():
-        try:
-            old = recipe_from_toml_text(cfg_path.read_text(), str(cfg_path))
-        except WorkbenchError as e:
-            raise DataError(f"{cfg_path}: unreadable ({e}); cannot --resume") from None
-        except Exception as e:  # noqa: BLE001  (malformed TOML)
-            raise DataError(f"{cfg_path}: unreadable ({type(e).__name__}); cannot --resume") from None
+    if (out / "config.toml").is_file():
+        old = read_result_recipe(out, "cannot --resume")
         a, b = _signature(old), _signature(recipe)
         if a != b:
             raise DataError(f"{out} was evaluated with a different recipe ({_first_difference(a, b)}); "

@@ -22,10 +22,10 @@ import json
 from pathlib import Path
 
 from workbench.data.atomic import write_text_atomic
-from workbench.errors import DataError, WorkbenchError
-from workbench.evaluation.eval import (SUMMARY_FILE, TRIALS_FILE, _json_default, evaluate, read_trials, summarize,
-                                      trial_seeds)
-from workbench.recipe import recipe_from_toml_text, save_resolved
+from workbench.errors import DataError
+from workbench.evaluation.eval import (SUMMARY_FILE, TRIALS_FILE, _json_default, evaluate, read_result_recipe,
+                                      read_trials, summarize, trial_seeds)
+from workbench.recipe import save_resolved
 
 RERUNS = "reruns"
 
@@ -36,13 +36,11 @@ def _load_row(d: Path):
     cfg, summ = d / "config.toml", d / SUMMARY_FILE
     if not cfg.is_file() or not summ.is_file() or not (d / TRIALS_FILE).is_file():
         raise DataError(f"{d}: not a `workbench eval` result (needs config.toml, {SUMMARY_FILE} and {TRIALS_FILE})")
+    recipe = read_result_recipe(d)
     try:
-        recipe = recipe_from_toml_text(cfg.read_text(), str(cfg))
         summary = json.loads(summ.read_text())
-    except WorkbenchError:
-        raise
-    except Exception as e:  # noqa: BLE001  (malformed TOML or JSON)
-        raise DataError(f"{d}: unreadable result ({type(e).__name__})") from None
+    except Exception as e:  # noqa: BLE001  (malformed JSON)
+        raise DataError(f"{summ}: unreadable ({type(e).__name__})") from None
     records, _ = read_trials(d / TRIALS_FILE)
     return recipe, summary, records
 

@@ -155,11 +155,10 @@ STAT_KEYS = ("n", "trials", "complete", "errors", "successes", "success_rate", "
 
 
 def _result_recipe(d: Path):
-    """The resolved recipe of result directory ``d`` (its ``config.toml``)."""
-    from workbench.recipe import recipe_from_toml_text
+    """The resolved recipe of result directory ``d`` (its ``config.toml``; DataError where unreadable)."""
+    from workbench.evaluation.eval import read_result_recipe
 
-    p = d / "config.toml"
-    return recipe_from_toml_text(p.read_text(), str(p))
+    return read_result_recipe(d)
 
 
 def restrict_to_seeds(s: dict, seeds: set[int]) -> dict | None:
