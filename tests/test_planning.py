@@ -1070,6 +1070,12 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     off = ("plan.init_nudge=0", "plan.hole_weight=0")
     assert sig("redistribute", *off) == sig("redistribute", *off, "plan.init_nudge_where=always")
     assert sig("redistribute") != sig("redistribute", "plan.init_nudge_where=always")
+    # the ring's push cap likewise: nothing on split's discs, and its gate nothing without the cap
+    assert sig("split") == sig("split", "plan.hole_max_push_length=0.08") and "hole_max_push_length" not in sig("split")
+    assert sig("redistribute") != sig("redistribute", "plan.hole_max_push_length=0.08")
+    assert sig("redistribute") == sig("redistribute", "plan.hole_cap_stray=0") and "hole_cap_stray" not in sig("redistribute")
+    cap = "plan.hole_max_push_length=0.08"
+    assert sig("redistribute", cap) != sig("redistribute", cap, "plan.hole_cap_stray=0")
 
 
 def test_contact_gate_counts_material_in_the_swept_rectangle():

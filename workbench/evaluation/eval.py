@@ -158,6 +158,8 @@ def _signature(recipe) -> dict:
         d["plan"].pop("finish_stray_hole", None)
         d["plan"].pop("finish_full_twin_hole", None)
         d["plan"].pop("hole_max_push_length", None)
+    if not d["plan"].get("hole_max_push_length"):  # without the ring's push cap its gate means nothing
+        d["plan"].pop("hole_cap_stray", None)
     if not d["plan"].get("finish_stray"):  # without the finisher its settings mean nothing
         for k in [k for k in d["plan"] if k.startswith("finish_")]:
             d["plan"].pop(k)

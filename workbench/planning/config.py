@@ -172,7 +172,7 @@ class PlanConfig:
                           "counts at most hole_cap_stray objects outside the target (the simulator's "
                           "max_push_length otherwise, elsewhere, and where this is longer). The model over-promises "
                           "long pushes through a nearly built ring: over three draws of the 29 rings, pushes of "
-                          ">= 10 cm with <= 12 cubes estimated out lost a mean 4.4 cubes each for the target, "
+                          ">= 10 cm with <= 12 cubes estimated out lost a mean 4.2 cubes each for the target, "
                           "4-8 cm ones gained; with more out, long pushes gained. In closed loop (8 cm, the 29 "
                           "rings of policy seed 2) it does not help: 3/29 against 5/29, 4.6 cubes out against 4.3 "
                           "(the destructive pushes get shorter, not fewer). 0 = off")
