@@ -34,7 +34,7 @@ import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
-from workbench.errors import DataError, WorkbenchError
+from workbench.errors import DataError
 
 TASKS = ("collect", "split", "redistribute")
 TASK_TITLES = {"collect": "Collection", "split": "Splitting", "redistribute": "Redistributing"}
@@ -88,7 +88,7 @@ def _refresh_setting_hashes(s: dict, d: Path) -> None:
         return
     try:
         recipe = _result_recipe(d)
-    except (OSError, WorkbenchError, ValueError):
+    except DataError:  # missing or unreadable: read_result_recipe says so, never anything else
         return
     s["setting"].update(setting_hashes(recipe))
 
@@ -317,11 +317,9 @@ def failure_stats(s: dict) -> dict | None:
 
 def _split_floor(d: Path) -> float | None:
     """``task.split_min_fraction`` of the result directory ``d`` (None without a readable config)."""
-    from workbench.errors import WorkbenchError
-
     try:
         return _result_recipe(d).task.split_min_fraction
-    except (OSError, WorkbenchError):
+    except DataError:
         return None
 
 
