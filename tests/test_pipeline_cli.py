@@ -210,6 +210,38 @@ def test_mpc_eval_resume(pipeline):
     assert p.returncode != 0 and "cannot --resume" in p.stderr
 
 
+def test_eval_writes_the_planners_transitions_and_train_reads_them(pipeline):
+    """episode.transitions_dir: each trial's fits, executed pushes and particle states become one D_GS
+    episode (the workers' episodes side by side, one manifest), which `workbench train` reads next to
+    the random-push data: one round of data aggregation on tiny data."""
+    from workbench.dynamics.dataset import GSDataset
+
+    root = pipeline["root"]
+    d, tr = root / "dagger-eval", root / "dagger-gs"
+    run_cli("eval", "--task", "collect", "--policy", "mpc", "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+            *PLAN_TINY, "--trials", 2, "--workers", 2, "--out", d, "--set", f"episode.transitions_dir={tr}")
+    lines = [json.loads(x) for x in (d / "trials.jsonl").read_text().splitlines()]
+    m = json.loads((tr / "manifest.json").read_text())
+    names = [f"episode_collect_s{x['seed']}_p0" for x in sorted(lines, key=lambda x: x["seed"])]
+    assert m["episodes"] == names and m["format"] == "gs-mpc-gs"
+    ds = GSDataset(tr)
+    for x in lines:
+        ep = ds.episode(f"episode_collect_s{x['seed']}_p0")
+        assert x["transitions"] == str(tr / ep.name)
+        assert ep.num_pushes == x["steps"] == len(ep.frames) - 1
+        assert np.allclose(ep.pushes.numpy(), [s["push"] for s in x["log"]], atol=1e-6)  # the executed pushes
+        assert ep.particles.shape[:2] == (x["steps"] + 1, 12) and ep.particle_quats.shape[-1] == 4
+        z0, z1 = ep.frames[0].means.numpy(), ep.frames[-1].means.numpy()
+        assert z0.shape != z1.shape or not np.allclose(z0, z1)  # one fit per push, not one frame repeated
+        meta = json.loads((tr / ep.name / "episode.json").read_text())
+        assert meta["checkpoint"] == x["checkpoint"] and meta["task"] == "collect" and meta["seed"] == x["seed"]
+    # the trials do not depend on where their transitions go: a resume without the field is the same row
+    run_cli("eval", "--task", "collect", "--policy", "mpc", "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+            *PLAN_TINY, "--trials", 2, "--out", d, "--resume")
+    run_cli("train", pipeline["gs"], tr, "--out", root / "runD", *TINY, *TRAIN_TINY)
+    assert (root / "runD" / "checkpoints" / "last.safetensors").is_file()
+
+
 def test_eval_config_names_the_shipped_checkpoint_portably(tmp_path):
     """With the shipped checkpoint, config.toml says checkpoint = '' (not this clone's absolute
     path), and a config written by a clone elsewhere (its absolute path to the shipped file, as

@@ -173,7 +173,7 @@ def _signature(recipe) -> dict:
         # the baselines do not plan: their trials do not depend on [plan]
         "plan": d["plan"] if d["episode"]["policy"] in PLANNING_POLICIES else None,
         "episode": {k: (checkpoint_field(v) if k == "checkpoint" else v)
-                    for k, v in d["episode"].items() if k != "summary"},
+                    for k, v in d["episode"].items() if k not in ("summary", "transitions_dir")},
         "eval": {"seed_offset": d["eval"]["seed_offset"]},
     }
 
@@ -464,6 +464,11 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
                 run = {k: prev[k] for k in run if k in prev} or run
             except (OSError, ValueError):
                 pass
+        if recipe.episode.transitions_dir and Path(recipe.episode.transitions_dir).is_dir():
+            # the workers wrote their episodes side by side: one manifest listing all of them
+            from workbench.planning.transitions import write_transitions_manifest
+
+            write_transitions_manifest(recipe.episode.transitions_dir)
         summary = summarize(ordered, recipe, ckpt_id, trials, extra={"out": str(out), **run, **extra})
         write_text_atomic(out / SUMMARY_FILE, json.dumps(summary, indent=2, default=_json_default) + "\n")
     return summary

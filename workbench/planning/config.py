@@ -404,3 +404,6 @@ class EpisodeConfig:
                             "replays the same task (pile, target, cameras) with other samples: repeated "
                             "trials of one seed measure how much of an outcome is the draw")
     summary: str = spec("", help="write the summary JSON here")
+    transitions_dir: str = spec("", help="also write the episode's fits Z_0..Z_T, executed pushes and particle "
+                                "states as one D_GS episode in this directory (workbench train reads it: the "
+                                "planner's own transitions, DAgger-style); '' = off. Changes no push")

@@ -134,6 +134,23 @@ def oracle_select(scene, candidates: np.ndarray, task, tcfg) -> tuple[int, PushR
     return best[1], best[2], scores
 
 
+def _save_transitions(out_dir, summary: dict, frames, pushes, part_pos, part_quat) -> Path:
+    """This episode as one D_GS episode in ``out_dir`` (episode.transitions_dir), manifest rewritten."""
+    from workbench.planning.transitions import transition_episode_name, write_transitions, write_transitions_manifest
+
+    name = transition_episode_name(summary["task"], summary["seed"], summary["policy_seed"])
+    meta = {"task": summary["task"], "seed": summary["seed"], "policy": summary["policy"],
+            "policy_seed": summary["policy_seed"], "checkpoint": summary["checkpoint"],
+            "success": summary["success"], "regions": summary["regions"],
+            "interrupted": bool(summary.get("interrupted", False))}
+    try:
+        path = write_transitions(out_dir, name, frames, pushes, part_pos, part_quat, meta)
+        write_transitions_manifest(out_dir)
+    except OSError as e:
+        raise DataError(f"{out_dir}: cannot write the episode's transitions ({e})") from None
+    return path
+
+
 class EpisodeInterrupted(KeyboardInterrupt):
     """Ctrl-C / SIGTERM during an episode: ``summary`` holds the pushes completed before it
     (``"interrupted": true``); the simulator and the recording were closed normally."""
@@ -192,6 +209,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     rng, gen = policy_streams(tcfg.seed, ecfg.policy_seed)
     timings = {"splat_s": [], "plan_s": [], "sim_s": []}
     steps_log = []
+    # the planner's own transitions (episode.transitions_dir): Z_t, u_t and the true particle states
+    frames, pushes_done, part_pos, part_quat = [], [], [], []
     with contextlib.ExitStack() as stack:
         scene = stack.enter_context(Scene(sim, recipe.cameras))
         task = make_task(scene, tcfg, tcfg.seed)
@@ -240,6 +259,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         iter_base = 0
         pos, quat = scene.particle_states()
         metrics = task_metrics(pos, task, tcfg)
+        frames.append(z)
+        part_pos.append(pos)
+        part_quat.append(quat)
         interrupted = False  # Ctrl-C / SIGTERM: stop after the pushes done so far, summarise them
         try:
             for step in range(ecfg.max_pushes + 1):
@@ -346,6 +368,10 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 timings["splat_s"].append(time.perf_counter() - t0)
                 pos, quat = scene.particle_states()
                 metrics = task_metrics(pos, task, tcfg)
+                frames.append(z)
+                pushes_done.append(u)
+                part_pos.append(pos)
+                part_quat.append(quat)
                 cost_after = cost_of(z)
                 moved = np.linalg.norm(pos - pos_before, axis=1)  # true motion: did the push touch anything?
                 entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
@@ -411,6 +437,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         }
         if interrupted:  # only the pushes logged above; the summary says so
             summary["interrupted"] = True
+        if ecfg.transitions_dir and pushes_done:
+            summary["transitions"] = str(_save_transitions(
+                ecfg.transitions_dir, summary, frames, pushes_done, part_pos, part_quat))
         if rec:
             rec.log_text("summary", "```json\n" + json.dumps({k: v for k, v in summary.items() if k != "log"}, indent=1)
                          + "\n```", static=True)
