@@ -297,8 +297,9 @@ def main() -> None:
                   f"{m['fraction_in_target']:.2f}; hole / beyond after each push: "
                   + " ".join(f"{h}/{b}" for h, b in trace), flush=True)
             if args.rank:
-                print("  " + rank_report(r, model, scene, task, finisher_candidates(pos, centre, r_in, r_out, r.sim)),
-                      flush=True)
+                cands = finisher_candidates(pos, centre, r_in, r_out, r.sim)
+                print("  " + (rank_report(r, model, scene, task, cands) if len(cands)
+                              else "rank: no cube outside the band, nothing to rank"), flush=True)
             steps = []
             for _ in range(args.finish_steps):
                 if m["success"]:
