@@ -272,7 +272,7 @@ def main() -> None:
                   f"{'/'.join(map(str, counts(task.init_positions, *ring_of(task))))} at the start, then "
                   + " ".join(f"{h}/{b}" for h, b in trace), flush=True)
             if model is not None:
-                print(f"  hole cubes (true change / predicted / next fit) "
+                print("  hole cubes (true change / predicted / next fit) "
                       + " ".join(f"{x['true']:+d}/{x['pred']:+.0f}/{x['seen']:+.0f}" for x in p), flush=True)
         print(f"{len(picked)} ring trials, {len(rows)} pushes:\n{push_table(rows)}")
         if pred:
