@@ -103,6 +103,38 @@ def test_bench_paired_counts_the_seeds_each_row_solved_alone(tmp_path, monkeypat
     assert "only A 2, only B 1" in capsys.readouterr().out
 
 
+def test_bench_pooled_counts_within_the_budget_and_resamples_seeds(tmp_path, monkeypatch, capsys):
+    m = _load(BENCH_DIR / "bench_pooled.py")
+    # two draws of three seeds; seed 2 was solved at push 25 in draw b (within 30, not within 20)
+    draws = {"a": [(True, 5, "ring"), (False, 20, "line"), (True, 12, "line")],
+             "b": [(False, 30, "ring"), (True, 8, "line"), (True, 25, "line")]}
+    for name, trials in draws.items():
+        d = tmp_path / name
+        d.mkdir()
+        rows = [{"seed": i, "success": ok, "steps": k, "regions": [reg], "state_error": 0.01}
+                for i, (ok, k, reg) in enumerate(trials)]
+        (d / "trials.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    rows = [m.read_row(tmp_path / "a"), m.read_row(tmp_path / "b")]
+    r = m.pool(rows, [0, 1, 2])
+    assert (r["solved"], r["trials"], r["per_row"]) == (4, 6, [2, 2])
+    r20 = m.pool(rows, [0, 1, 2], budget=20)
+    assert (r20["solved"], r20["per_row"]) == (3, [2, 1]) and r20["rate"] == pytest.approx(0.5)
+    assert r20["per_pattern"] == {"line": {"solved": 2, "trials": 4}, "ring": {"solved": 1, "trials": 2}}
+    # seeds' solved shares 0.5 / 0.5 / 0.5 within 20: no spread, a degenerate interval at the rate
+    assert r20["rate_ci"] == (0.5, 0.5)
+    lo, hi = r["rate_ci"]  # shares 0.5 / 0.5 / 1.0
+    assert 0.5 <= lo <= r["rate"] <= hi <= 1.0 and lo < hi
+    with pytest.raises(ValueError):
+        m.pool(rows, [])
+    monkeypatch.setattr(sys, "argv", ["bench_pooled.py", "--budget", "20", str(tmp_path / "a"), str(tmp_path / "b")])
+    m.main()
+    assert "pooled 3/6 = 0.500" in capsys.readouterr().out
+    monkeypatch.setattr(sys, "argv", ["bench_pooled.py", str(tmp_path / "a"), "--seeds", "0-3"])
+    with pytest.raises(SystemExit) as exc:
+        m.main()
+    assert "not run by every row: [3]" in str(exc.value.code)
+
+
 def test_bench_ring_blade_depth_and_push_table():
     """bench_ring --pushes: how far the blade reaches into the hole, and the table it sums up."""
     ring = _load(BENCH_DIR / "bench_ring.py")
