@@ -1,0 +1,79 @@
+"""Golden checks of the committed results: the figures the README and docs/results.md quote must be
+the ones the committed trials give, and the committed report must be what `workbench report` makes
+of them today. A change to the evaluation code, the statistics or a row that moves a quoted number
+fails here instead of leaving stale text behind."""
+
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MAIN = ROOT / "results" / "main"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_paired import read_row  # noqa: E402
+from bench_pooled import pool  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not (MAIN / "report" / "report.md").is_file(),
+                                reason="no committed results/main in this checkout")
+
+# The six draws of the default on redistribute (episode.policy_seed 0-5; the last three run with 30
+# pushes and counted within 20) and the four at 30 pushes (policy seed 2's 20-push row extended).
+REDISTRIBUTE = ["mpc-finish-near-redistribute", "mpc-default-policyseed1-redistribute",
+                "mpc-default-policyseed2-redistribute", "mpc-default-policyseed3-push30-redistribute",
+                "mpc-default-policyseed4-push30-redistribute", "mpc-default-policyseed5-push30-redistribute"]
+PUSH30 = ["mpc-default-policyseed2-push30-redistribute"] + [d for d in REDISTRIBUTE if "push30" in d]
+
+
+def _pooled(names: list[str], budget: int | None) -> dict:
+    rows = [read_row(MAIN / n) for n in names]
+    seeds = sorted(set.intersection(*(set(r) for r in rows)))
+    return pool(rows, seeds, budget)
+
+
+def test_committed_report_is_what_the_committed_trials_give(tmp_path, monkeypatch):
+    from workbench.evaluation.report import report
+
+    monkeypatch.chdir(ROOT)  # the report names its rows by the paths it was given
+    rows = sorted(p.relative_to(ROOT) for p in MAIN.iterdir() if p.is_dir() and p.name != "report")
+    r = report(rows, tmp_path)
+    assert r.path.read_text() == (MAIN / "report" / "report.md").read_text(), (
+        "results/main/report is stale: run `workbench report results/main/* --out results/main/report`")
+
+
+def test_pooled_redistribute_figures_quoted_in_the_docs_reproduce():
+    readme = (ROOT / "README.md").read_text()
+    results = (ROOT / "docs" / "results.md").read_text()
+    six = _pooled(REDISTRIBUTE, 20)
+    assert (six["rows"], six["seeds"]) == (6, 100)
+    lo, hi = six["rate_ci"]
+    # README: "426/600 = **0.710** [0.635, 0.783]"; docs/results.md: "**426/600 = 0.710** [0.635,\n0.783]"
+    assert f"{six['solved']}/{six['trials']} = **{six['rate']:.3f}** [{lo:.3f}, {hi:.3f}]" in readme
+    flat = re.sub(r"\s+", " ", results)
+    assert f"**{six['solved']}/{six['trials']} = {six['rate']:.3f}** [{lo:.3f}, {hi:.3f}]" in flat
+    pat = {k: f"{v['solved']}/{v['trials']}" for k, v in six["per_pattern"].items()}
+    assert f"the ring {pat['ring']}" in readme
+    assert f"lines {pat['line']}, corners {pat['corner']}, the ring **{pat['ring']}**" in flat
+
+    four = _pooled(PUSH30, None)
+    lo, hi = four["rate_ci"]
+    assert f"**{four['rate']:.3f}** [{lo:.3f}, {hi:.3f}] ({four['trials']})" in readme
+    assert (f"**{four['solved']}/{four['trials']} = {four['rate']:.3f}** [{lo:.3f}, {hi:.3f}], "
+            f"the ring {four['per_pattern']['ring']['solved']}/{four['per_pattern']['ring']['trials']}") in flat
+
+
+def test_every_quoted_main_row_cell_is_in_the_report():
+    """The README's first results row (the default, seeds 0-99) holds the report's cells."""
+    readme = (ROOT / "README.md").read_text()
+    report = (MAIN / "report" / "report.md").read_text()
+    line = next(ln for ln in readme.splitlines() if ln.startswith("| **GS-MPC** (the default), success"))
+    cells = re.findall(r"\*\*(0\.\d+)\*\* \[(0\.\d+), (0\.\d+|1\.00)\]", line)
+    assert len(cells) == 3, line
+    for rate, lo, hi in cells:
+        # the report rounds the interval to two decimals
+        two = f"{float(rate):.2f} [{float(lo):.2f}, {float(hi):.2f}] (100)"
+        assert two in report, f"README cell {rate} [{lo}, {hi}] is not in results/main/report/report.md"
