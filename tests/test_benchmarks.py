@@ -177,3 +177,17 @@ def test_bench_replan_times_sorts_pushes_by_kind(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["bench_replan_times.py", str(tmp_path / "missing")])
     with pytest.raises(SystemExit, match="trials.jsonl"):
         module.main()
+
+
+def test_bench_object_estimate_distances_and_bad_input(tmp_path, monkeypatch):
+    module = _load(BENCH_DIR / "bench_object_estimate.py")
+    true = np.array([[0.0, 0.0], [0.01, 0.0], [0.0, 0.03]])
+    est = np.array([[0.001, 0.0], [0.0, 0.025]])
+    # each true cube to its nearest estimate: 1 mm, 9 mm (to the first), 5 mm; estimates need not be as many
+    assert module.nearest_distances(true, est) == pytest.approx([0.001, 0.009, 0.005])
+    monkeypatch.setattr(sys, "argv", ["bench_object_estimate.py", str(tmp_path)])
+    with pytest.raises(SystemExit, match="trials.jsonl"):
+        module.main()
+    monkeypatch.setattr(sys, "argv", ["bench_object_estimate.py", str(tmp_path), "--trials", "0"])
+    with pytest.raises(SystemExit, match="--trials"):
+        module.main()
