@@ -5,11 +5,12 @@
 
 For the first ``--trials`` failed ring trials of the result directory, at every camera size of
 ``--sizes`` (square images; the row's recipe otherwise): the logged pushes are replayed
-(bench_endgame's replay), the end state and the target are fitted cold, the objects are estimated
+(bench_endgame's ``cold_fit_end_state``), the end state and the target are fitted cold, the objects are estimated
 as the finisher does (:meth:`workbench.planning.finisher.PhysicsFinisher.stray`), and the estimate
 is compared with the true cubes: the distance from each true cube to the nearest estimated centre
 in the table plane, and the finisher's count of stray cubes (outside the fitted target's support)
-against the true count outside the region. Prints one line per size; the time is the mean of a
+against the true count outside the region (the trial's logged fraction in target: the replay repeats
+the logged end state). Prints one line per size; the time is the mean of a
 replay and two fits.
 """
 
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_endgame import replay  # noqa: E402
+from bench_endgame import cold_fit_end_state  # noqa: E402
 
-from workbench.perception.fitting import fit_frame  # noqa: E402
+from workbench.evaluation.eval import TRIALS_FILE, read_trials  # noqa: E402
 from workbench.planning.finisher import PhysicsFinisher  # noqa: E402
 from workbench.recipe import load_recipe  # noqa: E402
 
@@ -38,22 +38,6 @@ def nearest_distances(true_xy: np.ndarray, est_xy: np.ndarray) -> np.ndarray:
     return d.min(axis=1)
 
 
-def end_state(recipe, trial: dict):
-    """(Z, Z_target, true positions, true 'inside the region' flags) at the trial's logged end,
-    both fitted cold with the background given."""
-    scene, task = replay(recipe, trial)
-    try:
-        bg, obs = scene.render_background(), scene.render()
-        fit = lambda o: fit_frame(o.rgb, o.depth, scene.cameras, recipe.splat, recipe.sim.workspace,  # noqa: E731
-                                  background=(bg.rgb, bg.depth))[0]
-        z, zt = fit(obs), fit(task.target_obs)
-        pos = scene.particle_states()[0]
-        inside = np.asarray(task.contains(pos[:, :2]))
-    finally:
-        scene.close()
-    return z, zt, pos, inside
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("results", type=Path, nargs="?", default=Path("results/main/mpc-default-policyseed2-redistribute"))
@@ -62,10 +46,10 @@ def main() -> None:
     args = ap.parse_args()
     if args.trials < 1 or any(s < 16 for s in args.sizes):
         raise SystemExit("--trials must be >= 1 and every --sizes value >= 16")
-    if not (args.results / "trials.jsonl").is_file():
-        raise SystemExit(f"not a result directory (no trials.jsonl): {args.results}")
+    if not (args.results / TRIALS_FILE).is_file():
+        raise SystemExit(f"not a result directory (no {TRIALS_FILE}): {args.results}")
     base = load_recipe(args.results / "config.toml")
-    trials = [json.loads(x) for x in (args.results / "trials.jsonl").read_text().splitlines() if x.strip()]
+    trials = read_trials(args.results / TRIALS_FILE)[0]
     picked = [t for t in trials if t.get("regions") == ["ring"] and not t["success"] and "error" not in t][: args.trials]
     if not picked:
         raise SystemExit(f"no failed ring trial in {args.results}")
@@ -76,11 +60,11 @@ def main() -> None:
         dist, counts, secs = [], [], []
         for t in picked:
             t0 = time.perf_counter()
-            z, zt, pos, inside = end_state(r, t)
+            z, zt, pos, _ = cold_fit_end_state(r, t)
             secs.append(time.perf_counter() - t0)
             objs, est_out = finisher.stray(z, zt)
             dist.append(nearest_distances(pos[:, :2], objs[:, :2]))
-            counts.append((int((~inside).sum()), est_out))
+            counts.append((round(len(pos) * (1.0 - t["fraction_in_target"])), est_out))
         finisher.close()
         mm = np.concatenate(dist) * 1e3
         c = np.array(counts)
