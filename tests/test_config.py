@@ -32,6 +32,9 @@ def test_overrides_and_named_updates():
         (["nosection.x=1"], "unknown recipe field 'nosection'"),
         (["justtext"], "section.field=value"),
         (["task.pattern=star"], "pattern"),
+        (["plan.lr=nan"], "plan.lr: expected a finite number"),
+        (["sim.max_push_length=inf"], "expected a finite number"),
+        (["sim.workspace=[0.3, 0.7, -inf, 0.2]"], "sim.workspace[2]: expected a finite number"),
     ],
 )
 def test_validation_errors_are_one_line(override, needle):

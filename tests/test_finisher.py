@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from workbench.errors import DataError, PhysicsError
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.config import PlanConfig
 from workbench.planning.finisher import (PhysicsFinisher, TargetSupport, estimate_objects, finishing_candidates,
@@ -68,7 +69,7 @@ def test_estimate_objects_recovers_cube_centres_and_layers():
             assert sorted(d.argmin(1).tolist()) == list(range(len(centres)))
             assert d.min(1).max() < tol
     assert np.allclose(np.sort(est[:, 2])[-2:], 1.5 * SIZE) and np.allclose(np.sort(est[:, 2])[:-2], 0.5 * SIZE)
-    with pytest.raises(ValueError, match="cannot give"):
+    with pytest.raises(DataError, match="cannot estimate"):
         estimate_objects(cube_surface(packed[:1], per=3), 5, SIZE)
 
 
@@ -332,7 +333,7 @@ def test_twin_outcomes_depend_on_neither_order_nor_worker():
         assert np.array_equal(s2, start) and np.array_equal(e2, ends) and i2 == issues
         s3, e3, _ = pool.run(pos, quat, cands[:1])  # one candidate: the worker's chunk is empty
         assert np.array_equal(e3, ends[:1])
-        with pytest.raises(RuntimeError, match="finisher twin: PushError"):
+        with pytest.raises(PhysicsError, match="finisher twin: PushError"):
             pool.run(pos, quat, np.vstack([cands[:1], [[0.0, 0.0, 0.1, 0.0]]]))  # the worker's push is refused
         assert np.array_equal(pool.run(pos, quat, cands[:2])[1], ends[:2])  # and the pool still works
         procs = list(pool._procs)

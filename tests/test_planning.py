@@ -860,6 +860,19 @@ def test_coarse_fallback_round_when_no_push_beats_not_pushing(toy_problem):
     assert torch.equal(solved.actions, plain.plan(z0, zt, torch.Generator().manual_seed(0)).actions)
 
 
+def test_fallback_round_after_longer_retry_rounds(toy_problem):
+    """retry_iters above num_iters and a coarse fallback together: the histories of different lengths
+    are padded with NaN into one (iters + 1, K) table, and the plan is still feasible."""
+    dyn, z0, _, _ = toy_problem
+    cfg = PlanConfig(num_samples=4, num_iters=2, landing_weight=0.0, coarse_scale=0.0, retry_rounds=1,
+                     retry_iters=4, fallback_coarse_scale=0.04)
+    r = GradientMPC(dyn, cfg, BOUNDS, MAX_LEN, MIN_LEN).plan(z0, z0, torch.Generator().manual_seed(0))
+    h = r.cost_history
+    assert r.timings["fallback"] == 1.0 and h.shape == (5, 12) and len(r.init_kinds) == 12
+    assert torch.isfinite(h[:, 4:8]).all() and torch.isnan(h[3:, :4]).all() and torch.isnan(h[3:, 8:]).all()
+    assert pushes_feasible(r.actions, BOUNDS, MAX_LEN, MIN_LEN)
+
+
 def test_mpc_horizon_two_and_warm_start(toy_problem):
     dyn, z0, zt, u_star = toy_problem
     cfg = PlanConfig(num_samples=6, num_iters=5, horizon=2, lr=0.005, landing_weight=0.0)  # u_star lands on the pile

@@ -46,6 +46,7 @@ import time
 import numpy as np
 import torch
 
+from workbench.errors import DataError
 from workbench.perception.gaussians import Gaussians
 from workbench.planning.density import GridDensityField, flood_fill, support_columns
 from workbench.threads import cpu_share
@@ -69,7 +70,8 @@ def estimate_objects(z: Gaussians, n: int, size: float, iters: int = 30, seed: i
     if n <= 0:
         return (np.zeros((0, 3)), np.zeros(0)) if yaws else np.zeros((0, 3))
     if len(g) < n:
-        raise ValueError(f"estimate_objects: {len(g)} Gaussians cannot give {n} objects")
+        raise DataError(f"the finisher cannot estimate {n} objects from a fit of {len(g)} Gaussians: lower "
+                        f"sim.num_particles, raise splat.num_points or turn it off (plan.finish_stray = 0)")
     rng = np.random.default_rng(seed)
     best = None
     for _ in range(restarts):  # k-means has local minima (two clusters in one cube, one over two): keep the best

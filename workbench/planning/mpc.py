@@ -202,6 +202,12 @@ def _padded(z: Gaussians) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return means, opac, valid
 
 
+def _cat_histories(hists) -> torch.Tensor:
+    """Candidate cost histories ``(iters + 1, K_i)`` side by side; shorter ones padded with NaN at the end."""
+    rows = max(h.shape[0] for h in hists)
+    return torch.cat([torch.nn.functional.pad(h, (0, 0, 0, rows - h.shape[0]), value=float("nan")) for h in hists], 1)
+
+
 def _split_counts(k: int, mix) -> list[int]:
     w = np.asarray(mix, dtype=np.float64)
     w = w / w.sum()
@@ -858,8 +864,7 @@ class GradientMPC:
         u0s, kind_lists, hists, best_costs, best_iters, best_us, finals = zip(*rounds)
         u0, u, best_u = torch.cat(u0s), torch.cat(finals), torch.cat(best_us)
         kinds = [k for ks in kind_lists for k in ks]
-        rows = max(h.shape[0] for h in hists)  # retry rounds of fewer steps (retry_iters): NaN after their last
-        hist = torch.cat([torch.nn.functional.pad(h, (0, 0, 0, rows - h.shape[0]), value=float("nan")) for h in hists], 1)
+        hist = _cat_histories(hists)  # retry rounds of other step counts (retry_iters): NaN after their last
         best_cost, best_iter = torch.cat(best_costs), torch.cat(best_iters)
         k = int(torch.argmin(best_cost)) if torch.isfinite(best_cost).any() else 0
         actions, cost = best_u[k].detach().clone(), float(best_cost[k])
@@ -872,7 +877,7 @@ class GradientMPC:
             init_s, opt_s = init_s + fb.timings["init_s"], opt_s + fb.timings["optimise_s"]
             k, best_it = len(kinds) + fb.best_index, fb.best_iter
             u0, u = torch.cat([u0, fb.initial_actions]), torch.cat([u, fb.final_actions])
-            hist = torch.cat([hist, fb.cost_history], 1)
+            hist = _cat_histories([hist, fb.cost_history])
             kinds = kinds + [f"coarse:{x}" for x in fb.init_kinds]
             actions, rollout = fb.actions, fb.rollout  # the same dynamics predicted it already
             with torch.no_grad():  # its objective on this planner's cost, as every other candidate's

@@ -19,6 +19,8 @@ from multiprocessing import get_context
 
 import numpy as np
 
+from workbench.errors import PhysicsError
+
 
 def reachable(pos: np.ndarray, u: np.ndarray, reach: float, pusher_length: float) -> np.ndarray:
     """(n,) bool: the objects a push ``u`` can reach -- within ``reach`` (m) of the rectangle the
@@ -164,7 +166,7 @@ class TwinPool:
             parts.append(out[1])
             issues.extend(out[2])
         if errors:
-            raise RuntimeError(f"finisher twin: {errors[0]}")
+            raise PhysicsError(f"finisher twin: {errors[0]}")
         return start, np.concatenate(parts, axis=0), issues
 
     def close(self) -> None:
