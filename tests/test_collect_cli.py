@@ -170,3 +170,22 @@ def test_interrupting_only_the_parent_stops_the_worker_pool(tmp_path):
         assert "interrupted" in out and time.monotonic() - t0 < 15
     finally:
         proc.kill()
+
+
+def test_atomic_writes_from_several_processes_share_no_temporary_file(tmp_path):
+    """write_json_atomic in parallel processes onto one path (eval's workers rewrite one manifest):
+    none fails, the file is one writer's complete JSON, no temporary file is left, and its mode is
+    the usual one (not mkstemp's 0600)."""
+    code = ("import sys; from workbench.data.atomic import write_json_atomic\n"
+            "for i in range(200): write_json_atomic(sys.argv[1], {'writer': sys.argv[2], 'i': i, 'pad': 'x' * 20000})")
+    target = tmp_path / "manifest.json"
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(target), str(w)], cwd=ROOT, stderr=subprocess.PIPE)
+             for w in range(3)]
+    errs = [p.communicate(timeout=120)[1].decode() for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], errs
+    got = json.loads(target.read_text())
+    assert got["i"] == 199 and got["writer"] in {"0", "1", "2"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask

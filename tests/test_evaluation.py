@@ -121,6 +121,11 @@ def test_read_trials_repairs_and_rejects(tmp_path):
     assert read_trials(p) == ([{"seed": 1, "x": 1}, {"seed": 2}], False)
     p.write_text(f"{a}\n{b[:5]}\n")  # a cut line that still got its newline is the last one: dropped
     assert [r["seed"] for r in read_trials(p)[0]] == [1]
+    p.write_text(f"{a}\n{a}\n\n{b[:5]}\n")  # the same after a repeated seed and a blank line
+    assert read_trials(p) == ([{"seed": 1, "x": 1}], True)
+    p.write_text(f"{a}\n{b[:5]}\n{b[:3]}")  # with an unfinished tail, a bad full line before it is corruption
+    with pytest.raises(DataError, match="line 2"):
+        read_trials(p)
     p.write_text(f"{b[:5]}\n{a}\n")  # corruption in the middle is not an interrupted write
     with pytest.raises(DataError, match="line 1"):
         read_trials(p)
@@ -180,6 +185,19 @@ def test_eval_resume_after_truncated_line(evals, tmp_path):
             "--set", "plan.num_samples=5")
     assert (d / "trials.jsonl").read_text() == before
     assert s["setting"]["plan_sha"] is None and len(s["setting"]["splat_sha"]) == 10
+
+
+def test_empty_path_options_mean_the_default_not_the_current_directory(tmp_path):
+    """`--checkpoint ''` is the shipped checkpoint and `--record-dir ''` no recordings, as their help
+    says, even over a recipe that names others (a Path option would turn '' into '.')."""
+    rec = tmp_path / "named.toml"
+    rec.write_text(f'[episode]\ncheckpoint = "{tmp_path / "nowhere"}"\n[eval]\nrecord_dir = "{tmp_path / "recs"}"\n')
+    d = tmp_path / "out"
+    run_cli("eval", "--recipe", rec, "--task", "collect", "--trials", 1, "--policy", "heuristic", *EVAL_TINY,
+            "--out", d, "--checkpoint", "", "--record-dir", "")
+    cfg = load_recipe(d / "config.toml")
+    assert cfg.episode.checkpoint == "" and cfg.eval.record_dir == ""
+    assert not (tmp_path / "recs").exists() and "recording" not in _lines(d)[0]
 
 
 def test_eval_explicit_seeds(evals, tmp_path):
@@ -539,6 +557,24 @@ def test_extend_cli_reruns_only_the_failures(evals, tmp_path):
     assert "extended" in p.stdout and "solved" in p.stdout
     p = run_cli("extend", base, "--max-pushes", 1, "--out", tmp_path / "ext3", check=False)
     assert p.returncode == 2 and "must exceed" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_extend_records_the_reruns_beside_a_recorded_base_row(tmp_path):
+    """A base row with recordings: the re-runs are recorded into OUT/reruns/recordings, and the base
+    row's recordings stay as they were (the re-runs' trial numbers would name the same files)."""
+    base, recs = tmp_path / "base", tmp_path / "recs"
+    run_cli("eval", "--task", "collect", "--trials", 2, "--policy", "heuristic", *EVAL_TINY, "--out", base,
+            "--record-dir", recs)
+    before = {p.name: p.read_bytes() for p in recs.glob("*.rrd")}
+    failed = [x for x in _lines(base) if not x["success"]]
+    assert len(before) == 2 and failed
+    run_cli("extend", base, "--max-pushes", 2, "--out", tmp_path / "ext")
+    assert {p.name: p.read_bytes() for p in recs.glob("*.rrd")} == before
+    reruns = sorted(p.name for p in (tmp_path / "ext" / "reruns" / "recordings").glob("*.rrd"))
+    assert reruns == sorted(Path(x["recording"]).name for x in _lines(tmp_path / "ext" / "reruns"))
+    assert len(reruns) == len(failed)
+    for x in _lines(tmp_path / "ext"):
+        assert Path(x["recording"]).is_file()
 
 
 def test_read_result_recipe_reads_a_config_or_says_in_one_line_why_not(tmp_path):

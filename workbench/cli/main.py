@@ -31,11 +31,11 @@ def collect(
     sets: list[str] = SetOpt,
     episodes: int = typer.Option(None, help="collect.episodes"),
     steps: int = typer.Option(None, help="collect.steps (pushes per episode)"),
-    out: Path = typer.Option(None, help="collect.out"),
+    out: str = typer.Option(None, help="collect.out"),
     seed: int = typer.Option(None, help="collect.seed"),
     workers: int = typer.Option(None, help="collect.workers"),
     resume: bool = typer.Option(None, "--resume/--no-resume", help="collect.resume"),
-    record: Path = RecordOpt,
+    record: str = RecordOpt,
 ):
     """Simulate random pushes and store D_RGBD = {(O_t, u_t, O_t+1)}."""
     from workbench.recording.layout import Recorder
@@ -43,9 +43,9 @@ def collect(
     from workbench.sim.collect import collect as run
 
     r = resolve(recipe, sets, "collect",
-                collect=dict(episodes=episodes, steps=steps, out=str(out) if out else None, seed=seed,
+                collect=dict(episodes=episodes, steps=steps, out=out, seed=seed,
                              workers=workers, resume=resume),
-                record=dict(path=str(record) if record else None))
+                record=dict(path=record))
     with Recorder(r.record.path or None, "collect", r.record, name=f"collect {r.collect.out}",
                   cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
         summary = run(r, recorder=rec)
@@ -56,20 +56,20 @@ def collect(
 @stage
 def splat(
     data_dir: Path = typer.Argument(..., help="a D_RGBD directory written by `workbench collect`"),
-    out: Path = typer.Option(None, help="splat.out (the D_GS directory)"),
+    out: str = typer.Option(None, help="splat.out (the D_GS directory)"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     workers: int = typer.Option(None, help="splat.workers"),
     resume: bool = typer.Option(None, "--resume/--no-resume", help="splat.resume"),
-    record: Path = RecordOpt,
+    record: str = RecordOpt,
 ):
     """Fit Gaussians to every frame: D_RGBD -> D_GS = {(Z_t, u_t, Z_t+1)}."""
     from workbench.data.rgbd import RGBDDataset
     from workbench.perception.splat import splat as run
     from workbench.recording.layout import Recorder
 
-    r = resolve(recipe, sets, "splat", splat=dict(out=str(out) if out else None, workers=workers, resume=resume),
-                record=dict(path=str(record) if record else None))
+    r = resolve(recipe, sets, "splat", splat=dict(out=out, workers=workers, resume=resume),
+                record=dict(path=record))
     cams = RGBDDataset(data_dir).cameras
     with Recorder(r.record.path or None, "splat", r.record, name=f"splat {data_dir}", cameras=cams, recipe=r) as rec:
         summary = run(data_dir, r, recorder=rec)
@@ -81,12 +81,12 @@ def splat(
 def train(
     gs_dirs: list[Path] = typer.Argument(..., help="one or more D_GS directories written by `workbench splat`, "
                                              "read as one dataset (train.extra_data adds more)"),
-    out: Path = typer.Option(None, help="train.out (the run directory)"),
+    out: str = typer.Option(None, help="train.out (the run directory)"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     epochs: int = typer.Option(None, help="train.epochs"),
     resume: bool = typer.Option(None, "--resume/--no-resume", help="train.resume"),
-    record: Path = RecordOpt,
+    record: str = RecordOpt,
 ):
     """Train the GNN dynamics f(Z_t, u_t) on D_GS; checkpoints under OUT/checkpoints."""
     from workbench.dynamics.train import train as run
@@ -96,8 +96,8 @@ def train(
     for gs_dir in gs_dirs:
         if not Path(gs_dir).is_dir():
             raise_missing(gs_dir)
-    r = resolve(recipe, sets, "train", train=dict(out=str(out) if out else None, epochs=epochs, resume=resume),
-                record=dict(path=str(record) if record else None))
+    r = resolve(recipe, sets, "train", train=dict(out=out, epochs=epochs, resume=resume),
+                record=dict(path=record))
     with Recorder(r.record.path or None, "train", r.record, name=f"train {r.train.out}", recipe=r) as rec:
         def on_metrics(step, metrics):
             rec.set_time(step=step)
@@ -119,10 +119,10 @@ StepsOpt = typer.Option(None, help="rollout.steps (pushes to roll out; 0 = the w
 @stage
 def rollout(
     checkpoint: Path = typer.Argument(..., help="a checkpoint file or run directory"),
-    data: Path = DataOpt,
+    data: str = DataOpt,
     episode: int = EpisodeOpt,
     steps: int = StepsOpt,
-    record: Path = RecordOpt,
+    record: str = RecordOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
 ):
@@ -134,10 +134,10 @@ def rollout(
 @stage
 def compare(
     checkpoints: list[Path] = typer.Argument(..., help="two or more checkpoints (files or run directories)"),
-    data: Path = DataOpt,
+    data: str = DataOpt,
     episode: int = EpisodeOpt,
     steps: int = StepsOpt,
-    record: Path = RecordOpt,
+    record: str = RecordOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
 ):
@@ -152,8 +152,8 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
 
     from workbench.errors import ConfigError
 
-    r = resolve(recipe, sets, None, record=dict(path=str(record) if record else None),
-                rollout=dict(data=str(data) if data else None, episode=episode, steps=steps))
+    r = resolve(recipe, sets, None, record=dict(path=record),
+                rollout=dict(data=data, episode=episode, steps=steps))
     if not r.rollout.data:
         raise ConfigError("rollout.data is not set: pass --data GS_DIR")
     name, zs, pushes, particles = load_gs_episode(r.rollout.data, r.rollout.episode)
@@ -168,7 +168,7 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
         with Recorder(r.record.path, "compare", r.record, name=f"compare {name}",
                       extra_views={"rollout_names": list(rollouts)}, recipe=r) as rec:
             record_rollouts(rec, rollouts, zs, particles, pushes, r.sim.particle_size, table)
-        Path(r.record.path).with_suffix(".md").write_text(table + "\n")
+        write_text_atomic(Path(r.record.path).with_suffix(".md"), table + "\n")
         typer.echo(f"recorded {r.record.path} (table: {Path(r.record.path).with_suffix('.md')})")
 
 
@@ -184,13 +184,13 @@ def _label(ck: Path, i: int, taken: dict) -> str:
 def episode(
     task: str = typer.Option(None, help="task.name: collect | split | redistribute"),
     seed: int = typer.Option(None, help="task.seed"),
-    checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
+    checkpoint: str = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
     policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
     policy_seed: int = PolicySeedOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
-    record: Path = RecordOpt,
-    summary: Path = typer.Option(None, help="episode.summary (JSON path)"),
+    record: str = RecordOpt,
+    summary: str = typer.Option(None, help="episode.summary (JSON path)"),
 ):
     """Run one closed-loop MPC episode: observe, fit, plan, push, repeat."""
     from workbench.data.atomic import write_json_atomic
@@ -200,9 +200,9 @@ def episode(
     from workbench.sim.cameras import make_rig
 
     r = resolve(recipe, sets, "episode", task=dict(name=task, seed=seed),
-                episode=dict(checkpoint=str(checkpoint) if checkpoint else None, policy=policy,
-                             policy_seed=policy_seed, summary=str(summary) if summary else None),
-                record=dict(path=str(record) if record else None))
+                episode=dict(checkpoint=checkpoint, policy=policy,
+                             policy_seed=policy_seed, summary=summary),
+                record=dict(path=record))
     draw = f"-ps{r.episode.policy_seed}" if r.episode.policy_seed else ""  # another draw: not over seed 0's files
     rec_path = r.record.path or f"runs/episodes/{r.task.name}-seed{r.task.seed}{draw}.rrd"
     sum_path = Path(r.episode.summary or Path(rec_path).with_suffix(".json"))
@@ -237,24 +237,24 @@ def eval_cmd(
     task: str = typer.Option(None, help="task.name: collect | split | redistribute"),
     trials: int = typer.Option(None, help="eval.trials (trial i uses task seed eval.seed_offset + i; "
                                             "--set 'eval.seeds=[...]' names the seeds instead)"),
-    checkpoint: Path = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
+    checkpoint: str = typer.Option(None, help="episode.checkpoint ('' = the checkpoint shipped with the package)"),
     policy: str = typer.Option(None, help="episode.policy: mpc | random | heuristic | sweep | oracle"),
     policy_seed: int = PolicySeedOpt,
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
     workers: int = typer.Option(None, help="eval.workers (parallel trials)"),
     resume: bool = typer.Option(None, "--resume/--no-resume", help="eval.resume (skip seeds already in trials.jsonl)"),
-    record_dir: Path = typer.Option(None, "--record-dir", help="eval.record_dir (one .rrd per trial)"),
-    out: Path = typer.Option(None, help="eval.out (result directory; {task} and {policy} are filled in)"),
+    record_dir: str = typer.Option(None, "--record-dir", help="eval.record_dir (one .rrd per trial)"),
+    out: str = typer.Option(None, help="eval.out (result directory; {task} and {policy} are filled in)"),
 ):
     """Run N evaluation episodes; write trials.jsonl, config.toml and summary.json to OUT."""
     from workbench.evaluation.eval import evaluate
 
     r = resolve(recipe, sets, "eval", task=dict(name=task),
-                episode=dict(checkpoint=str(checkpoint) if checkpoint else None, policy=policy,
+                episode=dict(checkpoint=checkpoint, policy=policy,
                              policy_seed=policy_seed),
                 eval=dict(trials=trials, workers=workers, resume=resume,
-                          record_dir=str(record_dir) if record_dir else None, out=str(out) if out else None))
+                          record_dir=record_dir, out=out))
     s = evaluate(r, r.episode.checkpoint or None, r.episode.policy, r.eval.out, r.eval.trials, r.eval.workers,
                  r.eval.resume, r.eval.record_dir or None)
 

@@ -111,7 +111,8 @@ def read_trials(path: Path) -> tuple[list[dict], bool]:
     if not path.exists():
         return [], False
     lines = path.read_bytes().split(b"\n")
-    dropped = bool(lines[-1].strip())  # bytes after the last newline: an unfinished line
+    tail = bool(lines[-1].strip())  # bytes after the last newline: an unfinished line
+    dropped = tail
     lines = lines[:-1]
     records, seeds = [], set()
     for j, raw in enumerate(lines):
@@ -121,7 +122,7 @@ def read_trials(path: Path) -> tuple[list[dict], bool]:
         try:
             rec = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError):
-            if j == len(lines) - 1 and not dropped:
+            if j == len(lines) - 1 and not tail:  # the write cut short, though its newline got out
                 dropped = True
                 continue
             raise DataError(f"{path}: line {j + 1} is not JSON; remove it to resume") from None

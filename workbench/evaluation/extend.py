@@ -11,7 +11,8 @@ differently, the episodes diverge, and the composed row would mix two samples of
 Layout: ``OUT/reruns/`` is an ordinary, resumable ``workbench eval`` result (the failures' seeds at
 the new budget); ``OUT/`` holds the extended row: ``trials.jsonl`` (the base's records with the
 re-runs in place of its failures), ``config.toml`` (the base's recipe with the new budget) and
-``summary.json`` (``extended_from`` and ``reruns`` say how it was made). ``workbench eval --resume``
+``summary.json`` (``extended_from`` and ``reruns`` say how it was made). Where the base row was
+recorded, the re-runs are recorded into ``OUT/reruns/recordings/``. ``workbench eval --resume``
 and ``workbench report`` read it like any other row.
 """
 
@@ -137,7 +138,9 @@ def extend(base_dir, max_pushes: int, out_dir, workers: int | None = None, progr
     if not todo:  # every trial solved: the extended row is the base row at the new budget
         return _compose(base_dir, base, summary, records, recipe, [], reruns, out_dir)
     recipe = dataclasses.replace(recipe, eval=dataclasses.replace(base.eval, seeds=tuple(todo), out=str(reruns)))
+    # a recorded base row: the re-runs' recordings beside them, not over the base's (trial numbers differ)
+    rec_dir = str(reruns / "recordings") if base.eval.record_dir else ""
     evaluate(recipe, recipe.episode.checkpoint or None, recipe.episode.policy, reruns, None,
-             workers if workers is not None else base.eval.workers, True, None, progress=progress)
+             workers if workers is not None else base.eval.workers, True, rec_dir, progress=progress)
     rerun_recipe, _, rerun_records = _load_row(reruns)
     return _compose(base_dir, base, summary, records, rerun_recipe, rerun_records, reruns, out_dir)
