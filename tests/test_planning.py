@@ -1386,3 +1386,23 @@ def test_chord_samples_carry_a_gaussian_in_a_hole_out_sideways():
     u0, k0 = off.sample_initial(z0, zt, torch.Generator().manual_seed(5))
     u1, k1 = with_zero.sample_initial(z0, zt, torch.Generator().manual_seed(5))
     assert k0 == k1 and torch.equal(u0, u1)
+
+
+def test_transitions_of_an_interrupted_push_keep_only_the_complete_pushes(tmp_path):
+    """A Ctrl-C between the appends of one push (its fit kept, its particle state not yet): the
+    episode's transitions are written with the pushes whose fit and particle state both exist."""
+    import json
+    from workbench.planning.episode import _save_transitions
+
+    frames = [pile(20, seed=i) for i in range(3)]
+    pos = [np.zeros((4, 3), np.float32) + i for i in range(2)]
+    quat = [np.tile(np.array([0, 0, 0, 1], np.float32), (4, 1)) for _ in range(2)]
+    pushes = [np.array([0.4, 0.0, 0.5, 0.0]), np.array([0.5, 0.0, 0.6, 0.0])]
+    summary = {"task": "split", "seed": 3, "policy": "mpc", "policy_seed": 0, "checkpoint": "ck", "success": False,
+               "regions": ["a", "b"], "interrupted": True}
+    path = _save_transitions(tmp_path, summary, frames, pushes, pos, quat)
+    meta = json.loads((path / "episode.json").read_text())
+    assert meta["num_frames"] == 2 and meta["pushes"] == [[0.4, 0.0, 0.5, 0.0]] and meta["interrupted"]
+    assert np.load(path / "particles.npy").shape == (2, 4, 3)
+    assert sorted(p.name for p in path.glob("z_*.safetensors")) == ["z_000.safetensors", "z_001.safetensors"]
+    assert json.loads((tmp_path / "manifest.json").read_text())["episodes"] == [path.name]

@@ -143,6 +143,9 @@ def _save_transitions(out_dir, summary: dict, frames, pushes, part_pos, part_qua
             "policy_seed": summary["policy_seed"], "checkpoint": summary["checkpoint"],
             "success": summary["success"], "regions": summary["regions"],
             "interrupted": bool(summary.get("interrupted", False))}
+    # a Ctrl-C between the appends of one push leaves the lists one apart: keep the complete pushes
+    n = min(len(frames), len(part_pos), len(part_quat), len(pushes) + 1)
+    frames, pushes, part_pos, part_quat = frames[:n], pushes[:n - 1], part_pos[:n], part_quat[:n]
     try:
         path = write_transitions(out_dir, name, frames, pushes, part_pos, part_quat, meta)
         write_transitions_manifest(out_dir)
@@ -438,8 +441,13 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
         if interrupted:  # only the pushes logged above; the summary says so
             summary["interrupted"] = True
         if ecfg.transitions_dir and pushes_done:
-            summary["transitions"] = str(_save_transitions(
-                ecfg.transitions_dir, summary, frames, pushes_done, part_pos, part_quat))
+            try:
+                summary["transitions"] = str(_save_transitions(
+                    ecfg.transitions_dir, summary, frames, pushes_done, part_pos, part_quat))
+            except DataError as e:
+                if not interrupted:
+                    raise
+                summary["transitions_error"] = str(e)  # interrupted: keep the partial summary, say what was lost
         if rec:
             rec.log_text("summary", "```json\n" + json.dumps({k: v for k, v in summary.items() if k != "log"}, indent=1)
                          + "\n```", static=True)

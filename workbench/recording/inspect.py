@@ -261,7 +261,10 @@ def verify(path: str | Path) -> tuple[bool, str]:
     cmd = str(exe) if exe.is_file() else shutil.which("rerun")
     if not cmd:
         return True, "skipped (no `rerun` command found)"
-    r = subprocess.run([cmd, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300)
+    try:
+        r = subprocess.run([cmd, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        return False, "`rerun rrd verify` did not finish in 300 s"
     msg = [ln.strip() for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
     return r.returncode == 0, (msg[-1] if msg else f"exit {r.returncode}")
 
