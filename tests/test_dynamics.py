@@ -446,6 +446,24 @@ def test_resume_and_checkpoint_compatibility(synthetic, tmp_path, one_thread):
     hist = json.loads((out / "metrics.json").read_text())["history"]
     assert [h["epoch"] for h in hist] == [1, 2]
 
+    # stopped between the training state and the weights of epoch 3: epoch 2's weights, epoch 3's state
+    ckpt = out / "checkpoints" / "last.safetensors"
+    two, hist2 = ckpt.read_bytes(), (out / "metrics.json").read_text()
+    cfg3 = TrainConfig(epochs=3, batch_size=32, progress=False, eval_horizons=[1])
+    train(synthetic, out, small, cfg3, resume=True)
+    ckpt.write_bytes(two)
+    (out / "metrics.json").write_text(hist2)
+    assert train(synthetic, out, small, cfg3, resume=True)["epoch"] == 3
+    assert [h["epoch"] for h in json.loads((out / "metrics.json").read_text())["history"]] == [1, 2, 3]
+    # stopped after the weights of epoch 3, before metrics.json: the epoch comes back from the weights
+    (out / "metrics.json").write_text(hist2)
+    res = train(synthetic, out, small, cfg3, resume=True)
+    hist = json.loads((out / "metrics.json").read_text())["history"]
+    assert [h["epoch"] for h in hist] == [1, 2, 3] and res == hist[-1] == read_checkpoint_meta(ckpt)["metrics"]
+    (out / "checkpoints" / "last.train.pt").write_bytes(b"cut short")
+    with pytest.raises(DataError, match="unreadable training state"):
+        train(synthetic, out, small, cfg3, resume=True)
+
     ckpt = out / "checkpoints" / "last.safetensors"
     with pytest.raises(DataError, match="differs from the requested"):
         load_checkpoint(ckpt, expected=ModelConfig())

@@ -11,8 +11,10 @@ Run directory ``out_dir``::
 The checkpoint metadata JSON holds ``format``, the resolved ``model_config``, ``train_config``,
 ``epoch``, ``step``, the epoch's ``metrics``, ``data`` (D_GS path, manifest hash, split) and
 ``code`` (package version, hash of the dynamics sources, git commit when readable). Every file is
-written to a temporary name and renamed into place, and the training state is written before the
-weights that name it, so a crash never leaves a half-written or mismatched ``last`` checkpoint.
+written to a temporary name and renamed into place. Each epoch writes ``best`` (when it improved),
+then the training state (holding this epoch's optimizer state and the one before), then ``last``,
+then ``metrics.json``: a stop anywhere in between resumes from the weights in ``last`` with their own
+optimizer state, and an epoch missing from ``metrics.json`` is restored from ``last``'s metadata.
 
 Validation (each epoch, on held-out episodes): open-loop rollouts from every start t of every
 validation episode for up to max(eval_horizons) steps; for each horizon h (samples with t + h <= T):
@@ -32,6 +34,7 @@ The best checkpoint is the epoch with the lowest ``val/chamfer_h1`` (``train.tar
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import importlib.metadata
@@ -343,6 +346,7 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=train_cfg.lr)
     start_epoch, step, history, best = 0, 0, [], math.inf
+    prev_state = None
 
     if last_path.exists():
         if not resume:
@@ -354,16 +358,26 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
         sp = _state_path(last_path)
         if not sp.exists():
             raise DataError(f"{sp}: training state missing, cannot resume")
-        state = torch.load(sp, map_location=device, weights_only=True)
+        try:
+            state = torch.load(sp, map_location=device, weights_only=True)
+        except Exception as e:  # noqa: BLE001  (a truncated or foreign file)
+            raise DataError(f"{sp}: unreadable training state ({type(e).__name__}), cannot resume") from None
+        if state.get("epoch") != meta.get("epoch") and (state.get("previous") or {}).get("epoch") == meta.get("epoch"):
+            state = state["previous"]  # stopped between the state and the weights of the next epoch
         if state.get("epoch") != meta.get("epoch"):
             raise DataError(f"{sp}: training state is from epoch {state.get('epoch')}, "
                             f"weights from epoch {meta.get('epoch')}")
         opt.load_state_dict(state["optimizer"])
+        prev_state = {k: state[k] for k in ("epoch", "step", "optimizer")} | {"best": state.get("best", math.inf)}
         start_epoch, step = int(meta["epoch"]), int(meta["step"])
         best = float(state.get("best", math.inf))
         mp = out / "metrics.json"
         if mp.exists():
             history = [h for h in json.loads(mp.read_text()).get("history", []) if h.get("epoch", 0) <= start_epoch]
+        if isinstance(meta.get("metrics"), dict) and meta["metrics"].get("epoch") == start_epoch and \
+                (not history or history[-1].get("epoch", 0) < start_epoch):
+            history.append(meta["metrics"])  # stopped before metrics.json got the weights' epoch
+            _atomic_write_json(mp, {"final": history[-1], "history": history})
     for g in opt.param_groups:
         g["lr"] = train_cfg.lr
 
@@ -430,11 +444,15 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
                 "train_config": dataclasses.asdict(train_cfg)}
         improved = score < best
         best = min(best, score)
-        _atomic_torch_save(_state_path(last_path),
-                           {"epoch": epoch + 1, "step": step, "best": best, "optimizer": opt.state_dict()})
-        save_checkpoint(last_path, model, meta)
-        if improved:
+        if improved:  # before the state that counts it as the best, so a resume never lacks it
             save_checkpoint(ckpt_dir / "best.safetensors", model, meta)
+        # the state of this epoch and of the one before: a stop between this write and the weights'
+        # leaves the weights of the epoch before, and a resume takes that epoch's state
+        state = {"epoch": epoch + 1, "step": step, "best": best, "optimizer": copy.deepcopy(opt.state_dict()),
+                 "previous": prev_state}
+        _atomic_torch_save(_state_path(last_path), state)
+        save_checkpoint(last_path, model, meta)
+        prev_state = {k: state[k] for k in ("epoch", "step", "optimizer")} | {"best": best}
         _atomic_write_json(out / "metrics.json", {"final": final, "history": history})
 
     if not final:  # resumed a finished run without stored metrics
