@@ -259,3 +259,24 @@ def test_collect_landing_fraction_lets_the_pusher_land_on_material():
     never, legacy = draws(0.0), [sample_push(np.random.default_rng(1), pile, sim, 0.9, (0.0, 0.01), (0.02, 0.06))]
     assert not any(lands(u) for u in never) and np.array_equal(never[0], legacy[0])
     assert sum(lands(u) for u in draws(1.0)) >= 10
+
+
+def test_arranging_in_a_region_too_small_is_a_config_error():
+    """A target region that cannot hold its particles (no spot for one, or a tower of them) is a
+    one-line ConfigError, not an endless loop; one with room is filled."""
+    from workbench.errors import ConfigError
+    from workbench.sim.tasks import MAX_LAYERS, arrange_in_regions
+
+    rng = np.random.default_rng(0)
+    tiny = Region([Shape(kind="disc", radius=0.006)], np.array([0.5, 0.0]), name="tiny")
+    with pytest.raises(ConfigError, match="target region tiny cannot hold 3 particles") as e:
+        arrange_in_regions([tiny], 3, 0.01, rng, 0.005)
+    assert "\n" not in str(e.value)
+    narrow = Region([Shape(kind="disc", radius=0.012)], np.array([0.5, 0.0]))
+    with pytest.raises(ConfigError, match=r"cannot hold 50 particles .*placed (\d+)"):
+        arrange_in_regions([narrow], 50, 0.01, rng, 0.005)  # a few per layer: taller than MAX_LAYERS
+    with pytest.raises(ConfigError, match="no area"):
+        arrange_in_regions([Region([Shape(kind="disc", radius=0.0)], np.array([0.5, 0.0]))], 3, 0.01, rng, 0.005)
+    wide = Region([Shape(kind="disc", radius=0.05)], np.array([0.5, 0.0]))
+    pts = arrange_in_regions([wide], 50, 0.01, rng, 0.005)
+    assert pts.shape == (50, 3) and pts[:, 2].min() == 0.005 and pts[:, 2].max() < 0.005 + MAX_LAYERS * 0.0105

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from workbench.errors import ConfigError
 from workbench.sim.cameras import Observation
 from workbench.sim.config import Pattern, Shape, SimConfig, TaskConfig
 from workbench.sim.scene import Scene
@@ -259,10 +260,15 @@ def target_may_have_hole(cfg: TaskConfig) -> bool:
     return any(s.kind in ("ring", "polyline") for p in pats for s in p.shapes)
 
 
+MAX_LAYERS = 8  # a target arrangement stacked higher than this is a region too small for its particles
+
+
 def arrange_in_regions(regions: list[Region], n: int, size: float, rng: np.random.Generator, z0: float
                        ) -> np.ndarray:
     """Non-overlapping particle centres spread over the regions (split evenly by area)."""
     areas = np.array([r.area() for r in regions])
+    if not np.all(areas > 0):
+        raise ConfigError(f"a target region has no area ({', '.join(r.name for r, a in zip(regions, areas) if a <= 0)})")
     counts = np.floor(n * areas / areas.sum()).astype(int)
     counts[: n - counts.sum()] += 1
     pts: list[np.ndarray] = []
@@ -270,13 +276,14 @@ def arrange_in_regions(regions: list[Region], n: int, size: float, rng: np.rando
         x0, x1, y0, y1 = reg.bbox()
         min_d = size * 1.08
         placed: list[np.ndarray] = []
-        layer, tries = 0, 0
+        layer, tries, room = 0, 0, False  # room: some draw of this layer lay in the region
         inset = size * 0.75
         while len(placed) < k:
             p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
             ok_region = reg.contains(p[None])[0] and all(
                 reg.contains((p + o)[None])[0] for o in inset * np.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
             )
+            room = room or ok_region
             q = np.array([p[0], p[1], z0 + layer * size * 1.05])
             # axis-aligned particles: Chebyshev spacing packs densely without interpenetration
             if ok_region and all(np.abs(q - o).max() >= min_d for o in placed):
@@ -285,7 +292,11 @@ def arrange_in_regions(regions: list[Region], n: int, size: float, rng: np.rando
             else:
                 tries += 1
                 if tries > 500:
-                    layer, tries = layer + 1, 0
+                    if layer + 1 > MAX_LAYERS or not room:  # no room for one particle, or a tower
+                        name = reg.name or "of the task"
+                        raise ConfigError(f"target region {name} cannot hold {k} particles of {size * 1000:g} mm "
+                                          f"(placed {len(placed)}): make it larger or use fewer particles")
+                    layer, tries, room = layer + 1, 0, False
         pts.extend(placed)
     return np.asarray(pts)
 
