@@ -545,3 +545,25 @@ def test_several_dgs_directories_read_as_one_dataset(synthetic, tmp_path, one_th
     _, meta = load_checkpoint(tmp_path / "run")
     assert meta["data"]["num_episodes"] == 35 and len(meta["data"]["gs_dirs"]) == 2
     assert any(e.startswith(b + "/") for e in meta["data"]["train_episodes"])
+
+
+def test_load_gs_episode_by_number_position_or_name(tmp_path):
+    """rollout.episode: i names episode_{i:05d} in numbered data, the i-th episode where the names are
+    not numbered (the planner's transitions); a bad index or frame is a one-line DataError."""
+    from workbench.dynamics.rollout import load_gs_episode
+
+    root = make_synthetic_dgs(tmp_path / "gs", episodes=3, pushes=2, cubes=4)
+    name, zs, pushes, parts = load_gs_episode(root, 2)
+    assert name == "episode_00002" and len(zs) == 3 and pushes.shape == (2, 4) and parts.shape == (3, 4, 3)
+    with pytest.raises(DataError, match="episode 3 is not in"):
+        load_gs_episode(root, 3)
+    names = ["episode_split_s1000003_p0", "episode_split_s1000001_p0"]
+    for old, new in zip(["episode_00000", "episode_00001"], names):
+        (root / old).rename(root / new)
+    (root / "manifest.json").write_text(json.dumps({"episodes": names}))
+    assert load_gs_episode(root, 1)[0] == names[1] and load_gs_episode(root, names[0])[0] == names[0]
+    with pytest.raises(DataError, match="episode 2 is not in"):
+        load_gs_episode(root, 2)
+    (root / names[0] / "z_001.safetensors").write_bytes(b"cut")
+    with pytest.raises(DataError, match="unreadable Gaussians"):
+        load_gs_episode(root, 0)

@@ -48,8 +48,15 @@ def test_splat_outputs_and_recording(pipeline):
 
 
 def test_splat_resume_is_a_no_op(pipeline):
-    p = run_cli("splat", pipeline["rgbd"], "--out", pipeline["gs"], *TINY, *SPLAT_TINY, "--resume")
+    p = run_cli("splat", pipeline["rgbd"], "--out", pipeline["gs"], *TINY, *SPLAT_TINY, "--resume",
+                "--set", "splat.workers=2")  # how it runs may change
     assert "episodes: 0" in p.stdout
+    assert json.loads((pipeline["gs"] / "manifest.json").read_text())["signature"]["splat"]["iters_cold"] == 25
+    before = (pipeline["gs"] / "config.toml").read_text()
+    p = run_cli("splat", pipeline["rgbd"], "--out", pipeline["gs"], *TINY, *SPLAT_TINY, "--resume",
+                "--set", "splat.num_points=31", check=False)  # what it fits may not
+    assert p.returncode == 2 and "fitted from other [splat] recipe" in p.stderr and "Traceback" not in p.stderr
+    assert (pipeline["gs"] / "config.toml").read_text() == before
 
 
 def test_train_outputs(pipeline):

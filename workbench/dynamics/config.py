@@ -72,5 +72,6 @@ class RolloutConfig:
     """``workbench rollout`` / ``compare``: which D_GS episode to roll out open-loop."""
 
     data: str = spec("", help="a D_GS directory")
-    episode: int = spec(0, ge=0, help="episode index in the D_GS manifest")
+    episode: int = spec(0, ge=0, help="the episode: i = episode_{i:05d} (as `workbench splat` names them), or the "
+                                      "i-th in the manifest where they are not numbered (the planner's transitions)")
     steps: int = spec(0, ge=0, help="pushes to roll out (0 = the whole episode)")

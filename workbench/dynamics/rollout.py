@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from workbench.data.rgbd import read_json
+from workbench.dynamics.dataset import GSDataset
 from workbench.dynamics.loss import position_chamfer
 from workbench.errors import DataError
 from workbench.perception.gaussians import Gaussians
@@ -31,22 +31,29 @@ class Rollout:
 
 
 def load_gs_episode(gs_dir: str | Path, episode: int | str):
-    root = Path(gs_dir)
-    if not (root / "manifest.json").is_file():
-        raise DataError(f"not a D_GS directory (no manifest.json): {root}")
-    names = read_json(root / "manifest.json")["episodes"]
+    """``(name, frames, pushes, particles)`` of one D_GS episode, read and checked by :class:`GSDataset`.
+
+    ``episode``: a name in the manifest, or a number ``i`` -- ``episode_{i:05d}`` where the episodes
+    are numbered so (``workbench splat``), else the i-th in the manifest (the planner's transitions,
+    ``episode_<task>_s<seed>_p<policy_seed>``)."""
+    ds = GSDataset(gs_dir)
+    names = ds.episode_names
     if isinstance(episode, int) or (isinstance(episode, str) and episode.isdigit()):
         i = int(episode)
-        name = f"episode_{i:05d}"
-        if name not in names:
-            raise DataError(f"episode {i} is not in {root} (has {len(names)}: {names[:3]}...)")
+        numbered = f"episode_{i:05d}"
+        if numbered in names:
+            name = numbered
+        elif any(n.startswith("episode_") and n[8:].isdigit() for n in names) or not 0 <= i < len(names):
+            raise DataError(f"episode {i} is not in {gs_dir} (has {len(names)}: {', '.join(names[:3])}"
+                            f"{' ...' if len(names) > 3 else ''})")
+        else:
+            name = names[i]
     else:
         name = episode
-    meta = read_json(root / name / "episode.json")
-    zs = [Gaussians.load(root / name / f"z_{t:03d}.safetensors") for t in range(meta["num_frames"])]
-    particles = np.load(root / name / "particles.npy")
-    pushes = torch.tensor(meta["pushes"], dtype=torch.float32).reshape(-1, 4)
-    return name, zs, pushes, particles
+    ep = ds.episode(name)
+    if ep.particles is None:
+        raise DataError(f"{ds.episode_dir(name)}: no particles.npy (the ground truth a rollout is scored on)")
+    return name, ep.frames, ep.pushes, ep.particles.numpy()
 
 
 def _chamfer(a: torch.Tensor, b: torch.Tensor) -> float:

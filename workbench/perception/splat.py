@@ -31,7 +31,7 @@ import numpy as np
 from workbench.data import rgbd
 from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
-from workbench.recipe import recipe_from_toml_text, recipe_to_toml, save_resolved
+from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
 from workbench.threads import available_cpus, set_cpu_share
 
 FORMAT = "gs-mpc-gs"
@@ -91,10 +91,21 @@ def _complete(out: Path) -> set[str]:
     return {d.name for d in out.glob("episode_*") if (d / "episode.json").is_file()}
 
 
-def write_manifest(out: Path, src: Path, names: list[str]) -> None:
+def write_manifest(out: Path, src: Path, names: list[str], signature: dict | None = None) -> None:
     done = sorted(n for n in _complete(out) if n in names)
-    rgbd.write_json_atomic(out / "manifest.json", {"format": FORMAT, "version": 1, "episodes": done,
-                                                   "source": str(src)})
+    m = {"format": FORMAT, "version": 1, "episodes": done, "source": str(src)}
+    if signature is not None:
+        m["signature"] = signature
+    rgbd.write_json_atomic(out / "manifest.json", m)
+
+
+def splat_signature(recipe, ds) -> dict:
+    """What the fitted episodes depend on: the [splat] fields that change a fit and the source
+    collection's own signature (its recipe), so a resume never mixes two kinds of fit or data."""
+    sp = dict(recipe_to_dict(recipe)["splat"])
+    for k in ("out", "workers", "resume", "threads"):
+        sp.pop(k, None)
+    return {"splat": sp, "source": ds.manifest.get("signature")}
 
 
 def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict:
@@ -107,6 +118,12 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
     out = Path(cfg.out)
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise DataError(f"output directory {out} is not empty; pass --resume to continue it or pick another --out")
+    sig = splat_signature(recipe, ds)
+    if (out / "manifest.json").is_file():
+        old = rgbd.read_json(out / "manifest.json").get("signature")
+        if old is not None and old != sig:
+            what = "source data" if old.get("source") != sig["source"] else "[splat] recipe"
+            raise DataError(f"{out} was fitted from other {what}; cannot --resume it with this one")
     out.mkdir(parents=True, exist_ok=True)
     for d in out.glob(".episode_*.partial-*"):
         shutil.rmtree(d, ignore_errors=True)
@@ -124,14 +141,14 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
         metas.append(meta)
         bar.update(meta["num_frames"])
         _postfix(bar, metas)
-        write_manifest(out, src, ds.episodes)
+        write_manifest(out, src, ds.episodes, sig)
 
     threads = 0 if cfg.workers <= 1 else max(1, available_cpus() // cfg.workers)
     try:
         run_jobs(splat_episode, [(text, str(src), n, threads) for n in todo], cfg.workers, done)
     finally:
         bar.close()
-        write_manifest(out, src, ds.episodes)
+        write_manifest(out, src, ds.episodes, sig)
     summary = summarize(metas)
     summary["wall_s"] = time.perf_counter() - wall0
     if recorder is not None and recorder.enabled:
