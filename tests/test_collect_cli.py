@@ -56,6 +56,15 @@ def test_collect_deterministic_and_recorded(cli, tmp_path):
     assert s.has("world/push", "Arrows3D:vectors") and s.rows["/world/push"] == 6
     assert "push" in s.timelines["/world/push"]
 
+    # damaged files are one-line DataErrors naming the file
+    from workbench.errors import DataError
+    for f in (b / "episode_00001" / "frames.npz", b / "background.npz"):
+        f.write_bytes(f.read_bytes()[:100])  # cut short
+    with pytest.raises(DataError, match=r"episode_00001: damaged frames.npz \(BadZipFile"):
+        RGBDDataset(b).load("episode_00001")
+    with pytest.raises(DataError, match=r"background.npz: missing or damaged"):
+        RGBDDataset(b).background()
+
 
 def test_resume_after_kill(tmp_path):
     out = tmp_path / "c"

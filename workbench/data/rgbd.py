@@ -79,14 +79,21 @@ class RGBDDataset:
         if self.manifest.get("format") != FORMAT:
             raise DataError(f"{self.root} is not a D_RGBD dataset (format {self.manifest.get('format')!r})")
         self.cameras = [PinholeCamera.from_dict(d) for d in read_json(self.root / "cameras.json")]
-        self.episodes: list[str] = list(self.manifest["episodes"])
+        eps = self.manifest.get("episodes")
+        if not isinstance(eps, list) or not all(isinstance(e, str) for e in eps):
+            raise DataError(f"{self.root / 'manifest.json'}: 'episodes' must be a list of episode directory names")
+        self.episodes: list[str] = list(eps)
 
     def __len__(self) -> int:
         return len(self.episodes)
 
     def background(self) -> tuple[np.ndarray, np.ndarray]:
-        with np.load(self.root / "background.npz") as z:
-            return z["rgb"], z["depth"]
+        p = self.root / "background.npz"
+        try:
+            with np.load(p) as z:
+                return z["rgb"], z["depth"]
+        except Exception as e:  # noqa: BLE001  (missing, cut short, not a zip: numpy raises several types)
+            raise DataError(f"{p}: missing or damaged ({type(e).__name__})") from None
 
     def episode_meta(self, name: str) -> dict:
         return read_json(self.root / name / "episode.json")
@@ -97,8 +104,9 @@ class RGBDDataset:
         try:
             with np.load(d / "frames.npz") as z:
                 arrays = {k: z[k] for k in ("rgb", "depth", "mask", "particle_pos", "particle_quat", "pushes")}
-        except (FileNotFoundError, KeyError, ValueError) as e:
-            raise DataError(f"{d}: damaged frames.npz ({e})") from None
+        except Exception as e:  # noqa: BLE001  (missing, cut short (BadZipFile), a key missing, ...)
+            raise DataError(f"{d}: damaged frames.npz ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+                            ) from None
         return RGBDEpisode(int(meta["episode"]), meta, **arrays)
 
 

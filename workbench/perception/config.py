@@ -65,7 +65,8 @@ class SplatConfig:
                            "this; 0 = only frame 0. Warm fits drift: 24 re-fits of one unchanged frame raised its cost against "
                            "a redistribute target from 59.8 to 67.5 (benchmarks/bench_warm_drift.py)")
     drop_distance: float = spec(0.008, gt=0.0, help="warm start: drop Gaussians with no observed point this close (m)")
-    reseed_max: int = spec(30, ge=0, help="warm start: at most this many new Gaussians on uncovered material")
+    reseed_max: int = spec(30, ge=0, help="warm start: new Gaussians on uncovered material, this many or, if more, "
+                                          "as many as bring the count back to num_points (0 = no re-seeding)")
     reseed_distance: float = spec(0.004, gt=0.0, help="a point this far (m) from every centre is uncovered")
     reseed_min_points: int = spec(5, ge=1, help="re-seed only when at least this many points are uncovered")
     warm_count_cap: float = spec(

@@ -309,7 +309,7 @@ class Scene:
             rgb[v], depth[v] = img, d
             mask[v] = np.where(obj >= 0, lut[np.clip(obj, 0, len(lut) - 1)], -1)
         if rng is not None and cc.rgb_noise_std > 0:
-            rgb = np.clip(rgb + rng.normal(0, cc.rgb_noise_std, rgb.shape), 0, 255).astype(np.uint8)
+            rgb = np.rint(np.clip(rgb + rng.normal(0, cc.rgb_noise_std, rgb.shape), 0, 255)).astype(np.uint8)  # unbiased
         if rng is not None and cc.depth_noise_std > 0:
             valid = depth > 0
             depth = np.where(valid, depth + rng.normal(0, cc.depth_noise_std, depth.shape), 0).astype(np.float32)
