@@ -27,6 +27,7 @@ from typing import Any
 import tomli_w
 
 from workbench.config import from_dict
+from workbench.data.atomic import write_text_atomic
 from workbench.dynamics.config import ModelConfig, RolloutConfig, TrainConfig
 from workbench.errors import ConfigError
 from workbench.evaluation.config import EvalConfig
@@ -195,9 +196,7 @@ def save_resolved(recipe, directory: str | Path, name: str = "config.toml") -> P
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     p = d / name
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(recipe_to_toml(recipe))
-    tmp.replace(p)
+    write_text_atomic(p, recipe_to_toml(recipe))
     return p
 
 

@@ -40,7 +40,6 @@ import hashlib
 import importlib.metadata
 import json
 import math
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -48,7 +47,7 @@ import torch
 from tqdm import tqdm
 
 from workbench.config import from_dict, validate
-from workbench.data.atomic import write_json_atomic
+from workbench.data.atomic import atomic_path, write_json_atomic
 from workbench.dynamics.config import ModelConfig, TrainConfig
 from workbench.dynamics.dataset import GSDataset, as_dirs, carried_targets, collate, samples
 from workbench.dynamics.loss import (carried_loss_per_scene, gaussian_chamfer, gaussian_chamfer_per_scene,
@@ -121,10 +120,8 @@ def _atomic_write_json(path: Path, obj) -> None:
 
 
 def _atomic_torch_save(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 # ---------------------------------------------------------------------------- checkpoints
@@ -137,10 +134,8 @@ def save_checkpoint(path: str | Path, model: GaussianDynamics, meta: dict) -> No
     path = Path(path)
     meta = dict(meta, format=CHECKPOINT_FORMAT, model_config=dataclasses.asdict(model.cfg))
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={META_KEY: json.dumps(meta, sort_keys=True)})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={META_KEY: json.dumps(meta, sort_keys=True)})
 
 
 def read_checkpoint_meta(path: str | Path) -> dict:

@@ -34,6 +34,7 @@ import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
+from workbench.data.atomic import atomic_path, write_text_atomic
 from workbench.errors import DataError
 
 TASKS = ("collect", "split", "redistribute")
@@ -519,10 +520,8 @@ def plot_sweep(name: str, results: list[dict], path: Path) -> Path:
     conf = results[0].get("confidence", 0.95)
     fig.suptitle(f"{SWEEP_TITLES.get(name, (name,))[0]} (bars: {conf:.0%} intervals)", fontsize=10)
     fig.tight_layout(rect=(0.0, legend_h / (3.6 + legend_h), 1.0, 1.0))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    tmp.replace(path)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        fig.savefig(f, dpi=120, format="png")
     return path
 
 
@@ -678,7 +677,5 @@ def report(result_dirs: list[Path], out_dir: Path) -> ReportOutput:
           f"{s['plan_s_median']:.3f}" if s.get("plan_s_median") is not None else "–"]
          for s in results]), ""]
     path = out_dir / "report.md"
-    tmp = path.with_name("report.md.tmp")
-    tmp.write_text("\n".join(md))
-    tmp.replace(path)
+    write_text_atomic(path, "\n".join(md))
     return ReportOutput(path, len(results), images)

@@ -155,14 +155,11 @@ class Gaussians:
 
         if self.batch is not None:
             raise ValueError("save a single scene; split the batch first")
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(
-            {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in self.tensors().items()},
-            str(tmp),
-            metadata=metadata,
-        )
-        tmp.replace(path)
+        from workbench.data.atomic import atomic_path
+
+        with atomic_path(path) as tmp:
+            save_file({k: v.detach().to("cpu", torch.float32).contiguous() for k, v in self.tensors().items()},
+                      str(tmp), metadata=metadata)
 
     @staticmethod
     def load(path: str | Path, device="cpu") -> "Gaussians":

@@ -10,13 +10,13 @@ therefore identical whatever the number of workers or interruptions. See
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from workbench.data import rgbd
+from workbench.data.atomic import atomic_path
 from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
@@ -188,9 +188,8 @@ def write_static_files(root: Path, recipe) -> None:
         bg = scene.render_background()
         cams = [c.to_dict() for c in scene.cameras]
     rgbd.write_json_atomic(root / "cameras.json", cams)
-    tmp = root / "background.tmp.npz"
-    np.savez_compressed(tmp, rgb=bg.rgb, depth=bg.depth)
-    os.replace(tmp, root / "background.npz")
+    with atomic_path(root / "background.npz") as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, rgb=bg.rgb, depth=bg.depth)
     save_resolved(recipe, root)
 
 
