@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -545,6 +546,11 @@ def test_several_dgs_directories_read_as_one_dataset(synthetic, tmp_path, one_th
     _, meta = load_checkpoint(tmp_path / "run")
     assert meta["data"]["num_episodes"] == 35 and len(meta["data"]["gs_dirs"]) == 2
     assert any(e.startswith(b + "/") for e in meta["data"]["train_episodes"])
+    # a resume that spells a directory otherwise says so (not that the split's settings changed)
+    respelled = dataclasses.replace(cfg, epochs=2, extra_data=[str(tmp_path / "short" / ".." / "short" / "gs")])
+    with pytest.raises(DataError, match="spelled otherwise .*short/gs"):
+        train(synthetic, tmp_path / "run", ModelConfig(hidden=16, message_hidden=8, message_passing_steps=1),
+              respelled, resume=True)
 
 
 def test_load_gs_episode_by_number_position_or_name(tmp_path):

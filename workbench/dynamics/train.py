@@ -307,6 +307,11 @@ def _check_resume(meta: dict, model_cfg: ModelConfig, data: dict, path: Path) ->
     if old.get("manifest_sha256") != data["manifest_sha256"]:
         raise DataError(f"{path}: cannot resume, the D_GS manifest changed since this checkpoint was written")
     if old.get("val_episodes") != data["val_episodes"]:
+        base = lambda names: sorted(n.rsplit("/", 1)[-1] for n in names or [])  # noqa: E731
+        if base(old.get("val_episodes")) == base(data["val_episodes"]):  # the same split, other directory names
+            was = sorted({n.rsplit("/", 1)[0] for n in old["val_episodes"] if "/" in n})
+            raise DataError(f"{path}: cannot resume, the D_GS directories are spelled otherwise than when this run "
+                            f"began ({', '.join(was) or 'one directory'}): give them as then")
         raise DataError(f"{path}: cannot resume, the train/validation split differs (val_fraction or seed changed)")
 
 
