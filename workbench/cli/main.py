@@ -146,6 +146,7 @@ def compare(
 
 
 def _compare(checkpoints, data, episode, steps, record, recipe, sets):
+    from workbench.data.atomic import write_text_atomic
     from workbench.dynamics.rollout import error_table, load_gs_episode, record_rollouts, rollout_episode
     from workbench.dynamics.train import load_checkpoint
     from workbench.recording.layout import Recorder
