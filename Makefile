@@ -31,8 +31,11 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest
 
+# The speed benchmarks (each prints ratios measured in one run); the other scripts in benchmarks/
+# analyse result rows or end states and take their inputs as arguments (see each one's --help).
+SPEED_BENCH := sim rasterizer fitting dynamics inner_loop planner twin_startup
 bench: setup
-	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+	for b in $(SPEED_BENCH); do $(BIN)/python benchmarks/bench_$$b.py || exit 1; done
 
 # Re-create the shipped checkpoint from scratch (about 25 min on 2 cores).
 default-model: setup
