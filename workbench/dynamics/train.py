@@ -292,6 +292,11 @@ def evaluate(model: GaussianDynamics, ds: GSDataset, episodes: list[str], horizo
 # ---------------------------------------------------------------------------- training
 
 
+def _without_previous(state: dict) -> dict:
+    """A training state as the next epoch's state keeps it (one epoch back, not a chain)."""
+    return {k: v for k, v in state.items() if k != "previous"}
+
+
 def _state_path(ckpt: Path) -> Path:
     return ckpt.with_name(ckpt.name.replace(".safetensors", ".train.pt"))
 
@@ -368,7 +373,7 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
             raise DataError(f"{sp}: training state is from epoch {state.get('epoch')}, "
                             f"weights from epoch {meta.get('epoch')}")
         opt.load_state_dict(state["optimizer"])
-        prev_state = {k: state[k] for k in ("epoch", "step", "optimizer")} | {"best": state.get("best", math.inf)}
+        prev_state = _without_previous(state)
         start_epoch, step = int(meta["epoch"]), int(meta["step"])
         best = float(state.get("best", math.inf))
         mp = out / "metrics.json"
@@ -452,7 +457,7 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
                  "previous": prev_state}
         _atomic_torch_save(_state_path(last_path), state)
         save_checkpoint(last_path, model, meta)
-        prev_state = {k: state[k] for k in ("epoch", "step", "optimizer")} | {"best": best}
+        prev_state = _without_previous(state)
         _atomic_write_json(out / "metrics.json", {"final": final, "history": history})
 
     if not final:  # resumed a finished run without stored metrics

@@ -54,6 +54,7 @@ from workbench.data.atomic import write_text_atomic
 from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
+from workbench.perception.config import fit_settings
 from workbench.planning.config import MODEL_POLICIES, PLANNING_POLICIES
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
 from workbench.threads import available_cpus, set_cpu_share
@@ -170,7 +171,7 @@ def _signature(recipe) -> dict:
         "sim": d["sim"],
         "cameras": d["cameras"],
         "task": {k: v for k, v in d["task"].items() if k != "seed"},
-        "splat": _splat_signature(d),
+        "splat": fit_settings(d["splat"]),
         # the baselines do not plan: their trials do not depend on [plan]
         "plan": d["plan"] if d["episode"]["policy"] in PLANNING_POLICIES else None,
         "episode": {k: (checkpoint_field(v) if k == "checkpoint" else v)
@@ -187,11 +188,6 @@ def setting_hashes(recipe) -> dict:
     sig = _signature(recipe)
     return {"plan_sha": _short_hash(sig["plan"]) if sig["plan"] is not None else None,
             "splat_sha": _short_hash(sig["splat"])}
-
-
-def _splat_signature(d: dict) -> dict:
-    # where the output goes, how many workers and threads fit it: none of them changes a fit
-    return {k: v for k, v in d["splat"].items() if k not in ("out", "workers", "resume", "threads")}
 
 
 def _short_hash(obj) -> str:

@@ -79,3 +79,12 @@ class SplatConfig:
         if self.min_scale >= self.max_scale:
             return f"min_scale ({self.min_scale:g} m) must be below max_scale ({self.max_scale:g} m)"
         return None
+
+
+# where a fit is written and how many workers and threads run it: none of them changes a fit
+SPLAT_RUN_FIELDS = ("out", "workers", "resume", "threads")
+
+
+def fit_settings(splat: dict) -> dict:
+    """The fields of a [splat] section (as a dict) that change what a fit gives."""
+    return {k: v for k, v in splat.items() if k not in SPLAT_RUN_FIELDS}

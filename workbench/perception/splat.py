@@ -31,6 +31,7 @@ import numpy as np
 from workbench.data import rgbd
 from workbench.data.parallel import run_jobs
 from workbench.errors import DataError
+from workbench.perception.config import fit_settings
 from workbench.recipe import recipe_from_toml_text, recipe_to_dict, recipe_to_toml, save_resolved
 from workbench.threads import available_cpus, set_cpu_share
 
@@ -102,10 +103,7 @@ def write_manifest(out: Path, src: Path, names: list[str], signature: dict | Non
 def splat_signature(recipe, ds) -> dict:
     """What the fitted episodes depend on: the [splat] fields that change a fit and the source
     collection's own signature (its recipe), so a resume never mixes two kinds of fit or data."""
-    sp = dict(recipe_to_dict(recipe)["splat"])
-    for k in ("out", "workers", "resume", "threads"):
-        sp.pop(k, None)
-    return {"splat": sp, "source": ds.manifest.get("signature")}
+    return {"splat": fit_settings(recipe_to_dict(recipe)["splat"]), "source": ds.manifest.get("signature")}
 
 
 def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict:
