@@ -187,6 +187,40 @@ def test_eval_resume_after_truncated_line(evals, tmp_path):
     assert s["setting"]["plan_sha"] is None and len(s["setting"]["splat_sha"]) == 10
 
 
+def test_interrupted_parallel_eval_leaves_no_partial_recordings(tmp_path, monkeypatch):
+    """Ctrl-C during `eval --workers 2`: the running workers are killed before they can close their
+    recordings, so their footer-less ``*.partial.rrd`` files are removed; the finished trial keeps its
+    line and its verified recording, and --resume redoes the rest."""
+    import time
+
+    import tqdm as tqdm_module
+
+    from workbench.evaluation.eval import evaluate
+
+    recs = tmp_path / "recs"
+    seen = []
+
+    class StopAfterFirst(tqdm_module.tqdm):
+        def update(self, n=1):
+            t0 = time.time()  # wait until a running trial has begun its recording, then "press Ctrl-C"
+            while not list(recs.glob("*.partial.rrd")) and time.time() - t0 < 60:
+                time.sleep(0.05)
+            seen.extend(recs.glob("*.partial.rrd"))
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(tqdm_module, "tqdm", StopAfterFirst)
+    overrides = [x for x in EVAL_TINY if x != "--set"] + ["task.name=collect"]
+    recipe = load_recipe(overrides=overrides)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(recipe, policy="heuristic", out_dir=tmp_path / "out", trials=4, workers=2, record_dir=recs,
+                 progress=False)
+    assert seen, "no trial was recording when the evaluation was interrupted"
+    assert not list(recs.glob("*.partial.rrd"))
+    lines = _lines(tmp_path / "out")
+    assert len(lines) == 1
+    assert_rrd_verifies(lines[0]["recording"])
+
+
 def test_empty_path_options_mean_the_default_not_the_current_directory(tmp_path):
     """`--checkpoint ''` is the shipped checkpoint and `--record-dir ''` no recordings, as their help
     says, even over a recipe that names others (a Path option would turn '' into '.')."""

@@ -444,9 +444,20 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
                 # stop now: pending trials are cancelled, running ones killed (redone by --resume)
                 for f in futs:
                     f.cancel()
-                for p in list((getattr(ex, "_processes", None) or {}).values()):
+                procs = list((getattr(ex, "_processes", None) or {}).values())
+                for p in procs:
                     p.terminate()
                 ex.shutdown(wait=False, cancel_futures=True)
+                if record_dir:
+                    # a killed worker cannot close its recording: drop the footer-less partial files
+                    # of the trials that did not finish (--resume redoes them)
+                    from workbench.recording.layout import partial_path
+
+                    for p in procs:
+                        p.join(timeout=5.0)
+                    for i, s in todo:
+                        if s not in done:
+                            partial_path(rec_path(i, s)).unlink(missing_ok=True)
                 raise
             ex.shutdown(wait=True)
     finally:

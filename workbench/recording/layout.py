@@ -76,6 +76,12 @@ def camera_path(cam: PinholeCamera) -> str:
     return f"{CAMERAS}/{cam.name}"
 
 
+def partial_path(path: str | Path) -> Path:
+    """Where a :class:`Recorder` of ``path`` writes until it is closed (``<name>.partial.rrd``)."""
+    path = Path(path)
+    return path.with_name(path.stem + ".partial" + path.suffix)
+
+
 class Recorder:
     """A headless Rerun recording written to ``path`` (``.rrd``); ``path=None`` records nothing."""
 
@@ -91,7 +97,7 @@ class Recorder:
         self._timed = False  # anything logged on a timeline yet (the run has begun)
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._partial = self.path.with_name(self.path.stem + ".partial" + self.path.suffix)
+            self._partial = partial_path(self.path)
             self.rec = rr.RecordingStream(APP_ID, recording_id=str(uuid.uuid4()))
             self.rec.save(str(self._partial), default_blueprint=blueprint(kind, self.cameras, **(extra_views or {})))
             self.rec.send_recording_name(name or kind)
