@@ -278,8 +278,9 @@ def extend_cmd(
     out: Path = typer.Option(..., "--out", help="eval.out of the extended row; the re-runs go to OUT/reruns"),
     workers: int = typer.Option(None, help="eval.workers (parallel re-runs; default: the base row's)"),
 ):
-    """The base row at a larger push budget: re-run only its failures (resumable), check that each
-    repeats its base trial push for push, and write the extended row to OUT."""
+    """An eval row at a larger push budget: re-run only its failures; write the row to OUT.
+
+    Resumable; each re-run must repeat its base trial push for push before it goes on."""
     from workbench.evaluation.extend import extend
 
     s = extend(base, max_pushes, out, workers)
