@@ -109,6 +109,10 @@ def test_chamfer_zero_for_identical_and_symmetric():
     assert float(gaussian_chamfer(a, flipped, 0.5)) == pytest.approx(0.0, abs=1e-7)
     assert float(gaussian_chamfer(a, b, 0.5)) == pytest.approx(float(gaussian_chamfer(b, a, 0.5)), rel=1e-6)
     assert float(gaussian_chamfer(a, b, 0.5)) > float(gaussian_chamfer(a, b, 0.0)) > 0
+    # against the full (N, M) cost matrix, minimised both ways: L = |g - g'| + lambda (1 - |<q, q'>|)
+    c = torch.cdist(a.means, b.means) + 0.5 * (1 - (a.quats @ b.quats.T).abs())
+    brute = c.min(1).values.mean() + c.min(0).values.mean()
+    assert float(gaussian_chamfer(a, b, 0.5)) == pytest.approx(float(brute), rel=1e-5)
     assert float(position_chamfer(a.means, b.means)) == pytest.approx(float(position_chamfer(b.means, a.means)))
     pa = torch.zeros(1, 3)
     pb = torch.tensor([[1.0, 0, 0], [2.0, 0, 0]])

@@ -156,8 +156,9 @@ def test_eval_outputs(evals):
     assert s["n"] == 2 and s["task"] == "collect" and s["policy"] == "heuristic" and s["checkpoint"] is None
     assert s["complete"] and s["sweep"] is None and s["steps_mean"] == 1.0 and s["time_per_trial_s"] > 0
     assert s["pushes"] == 2 and s["pushes_moving_nothing"] == sum(x["pushes_moving_nothing"] for x in lines)
-    lo, hi = s["success_ci"]
-    assert 0.0 <= lo <= s["success_rate"] <= hi <= 1.0
+    k = sum(bool(x["success"]) for x in lines)
+    assert s["successes"] == k and s["success_rate"] == k / 2
+    assert s["success_ci"] == pytest.approx(list(wilson_interval(k, 2)))
     assert s["state_error_ci"][0] <= s["state_error_mean"] <= s["state_error_ci"][1]
     cfg = load_recipe(d / "config.toml")
     assert cfg.episode.policy == "heuristic" and cfg.eval.trials == 2 and cfg.sim.num_particles == 12

@@ -255,6 +255,14 @@ def test_fit_without_background_uses_the_table_plane(scene):
     assert z.is_finite() and len(z) > 0 and m["iters"] == 30
     bg_rgb, bg_depth = plane_background(scene["cams"], scene["rgb"], scene["depth"], BOUNDS, 0.002)
     assert np.allclose(bg_depth, scene["bg"][1], atol=1e-4)
+    # per view one colour, each channel the median of the checker's two colours of the table
+    dark, light = np.array([0.35, 0.38, 0.42]), np.array([0.43, 0.46, 0.50])
+    flat = bg_rgb.reshape(len(bg_rgb), -1, 3)
+    assert np.all(flat == flat[:, :1]) and np.all((flat >= dark - 1 / 255) & (flat <= light + 1 / 255))
+    # the fit composites over it: the table's depth is the plane's (a zero-depth background gives
+    # depth_l1 ~0.49 m) and its colour near the table's (a black one gives 7.6 dB; the checker
+    # texture the median cannot hold keeps it near 25 dB, against 42 dB over the true background)
+    assert m["depth_l1"] < 1e-3 and min(m["psnr"]) > 20.0, m
 
 
 def test_degenerate_inputs(scene):

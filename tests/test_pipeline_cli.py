@@ -62,6 +62,7 @@ def test_splat_resume_is_a_no_op(pipeline):
 def test_train_outputs(pipeline):
     run = pipeline["root"] / "runA"
     assert (run / "checkpoints" / "last.safetensors").is_file() and (run / "config.toml").is_file()
+    assert_rrd_verifies(pipeline["root"] / "train.rrd")
     s = read_rrd(pipeline["root"] / "train.rrd")
     assert any(e.startswith("/metrics/train") for e in s.entities()), s.entities()
     assert any(e.startswith("/metrics/val") for e in s.entities()), s.entities()
@@ -71,6 +72,9 @@ def test_rollout_and_compare(pipeline):
     root = pipeline["root"]
     p = run_cli("rollout", root / "runA", "--data", pipeline["gs"], "--episode", 1, "--record", root / "roll.rrd")
     assert "no-motion" in p.stdout
+    assert_rrd_verifies(root / "roll.rrd")
+    roll = read_rrd(root / "roll.rrd")
+    assert roll.has("world/rollouts/runA", "Ellipsoids3D:centers") and not roll.has("world/rollouts/runB")
     p = run_cli("compare", root / "runA", root / "runB", "--data", pipeline["gs"], "--episode", 0,
                 "--record", root / "cmp.rrd")
     assert "runA" in p.stdout and "runB" in p.stdout
@@ -307,6 +311,9 @@ def test_interrupted_episode_keeps_a_partial_summary_and_a_valid_recording(tmp_p
     assert len(s["plan_s"]) >= s["steps"] and s["task"] == "collect"
     assert (tmp_path / "ep.config.toml").is_file()
     assert_rrd_verifies(rec)
+    from workbench.recording.inspect import read
+
+    assert read(rec).footer  # closed on the signal, not cut off
     r = read_rrd(rec)
     assert r.has("world/splats", "Ellipsoids3D:centers") and r.has("metrics/episode/cost_after")
 

@@ -138,7 +138,13 @@ def test_fixed_cutoff_radius_grid_and_hash_agree():
     hashed = DensityField(grid.points64, cutoff_radius=0.03)
     assert torch.allclose(grid(g), hashed(g), atol=1e-12)
     dense = density_dense(g, grid.points64, min_scale=0.004)
-    assert float((grid(g) - dense).abs().sum() / dense.sum()) < 0.05
+    diff = grid(g) - dense
+    # the cut-off only drops terms, each at most sigma exp(-r_c^2 / (2 lambda_max)) (the long thin
+    # Gaussian's 6 % dominates: its tail beyond 3 cm); over the grid 1 % of the mass
+    lam = torch.linalg.eigvalsh(g.covariances() + 0.004**2 * torch.eye(3, dtype=g.dtype))[:, -1]
+    bound = float((g.opacities * torch.exp(-0.5 * 0.03**2 / lam)).sum())
+    assert float(diff.max()) <= 1e-12 and float(diff.abs().max()) <= bound
+    assert float(diff.abs().sum() / dense.sum()) < 0.02
 
 
 def test_cost_is_zero_for_identical_sets_and_positive_otherwise():
@@ -282,6 +288,8 @@ def test_sweep_dynamics_is_batched_and_differentiable(toy_problem):
     z = dyn(z0.repeat(2), u)
     assert z.num_scenes == 2 and len(z) == 2 * len(z0)
     assert torch.allclose(z.scene(0).means, dyn(z0, u[:1]).means)
+    assert torch.allclose(z.scene(1).means, dyn(z0, u[1:]).means)  # each scene under its own push
+    assert not torch.allclose(z.scene(0).means, z.scene(1).means)
     z.means.sum().backward()
     assert torch.isfinite(u.grad).all() and u.grad.abs().sum() > 0
 
@@ -882,7 +890,11 @@ def test_mpc_horizon_two_and_warm_start(toy_problem):
     assert r.actions.shape == (2, 4) and len(r.rollout) == 3 and r.init_kinds[-1] == "warm"
     for u in (r.initial_actions, r.final_actions):
         assert pushes_feasible(u, BOUNDS, MAX_LEN, MIN_LEN)
-    assert r.cost <= float(r.cost_history[0].min()) + 1e-9
+    # the warm sequence, projected into the limits, is the last candidate's start, and it starts
+    # below every sampled candidate
+    assert torch.allclose(r.initial_actions[-1], mpc.project(warm), atol=1e-6)
+    assert float(r.initial_actions[-1, 1, 2]) < 0.9 - 1e-3  # its infeasible second push was shortened
+    assert float(r.cost_history[0, -1]) < float(r.cost_history[0, :-1].min())
     assert r.cost < 0.1 * r.cost_now  # the warm start is already (nearly) optimal
 
 

@@ -144,11 +144,18 @@ def test_pixel_centre_convention():
     p = cam.world_from_camera[:3, :3] @ ray + cam.world_from_camera[:3, 3]
     g = Gaussians(torch.tensor(p[None], dtype=torch.float32), torch.tensor([[1.0, 0, 0, 0]]),
                   torch.full((1, 3), 1e-4), torch.tensor([0.9]), torch.ones(1, 3))
-    out = render(g, vm, K, 16, 16)
+    bg, bgd = torch.full((1, 16, 16, 3), 0.2), torch.full((1, 16, 16), 0.8)
+    out = render(g, vm, K, 16, 16, bg, bgd)
     i, j = divmod(int(out.alpha[0].argmax()), 16)
     assert (i, j) == (5, 9)
     assert abs(float(out.alpha[0, 5, 9]) - 0.9) < 1e-4  # alpha at the exact centre is the opacity
     uv, z = cam.project(p[None])
+    # composited over the background by the transmittance left, 1 - 0.9 (render and render_dense
+    # share this last step, so it is checked against the closed form here)
+    assert abs(float(out.rgb[0, 5, 9, 0]) - (0.9 * 1.0 + 0.1 * 0.2)) < 1e-4
+    assert abs(float(out.depth[0, 5, 9]) - (0.9 * z[0] + 0.1 * 0.8)) < 1e-4
+    far = (slice(None), slice(0, 2), slice(0, 2))  # pixels the tiny Gaussian does not reach: background only
+    assert torch.allclose(out.rgb[far], bg[far]) and torch.allclose(out.depth[far], bgd[far])
     pr = project(g, vm, K, 16, 16)
     assert np.allclose(pr.means2d[0, 0].numpy(), uv[0], atol=1e-3) and abs(float(pr.depths[0, 0]) - z[0]) < 1e-5
 
@@ -186,7 +193,8 @@ def test_degenerate_inputs_are_nan_free(case):
         g = g.replace(scales=torch.full((10, 3), 10.0))
     elif case == "transparent":
         g = g.replace(opacities=torch.zeros(10))
-    elif case == "faint":  # culled by no test but below 1/255 at every pixel centre
+    elif case == "faint":  # above the opacity cut but point-like: only pixel centres within ~0.3 px of
+        # a centre reach 1/255 (the all-below case is test_every_candidate_pair_below_threshold)
         g = g.replace(opacities=torch.full((10,), 0.0045), scales=torch.full((10, 3), 1e-5))
     elif case == "offscreen":
         g = g.replace(means=g.means + torch.tensor([0.0, 0.0, 5.0]))

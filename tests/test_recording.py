@@ -4,6 +4,7 @@ import pytest
 import rerun as rr
 
 from workbench.errors import DataError
+from workbench.recording.inspect import read
 from workbench.recording.layout import Recorder
 from workbench.recording.readback import read_rrd
 
@@ -28,13 +29,14 @@ def test_recorder_replaces_an_old_recording_only_once_the_run_has_begun(tmp_path
             raise KeyboardInterrupt
     s = read_rrd(path)
     assert s.has("metrics/y") and not s.has("metrics/x") and sorted(p.name for p in tmp_path.iterdir()) == ["ep.rrd"]
+    assert read(path).footer  # closed on the interrupt, not cut off
 
 
 def test_a_recording_carries_its_recipe_and_flags_log_time_only_entities(tmp_path):
     """The recipe a Recorder is given is logged once, static, and reads back as TOML that parses to
     the same recipe; an entity logged before any timeline was set is reported as log_time only."""
     from workbench.recipe import load_recipe, recipe_from_toml_text, recipe_to_toml
-    from workbench.recording.inspect import describe, read
+    from workbench.recording.inspect import describe
 
     recipe = load_recipe(overrides=["task.name=collect", "plan.num_samples=5"])
     path = tmp_path / "ep.rrd"

@@ -73,7 +73,10 @@ def test_every_quoted_main_row_cell_is_in_the_report():
     line = next(ln for ln in readme.splitlines() if ln.startswith("| **GS-MPC** (the default), success"))
     cells = re.findall(r"\*\*(0\.\d+)\*\* \[(0\.\d+), (0\.\d+|1\.00)\]", line)
     assert len(cells) == 3, line
-    for rate, lo, hi in cells:
-        # the report rounds the interval to two decimals
+    table1 = report.split("## Table I:")[1].split("\n## ")[0]
+    rows = [[c.strip() for c in ln.split("|")[2:5]] for ln in table1.splitlines() if ln.startswith("| ")]
+    for task, (col, (rate, lo, hi)) in zip(("collect", "split", "redistribute"), enumerate(cells)):
+        # the report rounds the interval to two decimals; the cell must be in the task's own column
         two = f"{float(rate):.2f} [{float(lo):.2f}, {float(hi):.2f}] (100)"
-        assert two in report, f"README cell {rate} [{lo}, {hi}] is not in results/main/report/report.md"
+        assert two in {r[col] for r in rows if len(r) == 3}, \
+            f"README {task} cell {rate} [{lo}, {hi}] is not in Table I of results/main/report/report.md"

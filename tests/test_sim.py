@@ -256,8 +256,9 @@ def test_collect_landing_fraction_lets_the_pusher_land_on_material():
         d = (u[2:] - u[:2]) / np.linalg.norm(u[2:] - u[:2])
         return footprint_hits(u[:2], d, pile, sim)
 
-    never, legacy = draws(0.0), [sample_push(np.random.default_rng(1), pile, sim, 0.9, (0.0, 0.01), (0.02, 0.06))]
-    assert not any(lands(u) for u in never) and np.array_equal(never[0], legacy[0])
+    g = np.random.default_rng(1)  # the call without the option, on the same stream: the same 40 draws
+    never, legacy = draws(0.0), [sample_push(g, pile, sim, 0.9, (0.0, 0.01), (0.02, 0.06)) for _ in range(40)]
+    assert not any(lands(u) for u in never) and all(np.array_equal(a, b) for a, b in zip(never, legacy))
     assert sum(lands(u) for u in draws(1.0)) >= 10
 
 
