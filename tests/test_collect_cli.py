@@ -109,6 +109,19 @@ def test_resume_after_kill(tmp_path):
         (["collect", "--set", "sim.bogus=1"], "unknown recipe field"),
         (["collect", "--recipe", "nope.toml"], "recipe not found"),
         (["recipe", "--set", "task.name=fold"], "task.name"),
+        (["recipe", "--recipe", "tests"], "is a directory, not a TOML file"),
+        # Typer's usage errors, one line too (not its boxed help)
+        (["episode", "--seed", "abc"], "Invalid value for '--seed'"),
+        (["episode", "--tsak", "collect"], "No such option: --tsak"),
+        (["episod"], "No such command 'episod'"),
+        (["extend", "somewhere", "--out", "elsewhere"], "Missing option '--max-pushes'"),
+        (["episode", "--seed", "99999999999999999999"], "task.seed"),  # beyond a 64-bit seed
+        (["compare", "only-one", "--data", "somewhere"], "two or more checkpoints"),
+        # outputs that cannot be written are refused before the run, not after it
+        (["episode", "--summary", "README.md/ep.json"], "README.md is a file, not a directory"),
+        (["episode", "--record", "tests"], "recording tests is a directory"),
+        (["inspect", "tests"], "is a directory, not an .rrd file"),
+        (["report", "README.md", "--out", "elsewhere"], "a file, not a `workbench eval` result"),
     ],
 )
 def test_bad_input_one_line_exit_2(cli, args, needle):

@@ -51,6 +51,25 @@ def test_malformed_and_missing_files(tmp_path):
         load_recipe(bad)
     with pytest.raises(ConfigError, match="recipe not found"):
         load_recipe(tmp_path / "missing.toml")
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00garbage\x00")
+    with pytest.raises(ConfigError, match="not a text"):
+        load_recipe(binary)
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_recipe(tmp_path)
+
+
+def test_seeds_are_bounded_to_64_bit_generators():
+    """Seeds up to 2^63 - 1 (torch's generators take no more); beyond that a one-line ConfigError,
+    also for an evaluation whose last trial's seed (seed_offset + trials - 1) would pass it."""
+    from workbench.config import SEED_MAX
+
+    assert load_recipe(overrides=[f"task.seed={SEED_MAX}"]).task.seed == SEED_MAX
+    for o in (f"task.seed={SEED_MAX + 1}", f"episode.policy_seed={2**64}", f"collect.seed={2**70}",
+              f"eval.seeds=[1, {2**64}]", f"eval.seed_offset={SEED_MAX}"):
+        with pytest.raises(ConfigError) as e:
+            load_recipe(overrides=[o, "eval.trials=2"])
+        assert "\n" not in str(e.value), o
 
 
 def test_recipe_files_in_repo_are_valid():

@@ -498,6 +498,11 @@ def test_dataset_errors(synthetic, tmp_path):
     assert len(ep.frames) == ep.num_pushes + 1 and ep.particles.shape[0] == ep.num_pushes + 1
     with pytest.raises(DataError, match="D_GS directory not found"):
         GSDataset(tmp_path / "nope")
+    rgbd = tmp_path / "rgbd"  # a collection where fitted Gaussians are expected
+    rgbd.mkdir()
+    (rgbd / "manifest.json").write_text(json.dumps({"format": "gs-mpc-rgbd", "episodes": ["episode_00000"]}))
+    with pytest.raises(DataError, match="not a D_GS dataset .*'gs-mpc-rgbd'; fit it with `workbench splat` first"):
+        GSDataset(rgbd)
     root = tmp_path / "broken"
     (root / "episode_00000").mkdir(parents=True)
     (root / "manifest.json").write_text(json.dumps({"episodes": ["episode_00000"]}))

@@ -592,6 +592,15 @@ def test_extend_cli_reruns_only_the_failures(evals, tmp_path):
     assert "extended" in p.stdout and "solved" in p.stdout
     p = run_cli("extend", base, "--max-pushes", 1, "--out", tmp_path / "ext3", check=False)
     assert p.returncode == 2 and "must exceed" in p.stderr and "Traceback" not in p.stderr
+    # a base whose trials.jsonl lost trials its summary counts as complete is refused, nothing written
+    from workbench.evaluation.extend import extend
+
+    cut = tmp_path / "cut"
+    shutil.copytree(base, cut)
+    (cut / "trials.jsonl").write_text((base / "trials.jsonl").read_text().splitlines(True)[0])
+    with pytest.raises(DataError, match="holds 1 trial.*complete with 2"):
+        extend(cut, 2, tmp_path / "ext4", progress=False)
+    assert not (tmp_path / "ext4").exists()
 
 
 def test_extend_records_the_reruns_beside_a_recorded_base_row(tmp_path):

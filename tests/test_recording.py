@@ -1,5 +1,7 @@
 """The Recorder writes beside its path and moves the recording on close."""
 
+from pathlib import Path
+
 import pytest
 import rerun as rr
 
@@ -56,3 +58,19 @@ def test_a_recording_carries_its_recipe_and_flags_log_time_only_entities(tmp_pat
         rec.set_time(push=0)
         rec.log("metrics/episode/cost", rr.Scalars(1.0))
     assert read(tmp_path / "bare.rrd").recipe() is None
+
+
+def test_a_recording_that_cannot_be_written_is_refused_before_the_run(tmp_path):
+    """A directory, a path under a file or a folder no file can be made in: a one-line DataError
+    when the Recorder is made, before any stage work, and nothing is left behind."""
+    import os
+
+    (tmp_path / "afile").write_text("keep")
+    cases = [(tmp_path, "is a directory"), (tmp_path / "afile" / "x.rrd", "is a file, not a directory")]
+    if os.path.isdir("/proc/self"):  # Linux: no file can be made in /proc, not even by root
+        cases.append((Path("/proc/workbench-test.rrd"), "cannot write in /proc"))
+    for path, needle in cases:
+        with pytest.raises(DataError, match=needle) as e:
+            Recorder(path, "episode")
+        assert "\n" not in str(e.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"] and (tmp_path / "afile").read_text() == "keep"

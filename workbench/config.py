@@ -18,6 +18,8 @@ from typing import Any
 
 from workbench.errors import ConfigError
 
+SEED_MAX = 2**63 - 1  # every seed field's bound: the random generators (torch's among them) take a signed 64-bit seed
+
 
 def spec(default=dataclasses.MISSING, *, default_factory=dataclasses.MISSING, ge=None, gt=None, le=None,
          lt=None, choices=None, help: str = "") -> Any:

@@ -154,10 +154,14 @@ def load_recipe(path: str | Path | None = None, overrides: list[str] | None = No
     data: dict = {}
     if path is not None:
         p = Path(path)
+        if p.is_dir():
+            raise ConfigError(f"recipe {p} is a directory, not a TOML file")
         if not p.is_file():
             raise ConfigError(f"recipe not found: {p}")
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except UnicodeDecodeError:
+            raise ConfigError(f"recipe {p} is not a text (UTF-8) file") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"malformed TOML in {p}: {e}") from None
         upgrade(data, str(p))

@@ -58,8 +58,8 @@ def stage(fn):
             typer.echo("interrupted: the outputs written so far are complete"
                        + (" (--resume continues)" if resumable else ""), err=True)
             raise typer.Exit(130) from None
-        except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as e:
-            fail(f"{e.strerror}: {e.filename}")
+        except OSError as e:  # a file system refusal the stage did not foresee: still one line
+            fail(f"{e.strerror or type(e).__name__}: {e.filename}" if e.filename else f"{type(e).__name__}: {e}")
         finally:
             signal.signal(signal.SIGTERM, old)
 

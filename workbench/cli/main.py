@@ -142,6 +142,10 @@ def compare(
     sets: list[str] = SetOpt,
 ):
     """Roll out several checkpoints side by side in ONE recording, with a per-step error table."""
+    if len(checkpoints) < 2:
+        from workbench.errors import ConfigError
+
+        raise ConfigError(f"compare needs two or more checkpoints, got {len(checkpoints)} (one: `workbench rollout`)")
     _compare(checkpoints, data, episode, steps, record, recipe, sets)
 
 
@@ -194,7 +198,7 @@ def episode(
     summary: str = typer.Option(None, help="episode.summary (JSON path)"),
 ):
     """Run one closed-loop MPC episode: observe, fit, plan, push, repeat."""
-    from workbench.data.atomic import write_json_atomic
+    from workbench.data.atomic import check_writable_file, write_json_atomic
     from workbench.planning.episode import EpisodeInterrupted, run_episode
     from workbench.recipe import save_resolved
     from workbench.recording.layout import Recorder
@@ -207,6 +211,7 @@ def episode(
     draw = f"-ps{r.episode.policy_seed}" if r.episode.policy_seed else ""  # another draw: not over seed 0's files
     rec_path = r.record.path or f"runs/episodes/{r.task.name}-seed{r.task.seed}{draw}.rrd"
     sum_path = Path(r.episode.summary or Path(rec_path).with_suffix(".json"))
+    check_writable_file(sum_path, "summary")  # before the episode, not after it
     try:
         with Recorder(rec_path, "episode", r.record, name=f"episode {r.task.name} seed {r.task.seed}",
                       cameras=make_rig(r.cameras, r.sim), recipe=r) as rec:
@@ -352,7 +357,31 @@ def show_recipe(
 
 
 def main() -> None:
-    app()
+    """The console script: the Typer app with its usage errors (an unknown option or command, a
+    value of the wrong type, a missing option) as one ``error:`` line and exit 2, as every other
+    bad input; ``--help`` and the bare command's help as Typer prints them."""
+    import sys
+
+    try:  # typer (pinned) carries its own copy of click
+        from typer._click import exceptions as cx
+    except ImportError:  # pragma: no cover - a typer that uses click itself
+        from click import exceptions as cx
+
+    try:
+        rv = app(standalone_mode=False)
+    except cx.NoArgsIsHelpError as e:  # `workbench` with no arguments: its help
+        typer.echo(e.ctx.get_help() if e.ctx else str(e))
+        sys.exit(e.exit_code)
+    except cx.UsageError as e:
+        where = e.ctx.command_path if e.ctx else "workbench"
+        typer.echo(f"error: {' '.join(e.format_message().split())} (see `{where} --help`)", err=True)
+        sys.exit(e.exit_code)
+    except cx.ClickException as e:
+        typer.echo(f"error: {' '.join(e.format_message().split())}", err=True)
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        sys.exit(130)
+    sys.exit(rv if isinstance(rv, int) else 0)
 
 
 if __name__ == "__main__":

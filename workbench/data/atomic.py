@@ -16,6 +16,46 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)  # read once: mkstemp makes 0600 files, the final file gets the usual permissions
 
 
+def _check_folder(folder: Path, label: str) -> None:
+    """The nearest existing folder of ``folder`` (itself or an ancestor) is a directory that a file
+    can be made in (a probe file, removed at once); else a one-line DataError starting ``label``."""
+    from workbench.errors import DataError
+
+    base = folder
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise DataError(f"{label}: {base} is a file, not a directory")
+    try:
+        fd, probe = tempfile.mkstemp(dir=base, prefix=".workbench-probe-")
+    except OSError as e:
+        raise DataError(f"{label}: cannot write in {base} ({e.strerror or type(e).__name__})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_writable_dir(path: str | Path, what: str = "output directory") -> None:
+    """Raise a one-line :class:`DataError` unless a directory can be made at (or is) ``path`` and
+    written in: checked before a long job starts, so that it does not fail at its end. Creates
+    nothing that stays."""
+    from workbench.errors import DataError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DataError(f"{what} {path} is a file, not a directory")
+    _check_folder(path, f"{what} {path}")
+
+
+def check_writable_file(path: str | Path, what: str = "output file") -> None:
+    """As :func:`check_writable_dir` for a file at ``path``: not a directory, its folder writable."""
+    from workbench.errors import DataError
+
+    path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{what} {path} is a directory, not a file")
+    _check_folder(path.parent, f"{what} {path}")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path):
     """A temporary sibling path to write the file at ``path`` to (with any writer: numpy, torch,
@@ -24,6 +64,10 @@ def atomic_path(path: str | Path):
     The temporary name is unique: writers in several processes (eval's workers rewriting one
     manifest) must not share one, or one renames away the file the other is still writing."""
     path = Path(path)
+    if path.is_dir():
+        from workbench.errors import DataError
+
+        raise DataError(f"cannot write {path}: it is a directory")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)

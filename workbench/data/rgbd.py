@@ -68,6 +68,15 @@ class RGBDEpisode:
         return len(self.pushes)
 
 
+def _npz_problem(e: Exception) -> str:
+    """What np.load's exception says, in one line (a file that is no archive at all makes numpy
+    talk about pickles, which this loader never allows)."""
+    msg = str(e).splitlines()[0] if str(e) else ""
+    if isinstance(e, ValueError) and "pickle" in msg:
+        return "not an .npz archive"
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
 class RGBDDataset:
     """Read access to a collected D_RGBD directory."""
 
@@ -105,8 +114,7 @@ class RGBDDataset:
             with np.load(d / "frames.npz") as z:
                 arrays = {k: z[k] for k in ("rgb", "depth", "mask", "particle_pos", "particle_quat", "pushes")}
         except Exception as e:  # noqa: BLE001  (missing, cut short (BadZipFile), a key missing, ...)
-            raise DataError(f"{d}: damaged frames.npz ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
-                            ) from None
+            raise DataError(f"{d}: damaged frames.npz ({_npz_problem(e)})") from None
         return RGBDEpisode(int(meta["episode"]), meta, **arrays)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from workbench.config import spec
+from workbench.config import SEED_MAX, spec
 
 
 @dataclass
@@ -50,7 +50,7 @@ class TrainConfig:
                                    "directory (e.g. a collection of short pushes next to material); "
                                    "val_fraction is held out of each")
     val_fraction: float = spec(0.2, ge=0.0, lt=1.0)
-    seed: int = spec(0, ge=0)
+    seed: int = spec(0, ge=0, le=SEED_MAX)
     rollout_steps: int = spec(1, ge=1, help="open-loop steps per training sample (multi-step loss)")
     grad_clip: float = spec(1.0, ge=0.0, help="gradient-norm clip; 0 disables")
     eval_horizons: list[int] = spec(default_factory=lambda: [1, 3, 5], ge=1,

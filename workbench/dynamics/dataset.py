@@ -79,6 +79,10 @@ def _read_manifest(root: Path) -> tuple[Path, dict, list[str]]:
         raise DataError(f"{root}: D_GS directory not found")
     path = root / "manifest.json"
     manifest = _read_json(path)
+    fmt = manifest.get("format")
+    if fmt is not None and fmt != "gs-mpc-gs":
+        hint = "; fit it with `workbench splat` first" if fmt == "gs-mpc-rgbd" else ""
+        raise DataError(f"{root} is not a D_GS dataset (format {fmt!r}{hint})")
     eps = manifest.get("episodes")
     if not isinstance(eps, list) or not all(isinstance(e, str) for e in eps):
         raise DataError(f"{path}: 'episodes' must be a list of episode directory names")

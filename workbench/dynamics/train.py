@@ -47,7 +47,7 @@ import torch
 from tqdm import tqdm
 
 from workbench.config import from_dict, validate
-from workbench.data.atomic import atomic_path, write_json_atomic
+from workbench.data.atomic import atomic_path, check_writable_dir, write_json_atomic
 from workbench.dynamics.config import ModelConfig, TrainConfig
 from workbench.dynamics.dataset import GSDataset, as_dirs, carried_targets, collate, samples
 from workbench.dynamics.loss import (carried_loss_per_scene, gaussian_chamfer, gaussian_chamfer_per_scene,
@@ -332,6 +332,7 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
     validate(train_cfg, "train")
     resume = resume or train_cfg.resume
     out = Path(out_dir)
+    check_writable_dir(out, "train output")  # before training, not at its first checkpoint
     ckpt_dir = out / "checkpoints"
     last_path = ckpt_dir / "last.safetensors"
     device = torch.device(train_cfg.device)

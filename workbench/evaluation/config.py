@@ -13,7 +13,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from workbench.config import spec
+from workbench.config import SEED_MAX, spec
 
 OUT_FIELDS = ("task", "policy", "label", "sweep_name")
 
@@ -25,7 +25,7 @@ class EvalConfig:
     trials: int = spec(20, ge=1)
     workers: int = spec(1, ge=1, le=64, help="trials run in parallel (spawned processes, 1 torch thread each)")
     resume: bool = spec(False, help="continue out/trials.jsonl: skip the seeds already done")
-    seed_offset: int = spec(1_000_000, ge=0, help="trial i uses seed seed_offset + i (disjoint from training)")
+    seed_offset: int = spec(1_000_000, ge=0, le=SEED_MAX, help="trial i uses seed seed_offset + i (disjoint from training)")
     seeds: tuple[int, ...] = spec((), help="explicit task seeds, one trial each (() = seed_offset + i for "
                                   "i < trials; when given, trials and seed_offset are not used)")
     record_dir: str = spec("", help="write one .rrd per trial here ('' = no recordings)")
@@ -33,12 +33,14 @@ class EvalConfig:
     sweep_name: str = spec("", help="ablation this result belongs to: views, particles, mp_steps, shape, ...")
     sweep_value: float = spec(0.0, help="the swept value of this result (x axis of the ablation plot)")
     bootstrap_samples: int = spec(10_000, ge=100, help="resamples of the state-error bootstrap interval")
-    bootstrap_seed: int = spec(0, ge=0, help="seed of the bootstrap (intervals are reproducible)")
+    bootstrap_seed: int = spec(0, ge=0, le=SEED_MAX, help="seed of the bootstrap (intervals are reproducible)")
     confidence: float = spec(0.95, gt=0.0, lt=1.0, help="level of the Wilson and bootstrap intervals")
 
     def check(self) -> str | None:
-        if any(x < 0 for x in self.seeds):
-            return f"seeds must be >= 0, got {list(self.seeds)}"
+        if any(x < 0 or x > SEED_MAX for x in self.seeds):
+            return f"seeds must be in 0..{SEED_MAX} (2^63 - 1), got {list(self.seeds)}"
+        if not self.seeds and self.seed_offset + self.trials - 1 > SEED_MAX:
+            return f"seed_offset + trials - 1 must be at most {SEED_MAX} (2^63 - 1), got {self.seed_offset + self.trials - 1}"
         if len(set(self.seeds)) != len(self.seeds):
             dup = sorted({x for x in self.seeds if list(self.seeds).count(x) > 1})
             return f"seeds lists {dup} more than once"

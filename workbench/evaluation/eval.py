@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.data.atomic import write_text_atomic
+from workbench.data.atomic import check_writable_dir, write_text_atomic
 from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
@@ -396,6 +396,9 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
     records, dirty = read_trials(trials_path)
     if resume:
         _check_resumable(out, recipe, records, ckpt_id)
+    check_writable_dir(out, "eval output")
+    if record_dir:
+        check_writable_dir(record_dir, "record directory")  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
     if dirty:
         _rewrite_trials(trials_path, records)

@@ -46,6 +46,11 @@ def _load_row(d: Path):
     return recipe, summary, records
 
 
+def _span(records: list[dict]) -> str:
+    seeds = sorted(r["seed"] for r in records)
+    return f"{seeds[0]}..{seeds[-1]}" if seeds else "none"
+
+
 def failures_to_extend(records: list[dict]) -> list[int]:
     """The seeds of the trials that ran and were not solved (errored trials stay as they are)."""
     return [r["seed"] for r in records if "error" not in r and not r["success"]]
@@ -127,6 +132,10 @@ def extend(base_dir, max_pushes: int, out_dir, workers: int | None = None, progr
     base, summary, records = _load_row(base_dir)
     if not summary.get("complete"):
         raise DataError(f"{base_dir} is not a complete evaluation (finish it with `workbench eval --resume` first)")
+    expected = trial_seeds(base.eval.seed_offset, base.eval.trials, base.eval.seeds)
+    if sorted(r["seed"] for r in records) != sorted(expected):
+        raise DataError(f"{base_dir}: {TRIALS_FILE} holds {len(records)} trial(s) (seeds {_span(records)}), its "
+                        f"summary says complete with {len(expected)}; `workbench eval --resume` on it redoes the rest")
     if max_pushes <= base.episode.max_pushes:
         raise DataError(f"--max-pushes {max_pushes} must exceed {base_dir}'s episode.max_pushes "
                         f"({base.episode.max_pushes})")

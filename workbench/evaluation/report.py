@@ -111,6 +111,8 @@ def load_results(paths) -> list[dict]:
             if not sub:
                 raise DataError(f"{p}: no summary.json here or one level down (not a `workbench eval` result)")
             dirs.extend(sub)
+        elif p.exists():
+            raise DataError(f"{p}: a file, not a `workbench eval` result directory or its summary.json")
         else:
             raise DataError(f"not found: {p}")
     if not dirs:

@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
-from workbench.config import spec
+from workbench.config import SEED_MAX, spec
 
 
 @dataclass
@@ -399,7 +399,7 @@ class EpisodeConfig:
                     "a diagnostic: the MPC's choice and its K final candidates are each tried in the simulator "
                     "and the best true outcome is kept (reads the true state: an upper bound, not a method)")
     checkpoint: str = spec("", help="'' = the checkpoint shipped with the package")
-    policy_seed: int = spec(0, ge=0, help="the policy's own random stream (the MPC's sampled pushes, the random and "
+    policy_seed: int = spec(0, ge=0, le=SEED_MAX, help="the policy's own random stream (the MPC's sampled pushes, the random and "
                             "heuristic baselines' draws); 0 = the stream of every committed row. Another value "
                             "replays the same task (pile, target, cameras) with other samples: repeated "
                             "trials of one seed measure how much of an outcome is the draw")

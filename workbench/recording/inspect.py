@@ -125,6 +125,8 @@ def read(path: str | Path) -> Recording:
     from rerun.chunk import RrdReader
 
     p = Path(path)
+    if p.is_dir():
+        raise DataError(f"recording {p} is a directory, not an .rrd file")
     if not p.is_file():
         raise DataError(f"recording not found: {p}")
     try:
@@ -343,8 +345,10 @@ def export_pngs(rec: Recording, out_dir: str | Path, push: int | None = None,
     A collection's recording holds several episodes: ``episode`` picks one (default: the last)."""
     from PIL import Image
 
+    from workbench.data.atomic import check_writable_dir
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable_dir(out, "PNG directory")
     where = None
     if "episode" in rec.timelines:
         lo, hi = (int(x) for x in rec.timelines["episode"])
@@ -367,6 +371,7 @@ def export_pngs(rec: Recording, out_dir: str | Path, push: int | None = None,
     else:
         t = None
     tag = (f"episode{where['episode']:03d}_" if where else "") + (f"{tl}{t:03d}_" if tl else "")
+    out.mkdir(parents=True, exist_ok=True)  # once the push and episode are known to exist
     written = []
     for e, ent in sorted(rec.entities.items()):
         if not ent.archetypes & {"EncodedImage", "Image", "DepthImage"}:

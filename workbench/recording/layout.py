@@ -42,6 +42,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from workbench.data.atomic import check_writable_file
+from workbench.errors import DataError
 from workbench.geometry import PinholeCamera
 from workbench.recording.config import RecordConfig
 
@@ -96,10 +98,17 @@ class Recorder:
         self.rec = None
         self._timed = False  # anything logged on a timeline yet (the run has begun)
         if self.path is not None:
+            check_writable_file(self.path, "recording")
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._partial = partial_path(self.path)
+            if self._partial.is_dir():
+                raise DataError(f"recording {self.path}: {self._partial} (written until the run ends) is a directory")
             self.rec = rr.RecordingStream(APP_ID, recording_id=str(uuid.uuid4()))
-            self.rec.save(str(self._partial), default_blueprint=blueprint(kind, self.cameras, **(extra_views or {})))
+            try:
+                self.rec.save(str(self._partial), default_blueprint=blueprint(kind, self.cameras, **(extra_views or {})))
+            except RuntimeError as e:
+                self.rec = None
+                raise DataError(f"recording {self.path}: cannot be written ({' '.join(str(e).split())})") from None
             self.rec.send_recording_name(name or kind)
             self.rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             if recipe is not None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from workbench.config import spec
+from workbench.config import SEED_MAX, spec
 
 
 @dataclass
@@ -118,7 +118,7 @@ class TaskConfig:
     """Task family, target generation and success metrics."""
 
     name: Literal["collect", "split", "redistribute"] = "split"
-    seed: int = spec(0, ge=0)
+    seed: int = spec(0, ge=0, le=SEED_MAX)
     collect_radius: float = spec(0.05, gt=0.0, help="collect: radius of the target disc")
     split_radius: float = spec(0.04, gt=0.0, help="split: radius of each of the two discs")
     split_min_separation: float = spec(0.12, gt=0.0, help="split: min distance between the two disc centres")
@@ -146,7 +146,7 @@ class CollectConfig:
     out: str = spec("data/collect", help="output directory")
     episodes: int = spec(4, ge=1)
     steps: int = spec(5, ge=1, help="pushes per episode")
-    seed: int = spec(0, ge=0, help="base seed; episode e uses seed (seed, e)")
+    seed: int = spec(0, ge=0, le=SEED_MAX, help="base seed; episode e uses seed (seed, e)")
     workers: int = spec(1, ge=1, le=64)
     resume: bool = False
     touch_fraction: float = spec(0.9, ge=0.0, le=1.0, help="fraction of pushes aimed through the pile")
