@@ -122,6 +122,8 @@ def test_resume_after_kill(tmp_path):
         (["episode", "--record", "tests"], "recording tests is a directory"),
         (["inspect", "tests"], "is a directory, not an .rrd file"),
         (["report", "README.md", "--out", "elsewhere"], "a file, not a `workbench eval` result"),
+        # the table beside a rollout's recording never replaces a file that is not such a table
+        (["rollout", "somewhere", "--data", "somewhere", "--record", "README.rrd"], "README.md (the table beside"),
     ],
 )
 def test_bad_input_one_line_exit_2(cli, args, needle):

@@ -151,7 +151,7 @@ def compare(
 
 def _compare(checkpoints, data, episode, steps, record, recipe, sets):
     from workbench.data.atomic import write_text_atomic
-    from workbench.dynamics.rollout import error_table, load_gs_episode, record_rollouts, rollout_episode
+    from workbench.dynamics.rollout import error_table, load_gs_episode, record_rollouts, rollout_episode, table_path
     from workbench.dynamics.train import load_checkpoint
     from workbench.recording.layout import Recorder
 
@@ -161,6 +161,7 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
                 rollout=dict(data=data, episode=episode, steps=steps))
     if not r.rollout.data:
         raise ConfigError("rollout.data is not set: pass --data GS_DIR")
+    md = table_path(r.record.path) if r.record.path else None  # checked before the rollouts
     name, zs, pushes, particles = load_gs_episode(r.rollout.data, r.rollout.episode)
     rollouts = {}
     for i, ck in enumerate(checkpoints):
@@ -173,8 +174,8 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
         with Recorder(r.record.path, "compare", r.record, name=f"compare {name}",
                       extra_views={"rollout_names": list(rollouts)}, recipe=r) as rec:
             record_rollouts(rec, rollouts, zs, particles, pushes, r.sim.particle_size, table)
-        write_text_atomic(Path(r.record.path).with_suffix(".md"), table + "\n")
-        typer.echo(f"recorded {r.record.path} (table: {Path(r.record.path).with_suffix('.md')})")
+        write_text_atomic(md, table + "\n")
+        typer.echo(f"recorded {r.record.path} (table: {md})")
 
 
 def _label(ck: Path, i: int, taken: dict) -> str:

@@ -82,6 +82,27 @@ def rollout_episode(model, name: str, zs: list[Gaussians], pushes: torch.Tensor,
     return Rollout(name, pred, errors)
 
 
+TABLE_TITLE = "Position Chamfer (mm) of open-loop predictions vs observed Z_t (obs) and ground-truth particles (gt)"
+
+
+def table_path(record: str | Path) -> Path:
+    """Where rollout / compare write their error table beside the recording ``record``: ``<name>.md``.
+    An existing file there that is not such a table is a :class:`DataError` (it is not overwritten)."""
+    record = Path(record)
+    md = record.with_suffix(".md")
+    if md == record:
+        raise DataError(f"--record {record}: the recording would be overwritten by its table ({md}); name it .rrd")
+    if md.is_file():
+        try:
+            ours = md.read_text(errors="replace").startswith(TABLE_TITLE)
+        except OSError:
+            ours = False
+        if not ours:
+            raise DataError(f"{md} (the table beside --record {record}) exists and is not a rollout table; "
+                            "pick another --record")
+    return md
+
+
 def error_table(rollouts: dict[str, Rollout]) -> str:
     """Markdown table: rows = checkpoints, columns = errors at each step."""
     first = next(iter(rollouts.values()))
@@ -95,8 +116,7 @@ def error_table(rollouts: dict[str, Rollout]) -> str:
         rows.append(f"| {name} | " + " | ".join(f"{e['chamfer_obs'] * 1000:.2f}" for e in r.errors) + " | "
                     + " | ".join(f"{e['chamfer_gt'] * 1000:.2f}" for e in r.errors) + " |")
     rows.append(base)
-    return "Position Chamfer (mm) of open-loop predictions vs observed Z_t (obs) and ground-truth particles (gt)\n\n" + \
-        "\n".join(rows)
+    return TABLE_TITLE + "\n\n" + "\n".join(rows)
 
 
 def record_rollouts(recorder, rollouts: dict[str, Rollout], zs: list[Gaussians], particles: np.ndarray,
