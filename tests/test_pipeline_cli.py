@@ -197,6 +197,7 @@ def test_inspect_stage_recordings_and_bad_files(pipeline, tmp_path):
     cut.write_bytes((root / "splat.rrd").read_bytes()[: (root / "splat.rrd").stat().st_size // 2])
     p = run_cli("inspect", cut, check=False)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "cut short" in p.stderr, p.stderr  # said as such, not as a decoder's message cut mid-word
 
 
 def test_mpc_eval_resume(pipeline):

@@ -134,7 +134,14 @@ def read(path: str | Path) -> Recording:
             warnings.simplefilter("always")
             chunks = list(RrdReader(str(p)).stream().to_chunks())
     except Exception as e:  # noqa: BLE001  (truncated or foreign files raise assorted errors)
-        raise DataError(f"{p}: not a readable Rerun recording ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if "exceeds file size" in msg:
+            raise DataError(f"{p}: a Rerun recording cut short (its last message runs past the end of the file; "
+                            "a copy that stopped early or a writer killed mid-write)") from None
+        msg = msg.replace(f"Failed to read RRD file at {p}: ", "")
+        if len(msg) > 160:
+            msg = msg[:160].rsplit(" ", 1)[0] + " ..."
+        raise DataError(f"{p}: not a readable Rerun recording ({type(e).__name__}: {msg})") from None
     rec = Recording(p, p.stat().st_size)
     rec.footer = not any("no footer" in str(w.message) for w in caught)
     for chunk in chunks:
