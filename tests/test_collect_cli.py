@@ -154,10 +154,12 @@ def test_ten_push_recording_is_small(cli, tmp_path):
 
 
 _SLOW_JOBS = '''
-import signal, sys, time
+import os, signal, sys, time
+from pathlib import Path
 from workbench.data.parallel import run_jobs
 
-def job(i):
+def job(i, pids):
+    (Path(pids) / str(os.getpid())).touch()
     time.sleep(60)
     return i
 
@@ -168,7 +170,7 @@ if __name__ == "__main__":
     signal.signal(signal.SIGTERM, _term)  # as the CLI's stage wrapper does
     print("started", flush=True)
     try:
-        run_jobs(job, [(i,) for i in range(4)], 2, print)
+        run_jobs(job, [(i, sys.argv[1]) for i in range(4)], 2, print)
     except KeyboardInterrupt:
         print("interrupted", flush=True)
 '''
@@ -184,7 +186,7 @@ def test_interrupting_only_the_parent_stops_the_worker_pool(tmp_path):
 
     script = tmp_path / "slow_jobs.py"
     script.write_text(_SLOW_JOBS)
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "started"
         time.sleep(2.0)  # the workers are spawned and inside job()
@@ -194,6 +196,42 @@ def test_interrupting_only_the_parent_stops_the_worker_pool(tmp_path):
         assert "interrupted" in out and time.monotonic() - t0 < 15
     finally:
         proc.kill()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_die_with_a_killed_parent(tmp_path):
+    """SIGKILL of the parent (no chance to stop its pool): its workers are killed with it instead of
+    going on writing outputs under final names."""
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    script = tmp_path / "slow_jobs.py"
+    script.write_text(_SLOW_JOBS)
+    proc = subprocess.Popen([sys.executable, str(script), str(pids)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        t0 = time.monotonic()
+        while len(list(pids.iterdir())) < 2 and time.monotonic() - t0 < 60:
+            time.sleep(0.1)
+        workers = [int(p.name) for p in pids.iterdir()]
+        assert len(workers) == 2
+        proc.kill()
+        proc.wait(timeout=10)
+        t0 = time.monotonic()
+        alive = workers
+        while alive and time.monotonic() - t0 < 10:
+            time.sleep(0.1)
+            alive = [w for w in workers if _alive(w)]
+        assert not alive, f"workers {alive} outlived their parent"
+    finally:
+        proc.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[-1][:1] != "Z"  # a zombie is dead, only not yet reaped
+    except FileNotFoundError:
+        return False
 
 
 def test_atomic_writes_from_several_processes_share_no_temporary_file(tmp_path):

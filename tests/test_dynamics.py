@@ -445,9 +445,13 @@ def test_resume_and_checkpoint_compatibility(synthetic, tmp_path, one_thread):
         train(synthetic, out, small, cfg)
     with pytest.raises(DataError, match="different \\[model\\] config"):
         train(synthetic, out, ModelConfig(hidden=32, message_hidden=8, message_passing_steps=1), cfg, resume=True)
+    stale = out / "checkpoints" / ".last.train.pt.x1y2z3.tmp"  # a write a SIGKILL cut short
+    stale.write_bytes(b"half")
+    seen = []  # a resumed run reports the epochs before it too (its recording is the whole run)
     res = train(synthetic, out, small, TrainConfig(epochs=2, batch_size=32, progress=False, eval_horizons=[1]),
-                resume=True)
-    assert res["epoch"] == 2
+                resume=True, on_metrics=lambda step, m: seen.append(m.get("epoch")))
+    assert res["epoch"] == 2 and not stale.exists()
+    assert [e for e in seen if e is not None] == [1, 2]
     hist = json.loads((out / "metrics.json").read_text())["history"]
     assert [h["epoch"] for h in hist] == [1, 2]
 

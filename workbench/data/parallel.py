@@ -11,9 +11,52 @@ final name.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
+import sys
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
+
+
+@contextlib.contextmanager
+def ctrl_c_ignored():
+    """Ctrl-C ignored in this block. Around the start of worker processes: a spawned child inherits
+    the ignored SIGINT and Python keeps it so, so a terminal's Ctrl-C (which reaches the whole
+    process group) cannot print a worker's traceback while it imports torch; the parent alone
+    handles the interrupt and stops the workers. Around a clean-up after an interrupt: a second
+    Ctrl-C cannot cut it short. A no-op outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """In a worker process: be killed when the parent process dies (Linux ``PR_SET_PDEATHSIG``), so a
+    parent killed with SIGKILL leaves no workers writing on; exit at once if it is already gone.
+    Elsewhere a no-op."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _init_job_worker(parent_pid: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent_pid)
 
 
 def run_jobs(fn: Callable, jobs: Sequence[tuple], workers: int, on_done: Callable) -> None:
@@ -22,8 +65,10 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], workers: int, on_done: Callabl
         for args in jobs:
             on_done(fn(*args))
         return
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as ex:
-        futs = [ex.submit(fn, *args) for args in jobs]
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn"),
+                             initializer=_init_job_worker, initargs=(os.getpid(),)) as ex:
+        with ctrl_c_ignored():  # the pool starts its processes as the jobs are submitted
+            futs = [ex.submit(fn, *args) for args in jobs]
         try:
             for f in as_completed(futs):
                 on_done(f.result())

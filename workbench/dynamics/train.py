@@ -386,6 +386,12 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
             _atomic_write_json(mp, {"final": history[-1], "history": history})
     for g in opt.param_groups:
         g["lr"] = train_cfg.lr
+    for d in (out, ckpt_dir):  # temporary files of writes a SIGKILL cut short (atomic_path's names)
+        for tmp in d.glob(".*.tmp") if d.is_dir() else ():
+            tmp.unlink(missing_ok=True)
+    if on_metrics is not None:  # a resumed run's recording holds the epochs before it too
+        for h in history:
+            on_metrics(int(h.get("step", 0)), h)
 
     _atomic_write_json(out / "config.json", {
         "model": dataclasses.asdict(model_cfg), "train": dataclasses.asdict(train_cfg), "data": data, "code": code,

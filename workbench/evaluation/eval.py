@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.data.atomic import check_writable_dir, write_text_atomic
+from workbench.data.parallel import die_with_parent, ctrl_c_ignored
 from workbench.errors import ConfigError, DataError, WorkbenchError
 from workbench.evaluation.config import OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
@@ -237,12 +238,13 @@ def _check_resumable(out: Path, recipe, records: list[dict], ckpt_id) -> None:
 # ---------------------------------------------------------------------------- one trial
 
 
-def _init_worker(cpu_share: int) -> None:
+def _init_worker(cpu_share: int, parent_pid: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops the pool
+    die_with_parent(parent_pid)
     import torch
 
     torch.set_num_threads(1)
     set_cpu_share(cpu_share)  # the planner's candidate batches then share the CPUs with the other workers
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops the pool
 
 
 def run_trial(recipe_toml: str, trial: int, seed: int, record_path: str | None = None) -> dict:
@@ -438,29 +440,32 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
         else:
             nproc = min(workers, len(todo))
             ex = ProcessPoolExecutor(max_workers=nproc, mp_context=get_context("spawn"), initializer=_init_worker,
-                                     initargs=(max(1, available_cpus() // nproc),))
-            futs = [ex.submit(run_trial, text, i, s, rec_path(i, s)) for i, s in todo]
+                                     initargs=(max(1, available_cpus() // nproc), os.getpid()))
+            with ctrl_c_ignored():  # the pool starts its processes as the trials are submitted
+                futs = [ex.submit(run_trial, text, i, s, rec_path(i, s)) for i, s in todo]
             try:
                 for f in as_completed(futs):
                     finished(f.result())
             except BaseException:
-                # stop now: pending trials are cancelled, running ones killed (redone by --resume)
-                for f in futs:
-                    f.cancel()
-                procs = list((getattr(ex, "_processes", None) or {}).values())
-                for p in procs:
-                    p.terminate()
-                ex.shutdown(wait=False, cancel_futures=True)
-                if record_dir:
-                    # a killed worker cannot close its recording: drop the footer-less partial files
-                    # of the trials that did not finish (--resume redoes them)
-                    from workbench.recording.layout import partial_path
-
+                # stop now: pending trials are cancelled, running ones killed (redone by --resume);
+                # a second Ctrl-C must not cut this short
+                with ctrl_c_ignored():
+                    for f in futs:
+                        f.cancel()
+                    procs = list((getattr(ex, "_processes", None) or {}).values())
                     for p in procs:
-                        p.join(timeout=5.0)
-                    for i, s in todo:
-                        if s not in done:
-                            partial_path(rec_path(i, s)).unlink(missing_ok=True)
+                        p.terminate()
+                    ex.shutdown(wait=False, cancel_futures=True)
+                    if record_dir:
+                        # a killed worker cannot close its recording: drop the footer-less partial
+                        # files of the trials that did not finish (--resume redoes them)
+                        from workbench.recording.layout import partial_path
+
+                        for p in procs:
+                            p.join(timeout=5.0)
+                        for i, s in todo:
+                            if s not in done:
+                                partial_path(rec_path(i, s)).unlink(missing_ok=True)
                 raise
             ex.shutdown(wait=True)
     finally:

@@ -114,7 +114,12 @@ def inlier_indices(pts: np.ndarray, neighbors: int, std_ratio: float) -> np.ndar
     """Indices of the points that open3d's statistical outlier removal keeps (all when there are too few)."""
     if len(pts) <= neighbors:
         return np.arange(len(pts))
-    import open3d as o3d
+    try:
+        import open3d as o3d
+    except ImportError as e:  # Ctrl-C during open3d's first import surfaces as "initialization failed"
+        if isinstance(e.__context__, KeyboardInterrupt) or isinstance(e.__cause__, KeyboardInterrupt):
+            raise KeyboardInterrupt from None
+        raise
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     _, idx = pc.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))

@@ -14,11 +14,13 @@ This module imports no torch: a worker process starts in about a quarter of a se
 
 from __future__ import annotations
 
+import os
 import signal
 from multiprocessing import get_context
 
 import numpy as np
 
+from workbench.data.parallel import ctrl_c_ignored, die_with_parent
 from workbench.errors import PhysicsError
 
 
@@ -84,10 +86,11 @@ class Twin:
         self.scene.close()
 
 
-def _serve(conn, sim, cameras, reach: float) -> None:
+def _serve(conn, parent_pid: int, sim, cameras, reach: float) -> None:
     """A worker process: one :class:`Twin`, answering ``("run", pos, quat, cands)`` until ``("close",)``
     or a closed pipe. Ctrl-C is the parent's to handle (it closes the pool)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent_pid)
     twin = Twin(sim, cameras, reach)
     try:
         while True:
@@ -132,8 +135,10 @@ class TwinPool:
         try:
             for _ in range(self._workers - 1):
                 parent, child = ctx.Pipe()
-                p = ctx.Process(target=_serve, args=(child, *self._args), daemon=True, name="workbench-twin")
-                p.start()
+                p = ctx.Process(target=_serve, args=(child, os.getpid(), *self._args), daemon=True,
+                                name="workbench-twin")
+                with ctrl_c_ignored():
+                    p.start()
                 child.close()
                 self._conns.append(parent)
                 self._procs.append(p)
