@@ -415,3 +415,24 @@ def test_bad_inputs(pipeline, tmp_path):
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:"), p.stderr
     assert old.read_bytes() == b"an earlier recording" and sorted(x.name for x in tmp_path.iterdir()) == ["ep.rrd"]
+
+
+def test_interrupted_splat_leaves_no_partial_episode(pipeline, tmp_path, monkeypatch):
+    """Ctrl-C while episodes are being fitted: the finished episode stays, the unfinished one's hidden
+    partial directory is removed (not left for --resume to find), and the interrupt propagates."""
+    import workbench.perception.splat as S
+    from workbench.recipe import load_recipe
+
+    out = tmp_path / "gs"
+
+    def interrupted(fn, jobs, workers, on_done):
+        on_done(fn(*jobs[0]))  # the first episode is fitted and listed
+        (out / f".{jobs[1][2]}.partial-12345").mkdir()  # the second one was being fitted
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(S, "run_jobs", interrupted)
+    sets = [x for x in (*TINY, *SPLAT_TINY) if x != "--set"] + [f"splat.out={out}", "splat.workers=1"]
+    with pytest.raises(KeyboardInterrupt):
+        S.splat(pipeline["rgbd"], load_recipe(overrides=sets), progress=False)
+    assert not list(out.glob(".episode_*"))
+    assert json.loads((out / "manifest.json").read_text())["episodes"] == ["episode_00000"]

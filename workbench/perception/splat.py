@@ -144,6 +144,10 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
     threads = 0 if cfg.workers <= 1 else max(1, available_cpus() // cfg.workers)
     try:
         run_jobs(splat_episode, [(text, str(src), n, threads) for n in todo], cfg.workers, done)
+    except BaseException:  # interrupted or failed: the workers are stopped, their unfinished episodes go
+        for d in out.glob(".episode_*.partial-*"):
+            shutil.rmtree(d, ignore_errors=True)
+        raise
     finally:
         bar.close()
         write_manifest(out, src, ds.episodes, sig)
