@@ -124,6 +124,9 @@ def test_resume_after_kill(tmp_path):
         (["report", "README.md", "--out", "elsewhere"], "a file, not a `workbench eval` result"),
         # the table beside a rollout's recording never replaces a file that is not such a table
         (["rollout", "somewhere", "--data", "somewhere", "--record", "README.rrd"], "README.md (the table beside"),
+        (["rollout", "somewhere", "--data", "somewhere", "--record", "tests"], "recording tests is a directory"),
+        (["collect", "--episodes", "99999999999999999999"], "collect.episodes"),  # not a MemoryError
+        (["eval", "--trials", "99999999999999999999"], "eval.trials"),
     ],
 )
 def test_bad_input_one_line_exit_2(cli, args, needle):

@@ -445,6 +445,9 @@ def test_resume_and_checkpoint_compatibility(synthetic, tmp_path, one_thread):
         train(synthetic, out, small, cfg)
     with pytest.raises(DataError, match="different \\[model\\] config"):
         train(synthetic, out, ModelConfig(hidden=32, message_hidden=8, message_passing_steps=1), cfg, resume=True)
+    from workbench.config import SEED_MAX  # the largest seed a recipe takes trains (no overflow)
+
+    train(synthetic, tmp_path / "bigseed", small, dataclasses.replace(cfg, seed=SEED_MAX))
     stale = out / "checkpoints" / ".last.train.pt.x1y2z3.tmp"  # a write a SIGKILL cut short
     stale.write_bytes(b"half")
     seen = []  # a resumed run reports the epochs before it too (its recording is the whole run)

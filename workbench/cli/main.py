@@ -161,7 +161,11 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
                 rollout=dict(data=data, episode=episode, steps=steps))
     if not r.rollout.data:
         raise ConfigError("rollout.data is not set: pass --data GS_DIR")
-    md = table_path(r.record.path) if r.record.path else None  # checked before the rollouts
+    if r.record.path:  # both checked before the rollouts
+        from workbench.data.atomic import check_writable_file
+
+        check_writable_file(r.record.path, "recording")
+    md = table_path(r.record.path) if r.record.path else None
     name, zs, pushes, particles = load_gs_episode(r.rollout.data, r.rollout.episode)
     rollouts = {}
     for i, ck in enumerate(checkpoints):

@@ -92,6 +92,8 @@ def table_path(record: str | Path) -> Path:
     md = record.with_suffix(".md")
     if md == record:
         raise DataError(f"--record {record}: the recording would be overwritten by its table ({md}); name it .rrd")
+    if md.is_dir():
+        raise DataError(f"{md} (the table beside --record {record}) is a directory; pick another --record")
     if md.is_file():
         try:
             ours = md.read_text(errors="replace").startswith(TABLE_TITLE)

@@ -408,7 +408,7 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
                   "both": ["val/chamfer_h1", "val/carried_h1"]}[train_cfg.target]
     for epoch in range(start_epoch, train_cfg.epochs):
         model.train()
-        gen = torch.Generator().manual_seed(train_cfg.seed * 1_000_003 + epoch)
+        gen = torch.Generator().manual_seed((train_cfg.seed * 1_000_003 + epoch) % 2**63)  # any seed field value
         order = torch.randperm(len(train_items), generator=gen).tolist()
         n_batches = math.ceil(len(order) / train_cfg.batch_size)
         bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{train_cfg.epochs}", disable=not train_cfg.progress,

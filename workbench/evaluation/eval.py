@@ -380,8 +380,8 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
     workers = ev.workers if workers is None else int(workers)
     resume = ev.resume if resume is None else bool(resume)
     record_dir = (ev.record_dir or None) if record_dir is None else (str(record_dir) or None)
-    if trials < 1 or workers < 1:
-        raise ConfigError(f"need trials >= 1 and workers >= 1, got {trials} and {workers}")
+    if not 1 <= trials <= 1_000_000 or workers < 1:
+        raise ConfigError(f"need 1 <= trials <= 1000000 and workers >= 1, got {trials} and {workers}")
     ckpt_path, ckpt_id, model_cfg = _resolve_checkpoint(checkpoint, policy, recipe.sim)
     out = format_out(out_dir if out_dir is not None else ev.out, recipe, policy)
     recipe = dataclasses.replace(

@@ -144,7 +144,7 @@ class CollectConfig:
     """Random-push data collection D_RGBD."""
 
     out: str = spec("data/collect", help="output directory")
-    episodes: int = spec(4, ge=1)
+    episodes: int = spec(4, ge=1, le=1_000_000)
     steps: int = spec(5, ge=1, help="pushes per episode")
     seed: int = spec(0, ge=0, le=SEED_MAX, help="base seed; episode e uses seed (seed, e)")
     workers: int = spec(1, ge=1, le=64)
