@@ -66,7 +66,8 @@ def test_a_recording_that_cannot_be_written_is_refused_before_the_run(tmp_path):
     import os
 
     (tmp_path / "afile").write_text("keep")
-    cases = [(tmp_path, "is a directory"), (tmp_path / "afile" / "x.rrd", "is a file, not a directory")]
+    cases = [(tmp_path, "is a directory"), (tmp_path / "afile" / "x.rrd", "is a file, not a directory"),
+             (tmp_path / "caf\udce9.rrd", "not valid UTF-8")]  # a name given as non-UTF-8 bytes
     if os.path.isdir("/proc/self"):  # Linux: no file can be made in /proc, not even by root
         cases.append((Path("/proc/workbench-test.rrd"), "cannot write in /proc"))
     for path, needle in cases:

@@ -58,6 +58,9 @@ def stage(fn):
             typer.echo("interrupted: the outputs written so far are complete"
                        + (" (--resume continues)" if resumable else ""), err=True)
             raise typer.Exit(130) from None
+        except UnicodeEncodeError as e:  # e.g. a path given with bytes that are not UTF-8
+            where = e.object[max(0, e.start - 40):e.end + 10] if isinstance(e.object, str) else ""
+            fail(f"a path or text is not valid UTF-8 (near {where!r})")
         except OSError as e:  # a file system refusal the stage did not foresee: still one line
             fail(f"{e.strerror or type(e).__name__}: {e.filename}" if e.filename else f"{type(e).__name__}: {e}")
         finally:

@@ -16,6 +16,16 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)  # read once: mkstemp makes 0600 files, the final file gets the usual permissions
 
 
+def _check_utf8(path: Path, label: str) -> None:
+    """The recipe saved with every output and the Rerun sink write paths as UTF-8."""
+    from workbench.errors import DataError
+
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        raise DataError(f"{label}: the path is not valid UTF-8") from None
+
+
 def _check_folder(folder: Path, label: str) -> None:
     """The nearest existing folder of ``folder`` (itself or an ancestor) is a directory that a file
     can be made in (a probe file, removed at once); else a one-line DataError starting ``label``."""
@@ -43,6 +53,7 @@ def check_writable_dir(path: str | Path, what: str = "output directory") -> None
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise DataError(f"{what} {path} is a file, not a directory")
+    _check_utf8(path, f"{what} {path}")
     _check_folder(path, f"{what} {path}")
 
 
@@ -53,6 +64,7 @@ def check_writable_file(path: str | Path, what: str = "output file") -> None:
     path = Path(path)
     if path.is_dir():
         raise DataError(f"{what} {path} is a directory, not a file")
+    _check_utf8(path, f"{what} {path}")
     _check_folder(path.parent, f"{what} {path}")
 
 
