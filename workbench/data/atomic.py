@@ -12,14 +12,14 @@ import os
 import tempfile
 from pathlib import Path
 
+from workbench.errors import DataError
+
 _UMASK = os.umask(0)
 os.umask(_UMASK)  # read once: mkstemp makes 0600 files, the final file gets the usual permissions
 
 
 def _check_utf8(path: Path, label: str) -> None:
     """The recipe saved with every output and the Rerun sink write paths as UTF-8."""
-    from workbench.errors import DataError
-
     try:
         str(path).encode("utf-8")
     except UnicodeEncodeError:
@@ -29,8 +29,6 @@ def _check_utf8(path: Path, label: str) -> None:
 def _check_folder(folder: Path, label: str) -> None:
     """The nearest existing folder of ``folder`` (itself or an ancestor) is a directory that a file
     can be made in (a probe file, removed at once); else a one-line DataError starting ``label``."""
-    from workbench.errors import DataError
-
     base = folder
     while not base.exists() and base != base.parent:
         base = base.parent
@@ -48,8 +46,6 @@ def check_writable_dir(path: str | Path, what: str = "output directory") -> None
     """Raise a one-line :class:`DataError` unless a directory can be made at (or is) ``path`` and
     written in: checked before a long job starts, so that it does not fail at its end. Creates
     nothing that stays."""
-    from workbench.errors import DataError
-
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise DataError(f"{what} {path} is a file, not a directory")
@@ -59,13 +55,20 @@ def check_writable_dir(path: str | Path, what: str = "output directory") -> None
 
 def check_writable_file(path: str | Path, what: str = "output file") -> None:
     """As :func:`check_writable_dir` for a file at ``path``: not a directory, its folder writable."""
-    from workbench.errors import DataError
-
     path = Path(path)
     if path.is_dir():
         raise DataError(f"{what} {path} is a directory, not a file")
     _check_utf8(path, f"{what} {path}")
     _check_folder(path.parent, f"{what} {path}")
+
+
+def remove_stale_temporaries(folder: str | Path) -> None:
+    """Remove the temporary files of :func:`atomic_path` writes that a SIGKILL cut short in
+    ``folder`` (call it where no other process writes, e.g. when a run resumes)."""
+    folder = Path(folder)
+    if folder.is_dir():
+        for tmp in folder.glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager
@@ -77,9 +80,7 @@ def atomic_path(path: str | Path):
     manifest) must not share one, or one renames away the file the other is still writing."""
     path = Path(path)
     if path.is_dir():
-        from workbench.errors import DataError
-
-        raise DataError(f"cannot write {path}: it is a directory")
+            raise DataError(f"cannot write {path}: it is a directory")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)

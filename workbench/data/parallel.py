@@ -54,9 +54,25 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _init_job_worker(parent_pid: int) -> None:
+def init_worker(parent_pid: int) -> None:
+    """The start of every worker process (pools, eval's trials, the finisher's twins): Ctrl-C is the
+    parent's to handle, and the worker dies with its parent."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     die_with_parent(parent_pid)
+
+
+def stop_pool(ex: ProcessPoolExecutor, futs) -> None:
+    """After an interrupt or a failure: cancel the jobs not yet started, terminate the running
+    workers and wait for them to exit, with a second Ctrl-C ignored until it is done."""
+    with ctrl_c_ignored():
+        for f in futs:
+            f.cancel()
+        procs = list((getattr(ex, "_processes", None) or {}).values())
+        for proc in procs:
+            proc.terminate()
+        ex.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.join(timeout=5.0)
 
 
 def run_jobs(fn: Callable, jobs: Sequence[tuple], workers: int, on_done: Callable) -> None:
@@ -66,15 +82,12 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], workers: int, on_done: Callabl
             on_done(fn(*args))
         return
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn"),
-                             initializer=_init_job_worker, initargs=(os.getpid(),)) as ex:
+                             initializer=init_worker, initargs=(os.getpid(),)) as ex:
         with ctrl_c_ignored():  # the pool starts its processes as the jobs are submitted
             futs = [ex.submit(fn, *args) for args in jobs]
         try:
             for f in as_completed(futs):
                 on_done(f.result())
         except BaseException:
-            for f in futs:
-                f.cancel()
-            for proc in list((getattr(ex, "_processes", None) or {}).values()):
-                proc.terminate()
+            stop_pool(ex, futs)
             raise

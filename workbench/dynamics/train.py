@@ -47,7 +47,7 @@ import torch
 from tqdm import tqdm
 
 from workbench.config import from_dict, validate
-from workbench.data.atomic import atomic_path, check_writable_dir, write_json_atomic
+from workbench.data.atomic import atomic_path, check_writable_dir, remove_stale_temporaries, write_json_atomic
 from workbench.dynamics.config import ModelConfig, TrainConfig
 from workbench.dynamics.dataset import GSDataset, as_dirs, carried_targets, collate, samples
 from workbench.dynamics.loss import (carried_loss_per_scene, gaussian_chamfer, gaussian_chamfer_per_scene,
@@ -386,9 +386,8 @@ def train(gs_dir: str | Path | Sequence[str | Path], out_dir: str | Path, model_
             _atomic_write_json(mp, {"final": history[-1], "history": history})
     for g in opt.param_groups:
         g["lr"] = train_cfg.lr
-    for d in (out, ckpt_dir):  # temporary files of writes a SIGKILL cut short (atomic_path's names)
-        for tmp in d.glob(".*.tmp") if d.is_dir() else ():
-            tmp.unlink(missing_ok=True)
+    for d in (out, ckpt_dir):
+        remove_stale_temporaries(d)
     if on_metrics is not None:  # a resumed run's recording holds the epochs before it too
         for h in history:
             on_metrics(int(h.get("step", 0)), h)

@@ -16,13 +16,14 @@ from dataclasses import dataclass
 from workbench.config import SEED_MAX, spec
 
 OUT_FIELDS = ("task", "policy", "label", "sweep_name")
+MAX_TRIALS = 1_000_000
 
 
 @dataclass
 class EvalConfig:
     out: str = spec("results/{task}-{policy}",
                     help="result directory; {task}, {policy}, {label}, {sweep_name} are filled in")
-    trials: int = spec(20, ge=1, le=1_000_000)
+    trials: int = spec(20, ge=1, le=MAX_TRIALS)
     workers: int = spec(1, ge=1, le=64, help="trials run in parallel (spawned processes, 1 torch thread each)")
     resume: bool = spec(False, help="continue out/trials.jsonl: skip the seeds already done")
     seed_offset: int = spec(1_000_000, ge=0, le=SEED_MAX, help="trial i uses seed seed_offset + i (disjoint from training)")

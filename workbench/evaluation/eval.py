@@ -41,7 +41,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import signal
 import statistics
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -51,9 +50,9 @@ from pathlib import Path
 import numpy as np
 
 from workbench.data.atomic import check_writable_dir, write_text_atomic
-from workbench.data.parallel import die_with_parent, ctrl_c_ignored
+from workbench.data.parallel import ctrl_c_ignored, init_worker, stop_pool
 from workbench.errors import ConfigError, DataError, WorkbenchError
-from workbench.evaluation.config import OUT_FIELDS
+from workbench.evaluation.config import MAX_TRIALS, OUT_FIELDS
 from workbench.evaluation.stats import bootstrap_mean_interval, wilson_interval
 from workbench.perception.config import fit_settings
 from workbench.planning.config import MODEL_POLICIES, PLANNING_POLICIES
@@ -239,8 +238,7 @@ def _check_resumable(out: Path, recipe, records: list[dict], ckpt_id) -> None:
 
 
 def _init_worker(cpu_share: int, parent_pid: int) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops the pool
-    die_with_parent(parent_pid)
+    init_worker(parent_pid)  # the parent owns Ctrl-C and stops the pool
     import torch
 
     torch.set_num_threads(1)
@@ -380,8 +378,8 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
     workers = ev.workers if workers is None else int(workers)
     resume = ev.resume if resume is None else bool(resume)
     record_dir = (ev.record_dir or None) if record_dir is None else (str(record_dir) or None)
-    if not 1 <= trials <= 1_000_000 or workers < 1:
-        raise ConfigError(f"need 1 <= trials <= 1000000 and workers >= 1, got {trials} and {workers}")
+    if not 1 <= trials <= MAX_TRIALS or workers < 1:
+        raise ConfigError(f"need 1 <= trials <= {MAX_TRIALS} and workers >= 1, got {trials} and {workers}")
     ckpt_path, ckpt_id, model_cfg = _resolve_checkpoint(checkpoint, policy, recipe.sim)
     out = format_out(out_dir if out_dir is not None else ev.out, recipe, policy)
     recipe = dataclasses.replace(
@@ -447,22 +445,14 @@ def evaluate(recipe, checkpoint=None, policy: str = "mpc", out_dir=None, trials:
                 for f in as_completed(futs):
                     finished(f.result())
             except BaseException:
-                # stop now: pending trials are cancelled, running ones killed (redone by --resume);
-                # a second Ctrl-C must not cut this short
-                with ctrl_c_ignored():
-                    for f in futs:
-                        f.cancel()
-                    procs = list((getattr(ex, "_processes", None) or {}).values())
-                    for p in procs:
-                        p.terminate()
-                    ex.shutdown(wait=False, cancel_futures=True)
-                    if record_dir:
-                        # a killed worker cannot close its recording: drop the footer-less partial
-                        # files of the trials that did not finish (--resume redoes them)
-                        from workbench.recording.layout import partial_path
+                # stop now: pending trials are cancelled, running ones killed (redone by --resume)
+                stop_pool(ex, futs)
+                if record_dir:
+                    # a killed worker cannot close its recording: drop the footer-less partial files
+                    # of the trials that did not finish (--resume redoes them)
+                    from workbench.recording.layout import partial_path
 
-                        for p in procs:
-                            p.join(timeout=5.0)
+                    with ctrl_c_ignored():
                         for i, s in todo:
                             if s not in done:
                                 partial_path(rec_path(i, s)).unlink(missing_ok=True)

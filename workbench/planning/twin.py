@@ -15,12 +15,11 @@ This module imports no torch: a worker process starts in about a quarter of a se
 from __future__ import annotations
 
 import os
-import signal
 from multiprocessing import get_context
 
 import numpy as np
 
-from workbench.data.parallel import ctrl_c_ignored, die_with_parent
+from workbench.data.parallel import ctrl_c_ignored, init_worker
 from workbench.errors import PhysicsError
 
 
@@ -89,8 +88,7 @@ class Twin:
 def _serve(conn, parent_pid: int, sim, cameras, reach: float) -> None:
     """A worker process: one :class:`Twin`, answering ``("run", pos, quat, cands)`` until ``("close",)``
     or a closed pipe. Ctrl-C is the parent's to handle (it closes the pool)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    die_with_parent(parent_pid)
+    init_worker(parent_pid)
     twin = Twin(sim, cameras, reach)
     try:
         while True:
