@@ -62,6 +62,9 @@ def test_collect_deterministic_and_recorded(cli, tmp_path):
         f.write_bytes(f.read_bytes()[:100])  # cut short
     with pytest.raises(DataError, match=r"episode_00001: damaged frames.npz \(BadZipFile"):
         RGBDDataset(b).load("episode_00001")
+    with pytest.raises(DataError, match=r"episode_00001: damaged frames.npz \(BadZipFile"):
+        RGBDDataset(b).check("episode_00001")  # what splat checks before it starts
+    RGBDDataset(b).check("episode_00000")
     with pytest.raises(DataError, match=r"background.npz: missing or damaged"):
         RGBDDataset(b).background()
 

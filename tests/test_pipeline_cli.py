@@ -47,6 +47,19 @@ def test_splat_outputs_and_recording(pipeline):
     assert "push" in s.timelines["/world/splats"]
 
 
+def test_splat_refuses_a_damaged_source_before_it_starts(pipeline, tmp_path):
+    import shutil
+
+    src = tmp_path / "rgbd"
+    shutil.copytree(pipeline["rgbd"], src)
+    f = src / "episode_00002" / "frames.npz"
+    f.write_bytes(f.read_bytes()[:200])  # the last episode cut short
+    p = run_cli("splat", src, "--out", tmp_path / "gs", *TINY, *SPLAT_TINY, check=False)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and "episode_00002: damaged frames.npz" in lines[0], p.stderr
+    assert not (tmp_path / "gs").exists()  # no progress, no output: nothing was fitted
+
+
 def test_splat_resume_is_a_no_op(pipeline):
     p = run_cli("splat", pipeline["rgbd"], "--out", pipeline["gs"], *TINY, *SPLAT_TINY, "--resume",
                 "--set", "splat.workers=2")  # how it runs may change
@@ -71,8 +84,11 @@ def test_train_outputs(pipeline):
 def test_rollout_and_compare(pipeline):
     root = pipeline["root"]
     p = run_cli("rollout", root / "runA", "--data", pipeline["gs"], "--episode", 1, "--record", root / "roll.rrd")
-    assert "no-motion" in p.stdout
+    assert "no-motion" in p.stdout and "note:" not in p.stderr
     assert_rrd_verifies(root / "roll.rrd")
+    # more steps than the episode has pushes: it says so and rolls out the whole episode
+    q = run_cli("rollout", root / "runA", "--data", pipeline["gs"], "--episode", 1, "--steps", 50)
+    assert "note:" in q.stderr and "not rollout.steps = 50" in q.stderr and p.stdout.startswith(q.stdout)
     roll = read_rrd(root / "roll.rrd")
     assert roll.has("world/rollouts/runA", "Ellipsoids3D:centers") and not roll.has("world/rollouts/runB")
     p = run_cli("compare", root / "runA", root / "runB", "--data", pipeline["gs"], "--episode", 0,
@@ -188,6 +204,9 @@ def test_inspect_stage_recordings_and_bad_files(pipeline, tmp_path):
     assert (png / "episode001_push001_top_down.png").is_file()
     p = run_cli("inspect", root / "collect.rrd", "--png", png, "--episode", 7, "--no-verify", check=False)
     assert p.returncode == 2 and "episode 7 is outside" in p.stderr
+    (tmp_path / "afile").write_text("x")  # an unwritable --png is refused before anything is printed
+    p = run_cli("inspect", root / "collect.rrd", "--png", tmp_path / "afile", "--no-verify", check=False)
+    assert p.returncode == 2 and "is a file, not a directory" in p.stderr and p.stdout == "", p.stdout
     for bad, why in ((tmp_path / "missing.rrd", "not found"), (tmp_path / "junk.rrd", "not a readable Rerun")):
         if bad.name == "junk.rrd":
             bad.write_bytes(b"not a recording at all" * 10)

@@ -167,6 +167,9 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
         check_writable_file(r.record.path, "recording")
     md = table_path(r.record.path) if r.record.path else None
     name, zs, pushes, particles = load_gs_episode(r.rollout.data, r.rollout.episode)
+    if r.rollout.steps > len(pushes):
+        typer.echo(f"note: {name} has {len(pushes)} push(es); rolling out {len(pushes)}, not "
+                   f"rollout.steps = {r.rollout.steps}", err=True)
     rollouts = {}
     for i, ck in enumerate(checkpoints):
         model, meta = load_checkpoint(ck)
@@ -331,6 +334,10 @@ def inspect_cmd(
     from workbench.errors import DataError
     from workbench.recording import inspect as ins
 
+    if png is not None:  # refused before anything is printed
+        from workbench.data.atomic import check_writable_dir
+
+        check_writable_dir(png, "PNG directory")
     rec = ins.read(recording)
     if recipe:
         text = rec.recipe()

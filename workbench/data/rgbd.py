@@ -68,6 +68,9 @@ class RGBDEpisode:
         return len(self.pushes)
 
 
+EPISODE_KEYS = ("rgb", "depth", "mask", "particle_pos", "particle_quat", "pushes")  # the arrays of frames.npz
+
+
 def _npz_problem(e: Exception) -> str:
     """What np.load's exception says, in one line (a file that is no archive at all makes numpy
     talk about pickles, which this loader never allows)."""
@@ -107,12 +110,29 @@ class RGBDDataset:
     def episode_meta(self, name: str) -> dict:
         return read_json(self.root / name / "episode.json")
 
+    def check(self, name: str) -> None:
+        """Raise the one-line :class:`DataError` that :meth:`load` would for a missing or cut-short
+        episode, reading only its episode.json and the archive's index (cheap: a job checks every
+        episode before it starts, so that it does not fail in the middle)."""
+        import zipfile
+
+        d = self.root / name
+        self.episode_meta(name)
+        try:
+            with zipfile.ZipFile(d / "frames.npz") as z:
+                names = set(z.namelist())
+        except Exception as e:  # noqa: BLE001  (missing, cut short, not a zip)
+            raise DataError(f"{d}: damaged frames.npz ({_npz_problem(e)})") from None
+        missing = [k for k in EPISODE_KEYS if f"{k}.npy" not in names]
+        if missing:
+            raise DataError(f"{d}: damaged frames.npz (no {', '.join(missing)})")
+
     def load(self, name: str) -> RGBDEpisode:
         d = self.root / name
         meta = read_json(d / "episode.json")
         try:
             with np.load(d / "frames.npz") as z:
-                arrays = {k: z[k] for k in ("rgb", "depth", "mask", "particle_pos", "particle_quat", "pushes")}
+                arrays = {k: z[k] for k in EPISODE_KEYS}
         except Exception as e:  # noqa: BLE001  (missing, cut short (BadZipFile), a key missing, ...)
             raise DataError(f"{d}: damaged frames.npz ({_npz_problem(e)})") from None
         return RGBDEpisode(int(meta["episode"]), meta, **arrays)

@@ -122,6 +122,9 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
         if old is not None and old != sig:
             what = "source data" if old.get("source") != sig["source"] else "[splat] recipe"
             raise DataError(f"{out} was fitted from other {what}; cannot --resume it with this one")
+    for n in ds.episodes:  # a damaged source episode is refused before anything is written
+        if n not in _complete(out):
+            ds.check(n)
     out.mkdir(parents=True, exist_ok=True)
     for d in out.glob(".episode_*.partial-*"):
         shutil.rmtree(d, ignore_errors=True)
