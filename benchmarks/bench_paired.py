@@ -3,6 +3,7 @@ is more than chance.
 
     python benchmarks/bench_paired.py results/main/mpc-split results/partial/mpc-policyseed1-split
     python benchmarks/bench_paired.py A B --seeds 1000000-1000032
+    python benchmarks/bench_paired.py A_run_with_30_pushes B --budget 20
 
 On the seeds both result directories ran (or the ``--seeds`` given), prints each row's successes,
 the 2 x 2 table (both / only A / only B / neither), the exact McNemar p-value of the discordant
@@ -55,10 +56,27 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def compare(a: dict[int, dict], b: dict[int, dict], seeds: list[int]) -> dict:
-    """The paired comparison of rows ``a`` and ``b`` (seed -> trial) on ``seeds`` (at least one)."""
+def at_budget(trial: dict, budget: int | None) -> dict:
+    """``trial`` as a run with at most ``budget`` pushes would have ended (None: as it ended). An
+    episode stops at success, so its first ``budget`` pushes are those of the shorter run: a trial
+    that went on past ``budget`` failed there, with the state error and fraction in target its
+    per-push log holds after push ``budget``."""
+    if budget is None or int(trial["steps"]) <= budget:
+        return trial
+    entry = next((e for e in trial.get("log", []) if int(e["step"]) == budget - 1), None)  # steps count from 0
+    if entry is None:
+        raise SystemExit(f"seed {trial['seed']}: no per-push log entry for push {budget}")
+    return dict(trial, success=False, steps=budget, state_error=entry["state_error"],
+                fraction_in_target=entry["fraction_in_target"])
+
+
+def compare(a: dict[int, dict], b: dict[int, dict], seeds: list[int], budget: int | None = None) -> dict:
+    """The paired comparison of rows ``a`` and ``b`` (seed -> trial) on ``seeds`` (at least one),
+    each trial read at ``budget`` pushes (:func:`at_budget`; None = as it ran)."""
     if not seeds:
         raise ValueError("no seeds to compare")
+    a = {s: at_budget(a[s], budget) for s in seeds}
+    b = {s: at_budget(b[s], budget) for s in seeds}
     sa = np.array([bool(a[s]["success"]) for s in seeds])
     sb = np.array([bool(b[s]["success"]) for s in seeds])
     ea = np.array([a[s]["state_error"] for s in seeds], dtype=np.float64)
@@ -88,6 +106,8 @@ def main() -> None:
     ap.add_argument("a", type=Path, help="result directory A (`workbench eval --out`)")
     ap.add_argument("b", type=Path, help="result directory B")
     ap.add_argument("--seeds", default="", help="only these seeds, e.g. 1000000-1000032,1000050 (default: all shared)")
+    ap.add_argument("--budget", type=int, default=None, help="read both rows at this many pushes (a row run "
+                    "with 30 pushes as a 20-push draw; default: as they ran)")
     ap.add_argument("--json", action="store_true", help="print the comparison as one JSON object")
     args = ap.parse_args()
     a, b = read_row(args.a), read_row(args.b)
@@ -100,12 +120,13 @@ def main() -> None:
         shared = wanted
     if not shared:
         raise SystemExit(f"{args.a} and {args.b} share no seeds")
-    r = compare(a, b, shared)
+    r = compare(a, b, shared, args.budget)
     if args.json:
         print(json.dumps(r))
         return
     n = r["n"]
-    print(f"{n} seeds shared ({shared[0]}..{shared[-1]})")
+    within = f", read at {args.budget} pushes" if args.budget is not None else ""
+    print(f"{n} seeds shared ({shared[0]}..{shared[-1]}){within}")
     print(f"  A {args.a}: {r['a']}/{n} solved, state error {1000 * r['state_error_a']:.1f} mm")
     print(f"  B {args.b}: {r['b']}/{n} solved, state error {1000 * r['state_error_b']:.1f} mm")
     print(f"  both {r['both']}, only A {len(r['only_a'])}, only B {len(r['only_b'])}, neither {r['neither']}"

@@ -101,6 +101,16 @@ def test_bench_paired_counts_the_seeds_each_row_solved_alone(tmp_path, monkeypat
     monkeypatch.setattr(sys, "argv", ["bench_paired.py", str(tmp_path / "a"), str(tmp_path / "b")])
     m.main()
     assert "only A 2, only B 1" in capsys.readouterr().out
+    # read at a budget: a trial solved after it failed there, with the state its log holds at that push
+    late = {"seed": 7, "success": True, "steps": 25, "state_error": 0.01, "fraction_in_target": 1.0,
+            "log": [{"step": k, "state_error": 0.021 + 0.001 * k, "fraction_in_target": 0.9} for k in range(25)]}
+    early = {"seed": 7, "success": True, "steps": 12, "state_error": 0.011, "fraction_in_target": 1.0, "log": []}
+    r = m.compare({7: late}, {7: early}, [7], budget=20)
+    assert (r["a"], r["b"], r["only_b"]) == (0, 1, [7])
+    assert r["state_error_a"] == pytest.approx(0.04) and r["state_error_b"] == pytest.approx(0.011)
+    assert m.compare({7: late}, {7: early}, [7])["a"] == 1  # as it ran
+    with pytest.raises(SystemExit, match="no per-push log entry for push 20"):
+        m.compare({7: dict(late, log=[])}, {7: early}, [7], budget=20)
 
 
 def test_bench_pooled_counts_within_the_budget_and_resamples_seeds(tmp_path, monkeypatch, capsys):
