@@ -117,7 +117,7 @@ def main() -> None:
         missing = [s for s in wanted if s not in a or s not in b]
         if missing:
             raise SystemExit(f"seeds not run by both rows: {missing[:10]}{' ...' if len(missing) > 10 else ''}")
-        shared = wanted
+        shared = sorted(set(wanted))
     if not shared:
         raise SystemExit(f"{args.a} and {args.b} share no seeds")
     r = compare(a, b, shared, args.budget)
