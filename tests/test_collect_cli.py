@@ -65,6 +65,9 @@ def test_collect_deterministic_and_recorded(cli, tmp_path):
     with pytest.raises(DataError, match=r"episode_00001: damaged frames.npz \(BadZipFile"):
         RGBDDataset(b).check("episode_00001")  # what splat checks before it starts
     RGBDDataset(b).check("episode_00000")
+    np.savez(b / "episode_00000" / "frames.npz", rgb=np.zeros(1))  # an archive without its other arrays
+    with pytest.raises(DataError, match=r"episode_00000: damaged frames.npz \(no depth, mask, particle_pos"):
+        RGBDDataset(b).check("episode_00000")
     with pytest.raises(DataError, match=r"background.npz: missing or damaged"):
         RGBDDataset(b).background()
 
