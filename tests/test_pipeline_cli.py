@@ -203,7 +203,7 @@ def test_inspect_stage_recordings_and_bad_files(pipeline, tmp_path):
     assert a.shape == b.shape and np.abs(a.astype(int) - b).mean() > 0.5  # two different scenes
     assert (png / "episode001_push001_top_down.png").is_file()
     p = run_cli("inspect", root / "collect.rrd", "--png", png, "--episode", 7, "--no-verify", check=False)
-    assert p.returncode == 2 and "episode 7 is outside" in p.stderr
+    assert p.returncode == 2 and "episode 7 is outside" in p.stderr and p.stdout == ""
     (tmp_path / "afile").write_text("x")  # an unwritable --png is refused before anything is printed
     p = run_cli("inspect", root / "collect.rrd", "--png", tmp_path / "afile", "--no-verify", check=False)
     assert p.returncode == 2 and "is a file, not a directory" in p.stderr and p.stdout == "", p.stdout

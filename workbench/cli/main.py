@@ -150,7 +150,7 @@ def compare(
 
 
 def _compare(checkpoints, data, episode, steps, record, recipe, sets):
-    from workbench.data.atomic import write_text_atomic
+    from workbench.data.atomic import check_writable_file, write_text_atomic
     from workbench.dynamics.rollout import error_table, load_gs_episode, record_rollouts, rollout_episode, table_path
     from workbench.dynamics.train import load_checkpoint
     from workbench.recording.layout import Recorder
@@ -162,8 +162,6 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
     if not r.rollout.data:
         raise ConfigError("rollout.data is not set: pass --data GS_DIR")
     if r.record.path:  # both checked before the rollouts
-        from workbench.data.atomic import check_writable_file
-
         check_writable_file(r.record.path, "recording")
     md = table_path(r.record.path) if r.record.path else None
     name, zs, pushes, particles = load_gs_episode(r.rollout.data, r.rollout.episode)
@@ -334,10 +332,6 @@ def inspect_cmd(
     from workbench.errors import DataError
     from workbench.recording import inspect as ins
 
-    if png is not None:  # refused before anything is printed
-        from workbench.data.atomic import check_writable_dir
-
-        check_writable_dir(png, "PNG directory")
     rec = ins.read(recording)
     if recipe:
         text = rec.recipe()
@@ -345,9 +339,10 @@ def inspect_cmd(
             raise DataError(f"{recording}: holds no recipe (recorded before the workbench logged them)")
         typer.echo(text, nl=False)
         return
-    typer.echo(ins.describe(rec))
-    if png is not None:
-        files = ins.export_pngs(rec, png, push, episode)
+    text = ins.describe(rec)
+    files = ins.export_pngs(rec, png, push, episode) if png is not None else None  # fails before anything is printed
+    typer.echo(text)
+    if files is not None:
         typer.echo(f"\nwrote {len(files)} PNG file(s) to {png}")
     if check:
         ok, line = ins.verify(recording)

@@ -80,7 +80,7 @@ def atomic_path(path: str | Path):
     manifest) must not share one, or one renames away the file the other is still writing."""
     path = Path(path)
     if path.is_dir():
-            raise DataError(f"cannot write {path}: it is a directory")
+        raise DataError(f"cannot write {path}: it is a directory")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)

@@ -88,6 +88,12 @@ def splat_episode(recipe_toml: str, src: str, name: str, threads: int | None = N
     return meta
 
 
+def _remove_partials(out: Path) -> None:
+    """Remove the hidden directories of episodes whose fit did not finish (a crash or an interrupt)."""
+    for d in out.glob(".episode_*.partial-*"):
+        shutil.rmtree(d, ignore_errors=True)
+
+
 def _complete(out: Path) -> set[str]:
     return {d.name for d in out.glob("episode_*") if (d / "episode.json").is_file()}
 
@@ -122,18 +128,16 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
         if old is not None and old != sig:
             what = "source data" if old.get("source") != sig["source"] else "[splat] recipe"
             raise DataError(f"{out} was fitted from other {what}; cannot --resume it with this one")
-    for n in ds.episodes:  # a damaged source episode is refused before anything is written
-        if n not in _complete(out):
-            ds.check(n)
+    fitted = _complete(out)
+    todo = [n for n in ds.episodes if n not in fitted]
+    for n in todo:  # a damaged source episode is refused before anything is written
+        ds.check(n)
     out.mkdir(parents=True, exist_ok=True)
-    for d in out.glob(".episode_*.partial-*"):
-        shutil.rmtree(d, ignore_errors=True)
+    _remove_partials(out)
     shutil.copyfile(src / "cameras.json", out / "cameras.json")
     save_resolved(recipe, out)
-    done = _complete(out)
-    todo = [n for n in ds.episodes if n not in done]
     frames_total = sum(ds.episode_meta(n)["steps"] + 1 for n in ds.episodes)
-    frames_done = sum(ds.episode_meta(n)["steps"] + 1 for n in ds.episodes if n in done)
+    frames_done = sum(ds.episode_meta(n)["steps"] + 1 for n in ds.episodes if n in fitted)
     text = recipe_to_toml(recipe)
     metas = []
     bar = tqdm(total=frames_total, initial=frames_done, desc="splat", unit="frame", disable=not progress)
@@ -148,8 +152,7 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
     try:
         run_jobs(splat_episode, [(text, str(src), n, threads) for n in todo], cfg.workers, done)
     except BaseException:  # interrupted or failed: the workers are stopped, their unfinished episodes go
-        for d in out.glob(".episode_*.partial-*"):
-            shutil.rmtree(d, ignore_errors=True)
+        _remove_partials(out)
         raise
     finally:
         bar.close()
