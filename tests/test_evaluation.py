@@ -127,8 +127,8 @@ def test_read_trials_repairs_and_rejects(tmp_path):
     with pytest.raises(DataError, match="line 2"):
         read_trials(p)
     p.write_text(f"{b[:5]}\n{a}\n")  # corruption in the middle is not an interrupted write
-    with pytest.raises(DataError, match="line 1"):
-        read_trials(p)
+    with pytest.raises(DataError, match="line 1 is not JSON \\(mend or delete that line\\)"):
+        read_trials(p)  # the message fits report as well as eval --resume
 
 
 # ---------------------------------------------------------------------------- workbench eval

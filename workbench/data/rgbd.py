@@ -80,6 +80,11 @@ def _npz_problem(e: Exception) -> str:
     return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 
 
+def _damaged(d: Path, problem: str) -> DataError:
+    """The one error of a frames.npz that cannot be read whole (check and load say the same)."""
+    return DataError(f"{d}: damaged frames.npz ({problem})")
+
+
 class RGBDDataset:
     """Read access to a collected D_RGBD directory."""
 
@@ -122,10 +127,10 @@ class RGBDDataset:
             with zipfile.ZipFile(d / "frames.npz") as z:
                 names = set(z.namelist())
         except Exception as e:  # noqa: BLE001  (missing, cut short, not a zip)
-            raise DataError(f"{d}: damaged frames.npz ({_npz_problem(e)})") from None
+            raise _damaged(d, _npz_problem(e)) from None
         missing = [k for k in EPISODE_KEYS if f"{k}.npy" not in names]
         if missing:
-            raise DataError(f"{d}: damaged frames.npz (no {', '.join(missing)})")
+            raise _damaged(d, f"no {', '.join(missing)}")
 
     def load(self, name: str) -> RGBDEpisode:
         d = self.root / name
@@ -134,7 +139,7 @@ class RGBDDataset:
             with np.load(d / "frames.npz") as z:
                 arrays = {k: z[k] for k in EPISODE_KEYS}
         except Exception as e:  # noqa: BLE001  (missing, cut short (BadZipFile), a key missing, ...)
-            raise DataError(f"{d}: damaged frames.npz ({_npz_problem(e)})") from None
+            raise _damaged(d, _npz_problem(e)) from None
         return RGBDEpisode(int(meta["episode"]), meta, **arrays)
 
 

@@ -126,7 +126,7 @@ def read_trials(path: Path) -> tuple[list[dict], bool]:
             if j == len(lines) - 1 and not tail:  # the write cut short, though its newline got out
                 dropped = True
                 continue
-            raise DataError(f"{path}: line {j + 1} is not JSON; remove it to resume") from None
+            raise DataError(f"{path}: line {j + 1} is not JSON (mend or delete that line)") from None
         if not isinstance(rec, dict) or not isinstance(rec.get("seed"), int):
             raise DataError(f"{path}: line {j + 1} is not a trial record (no integer 'seed')")
         if rec["seed"] in seeds:
