@@ -297,7 +297,19 @@ def test_baseline_episode(pipeline, policy):
     run_cli("episode", "--task", "collect", "--seed", 1, "--policy", policy, *TINY, *SPLAT_TINY, *PLAN_TINY,
                 "--record", root / f"{policy}.rrd")
     s = json.loads((root / f"{policy}.json").read_text())
-    assert s["policy"] == policy and s["checkpoint"] is None
+    assert s["policy"] == policy and s["checkpoint"] is None  # a baseline needs no model
+    assert s["task"] == "collect" and s["seed"] == 1 and isinstance(s["success"], bool)
+    assert 1 <= s["steps"] == len(s["log"]) == len(s["plan_s"]) == len(s["sim_s"])
+    assert 0.0 <= s["fraction_in_target"] <= 1.0 and s["state_error"] > 0.0
+    assert s["fraction_in_target"] == s["log"][-1]["fraction_in_target"]  # the final metrics are the last push's
+    # the recording shows what a baseline did: the scene it saw and fitted, and each push it made
+    rrd = root / f"{policy}.rrd"
+    assert_rrd_verifies(rrd)
+    r = read_rrd(rrd)
+    for entity, comp in [("world/cameras/cam0/rgb", "EncodedImage"), ("world/splats", "Ellipsoids3D"),
+                         ("world/target/regions", "LineStrips3D"), ("world/push", "Arrows3D"),
+                         ("metrics/episode/fraction_in_target", "Scalars"), ("summary", "TextDocument")]:
+        assert r.has(entity, comp), (entity, r.entities())
 
 
 def test_interrupted_episode_keeps_a_partial_summary_and_a_valid_recording(tmp_path):
