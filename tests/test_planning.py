@@ -812,6 +812,10 @@ def test_finish_stray_hole_only_on_targets_with_a_hole():
     assert (full.for_target(True).finish_lift, full.for_target(True).finish_iterations) == (0.0, 0)
     assert full.for_target(False) == full and full.for_target(True).finish_stray == 3
     assert dataclasses.replace(full.for_target(True), finish_lift=0.025, finish_iterations=20) == full
+    copies = PlanConfig(finish_samples_hole=3)  # more copies of the estimate per candidate on a ring only
+    assert copies.for_target(True).finish_samples == 3 and copies.for_target(False) == copies
+    assert dataclasses.replace(copies.for_target(True), finish_samples=1) == copies
+    assert PlanConfig(finish_stray=0, finish_samples_hole=3).for_target(True).finish_samples == 1
 
 
 def test_hole_max_push_length_limits_the_planned_pushes_on_a_ring_only(toy_problem):
@@ -1087,6 +1091,8 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("redistribute") != sig("redistribute", "plan.finish_stray_hole=8")
     assert sig("split") == sig("split", "plan.finish_full_twin_hole=true")  # nor the full twin on a ring
     assert sig("redistribute") != sig("redistribute", "plan.finish_full_twin_hole=true")
+    assert sig("split") == sig("split", "plan.finish_samples_hole=3")  # nor more copies on a ring
+    assert sig("redistribute") != sig("redistribute", "plan.finish_samples_hole=3")
     assert sig("redistribute", "task.pattern=line") == sig("redistribute", "task.pattern=line",
                                                               "plan.finish_stray_hole=8")  # a rectangle has none
     assert sig("redistribute", "task.pattern=corner") != sig("redistribute", "task.pattern=corner",

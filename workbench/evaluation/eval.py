@@ -159,6 +159,7 @@ def _signature(recipe) -> dict:
     if not target_may_have_hole(recipe.task):  # no target of this task has a hole: finish_stray_hole never acts
         d["plan"].pop("finish_stray_hole", None)
         d["plan"].pop("finish_full_twin_hole", None)
+        d["plan"].pop("finish_samples_hole", None)
         d["plan"].pop("hole_max_push_length", None)
     if not d["plan"].get("hole_max_push_length"):  # without the ring's push cap its gate means nothing
         d["plan"].pop("hole_cap_stray", None)

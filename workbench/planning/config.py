@@ -265,6 +265,11 @@ class PlanConfig:
                     "finish_stray_hole = 8, two draws of the 29 rings of redistribute seeds 0-99: 8/29 and 4/29 "
                     "against the default's 5/29 and 5/29 (rows 77 and 72 of 100 against 74 and 73), at 1.5-2x "
                     "the ring's replanning time, so it is off")
+    finish_samples_hole: int = spec(
+        0, ge=0, le=16, help="> 0: on a target whose fitted support has a hole (the ring), the finisher "
+                             "simulates every candidate on this many copies of the estimate instead of "
+                             "finish_samples (see there); every other target keeps finish_samples. "
+                             "0 = finish_samples everywhere")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
@@ -353,7 +358,8 @@ class PlanConfig:
     def for_target(self, has_hole: bool) -> "PlanConfig":
         """This section as the finisher runs it on a fitted target with (``has_hole``) or without a
         hole: on a target with one, ``finish_stray_hole`` (> 0) replaces ``finish_stray`` and
-        ``finish_full_twin_hole`` sets the full twin (the finisher off stays off)."""
+        ``finish_full_twin_hole`` sets the full twin and ``finish_samples_hole`` (> 0) replaces
+        ``finish_samples`` (the finisher off stays off)."""
         if not (self.finish_stray and has_hole):
             return self
         out = self
@@ -361,6 +367,8 @@ class PlanConfig:
             out = dataclasses.replace(out, finish_stray=self.finish_stray_hole)
         if self.finish_full_twin_hole:
             out = dataclasses.replace(out, finish_lift=0.0, finish_iterations=0)
+        if self.finish_samples_hole:
+            out = dataclasses.replace(out, finish_samples=self.finish_samples_hole)
         return out
 
     def max_push_length_for(self, has_hole: bool, sim_max: float, stray: int | None = None) -> float:
