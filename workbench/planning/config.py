@@ -268,7 +268,10 @@ class PlanConfig:
     finish_samples_hole: int = spec(
         0, ge=0, le=16, help="> 0: on a target whose fitted support has a hole (the ring), the finisher "
                              "simulates every candidate on this many copies of the estimate instead of "
-                             "finish_samples (see there); every other target keeps finish_samples. "
+                             "finish_samples (see there); every other target keeps finish_samples. With "
+                             "finish_stray_hole = 8, four draws of the 29 rings of redistribute seeds 0-99: "
+                             "10, 4, 3, 9 of 29 (26/116) against the default's 20/116 and the full twin's 27/116 "
+                             "on the same draws, at ~3x the simulation where it engages, so it is off. "
                              "0 = finish_samples everywhere")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
@@ -281,8 +284,8 @@ class PlanConfig:
                                  "(the leak field's 5 mm is coarse for a cube that misses by a few mm)")
     finish_samples: int = spec(1, ge=1, le=16, help="finisher: every candidate is simulated on this many copies of "
                                "the estimated objects (random yaws; from the second on, positions moved by "
-                               "finish_jitter) and scored by the mean outcome (1 in every measured row; more copies "
-                               "cost that many times the simulation and were not measured in closed loop)")
+                               "finish_jitter) and scored by the mean outcome; that many times the simulation. 3 on the "
+                               "ring only: see finish_samples_hole")
     finish_jitter: float = spec(0.0015, ge=0.0, help="finisher: std (m, per axis in the plane) of the copies' "
                                 "position noise (the estimate is off by a median ~1.5 mm)")
     finish_reach: float = spec(0.025, ge=0.0, help="finisher: objects farther than this (m) from the blade's swept "
