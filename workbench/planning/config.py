@@ -269,9 +269,10 @@ class PlanConfig:
         0, ge=0, le=16, help="> 0: on a target whose fitted support has a hole (the ring), the finisher "
                              "simulates every candidate on this many copies of the estimate instead of "
                              "finish_samples (see there); every other target keeps finish_samples. With "
-                             "finish_stray_hole = 8, four draws of the 29 rings of redistribute seeds 0-99: "
-                             "10, 4, 3, 9 of 29 (26/116) against the default's 20/116 and the full twin's 27/116 "
-                             "on the same draws, at ~3x the simulation where it engages, so it is off. "
+                             "finish_stray_hole = 8, six draws of the 29 rings of redistribute seeds 0-99: "
+                             "39/174 against the default's 25/174 (McNemar p = 0.049) and the full twin's 34/174 "
+                             "on the same draws, ~73/100 on redistribute, at ~3x the simulation where it engages, "
+                             "so it is off. "
                              "0 = finish_samples everywhere")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
