@@ -272,8 +272,7 @@ class PlanConfig:
                              "finish_stray_hole = 8, six draws of the 29 rings of redistribute seeds 0-99: "
                              "39/174 against the default's 25/174 (McNemar p = 0.049) and the full twin's 34/174 "
                              "on the same draws, ~73/100 on redistribute, at ~3x the simulation where it engages, "
-                             "so it is off. "
-                             "0 = finish_samples everywhere")
+                             "so it is off. 0 = finish_samples everywhere")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
@@ -285,8 +284,8 @@ class PlanConfig:
                                  "(the leak field's 5 mm is coarse for a cube that misses by a few mm)")
     finish_samples: int = spec(1, ge=1, le=16, help="finisher: every candidate is simulated on this many copies of "
                                "the estimated objects (random yaws; from the second on, positions moved by "
-                               "finish_jitter) and scored by the mean outcome; that many times the simulation. 3 on the "
-                               "ring only: see finish_samples_hole")
+                               "finish_jitter) and scored by the mean outcome; that many times the simulation. More "
+                               "copies on the ring only are measured under finish_samples_hole")
     finish_jitter: float = spec(0.0015, ge=0.0, help="finisher: std (m, per axis in the plane) of the copies' "
                                 "position noise (the estimate is off by a median ~1.5 mm)")
     finish_reach: float = spec(0.025, ge=0.0, help="finisher: objects farther than this (m) from the blade's swept "
@@ -366,14 +365,14 @@ class PlanConfig:
         ``finish_samples`` (the finisher off stays off)."""
         if not (self.finish_stray and has_hole):
             return self
-        out = self
+        changes: dict = {}
         if self.finish_stray_hole:
-            out = dataclasses.replace(out, finish_stray=self.finish_stray_hole)
+            changes["finish_stray"] = self.finish_stray_hole
         if self.finish_full_twin_hole:
-            out = dataclasses.replace(out, finish_lift=0.0, finish_iterations=0)
+            changes.update(finish_lift=0.0, finish_iterations=0)
         if self.finish_samples_hole:
-            out = dataclasses.replace(out, finish_samples=self.finish_samples_hole)
-        return out
+            changes["finish_samples"] = self.finish_samples_hole
+        return dataclasses.replace(self, **changes) if changes else self
 
     def max_push_length_for(self, has_hole: bool, sim_max: float, stray: int | None = None) -> float:
         """The planner's push-length limit on a fitted target with (``has_hole``) or without a hole, at a
