@@ -448,6 +448,38 @@ def test_bad_inputs(pipeline, tmp_path):
     assert old.read_bytes() == b"an earlier recording" and sorted(x.name for x in tmp_path.iterdir()) == ["ep.rrd"]
 
 
+def test_episode_interrupted_during_start_up_writes_a_start_up_summary(tmp_path, monkeypatch):
+    """Ctrl-C while the first observations are fitted, before any push: exit 130, a summary that says
+    so (no pushes, no metrics: ``None``, ``"interrupted_in": "start-up"``), and no recording."""
+    from typer.testing import CliRunner
+
+    import workbench.perception.fitting as F
+    from workbench.cli.main import app
+
+    calls = []
+
+    def fit_then_interrupt(*args, **kwargs):  # the target's fit runs, the first observation's is cut
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    real = F.fit_frame
+    monkeypatch.setattr(F, "fit_frame", fit_then_interrupt)
+    rec, out = tmp_path / "ep.rrd", tmp_path / "ep.json"
+    res = CliRunner().invoke(app, ["episode", "--task", "split", "--seed", "2", "--policy", "random", *TINY,
+                                   *SPLAT_TINY, "--record", str(rec), "--summary", str(out)])
+    assert res.exit_code == 130, res.output
+    assert "interrupted during start-up" in res.output and "Traceback" not in res.output
+    s = json.loads(out.read_text())
+    assert s["interrupted"] is True and s["interrupted_in"] == "start-up" and s["steps"] == 0 and s["log"] == []
+    assert s["task"] == "split" and s["seed"] == 2 and s["success"] is False and s["fraction_in_target"] is None
+    assert len(s["regions"]) == 2 and len(s["splat_s"]) == 0  # the task was made; no fit completed
+    assert (tmp_path / "ep.config.toml").is_file()
+    assert "no recording" in res.output  # nothing had reached a timeline: the recording is dropped, as
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.config.toml", "ep.json"]  # is its partial file
+
+
 def test_interrupted_splat_leaves_no_partial_episode(pipeline, tmp_path, monkeypatch):
     """Ctrl-C while episodes are being fitted: the finished episode stays, the unfinished one's hidden
     partial directory is removed (not left for --resume to find), and the interrupt propagates."""

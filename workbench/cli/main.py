@@ -227,8 +227,9 @@ def episode(
     write_json_atomic(sum_path, s)
     save_resolved(r, sum_path.parent, name=sum_path.stem + ".config.toml")
     if s.get("interrupted"):
-        typer.echo(f"interrupted after {s['steps']} push(es): partial summary {sum_path} "
-                   f"(\"interrupted\": true), recording {rec_path}", err=True)
+        when = "during start-up" if s.get("interrupted_in") == "start-up" else f"after {s['steps']} push(es)"
+        kept = f", recording {rec_path}" if Path(rec_path).is_file() else " (no recording: no push had begun)"
+        typer.echo(f"interrupted {when}: partial summary {sum_path} (\"interrupted\": true){kept}", err=True)
         raise typer.Exit(130)
     plan_s = s["plan_s"]
     echo_kv(f"episode {s['task']} seed {s['seed']}: {'SUCCESS' if s['success'] else 'not solved'}", {

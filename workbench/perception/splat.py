@@ -136,8 +136,9 @@ def splat(src: str | Path, recipe, recorder=None, progress: bool = True) -> dict
     _remove_partials(out)
     shutil.copyfile(src / "cameras.json", out / "cameras.json")
     save_resolved(recipe, out)
-    frames_total = sum(ds.episode_meta(n)["steps"] + 1 for n in ds.episodes)
-    frames_done = sum(ds.episode_meta(n)["steps"] + 1 for n in ds.episodes if n in fitted)
+    frames = {n: ds.episode_meta(n)["steps"] + 1 for n in ds.episodes}  # each episode.json read once here
+    frames_total = sum(frames.values())
+    frames_done = sum(frames[n] for n in ds.episodes if n in fitted)
     text = recipe_to_toml(recipe)
     metas = []
     bar = tqdm(total=frames_total, initial=frames_done, desc="splat", unit="frame", disable=not progress)
