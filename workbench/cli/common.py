@@ -14,7 +14,7 @@ from workbench.recipe import RECIPES_DIR, load_recipe
 
 RecipeOpt = typer.Option(None, "--recipe", "-r", help="recipe TOML (defaults: the command's recipe in recipes/)")
 SetOpt = typer.Option(None, "--set", "-s", help="override any recipe field: section.field=value (repeatable)")
-RecordOpt = typer.Option(None, "--record", help="write a Rerun recording (.rrd) of this stage here")
+RecordOpt = typer.Option(None, "--record", help="record.path: write a Rerun recording (.rrd) of this stage here")
 PolicySeedOpt = typer.Option(None, "--policy-seed", help="episode.policy_seed (0 = the committed rows' draw of the "
                              "policy's samples; another value re-draws them for the same tasks)")
 
