@@ -190,7 +190,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
 
     Ctrl-C / SIGTERM (a ``KeyboardInterrupt``) ends the episode after the pushes done so far: the
     scene and the recording are closed normally and :class:`EpisodeInterrupted` is raised with their
-    summary (``"interrupted": true``).
+    summary (``"interrupted": true``); during start-up (the scene, the task, the first fits) with a
+    summary of no pushes (``"interrupted_in": "start-up"``, the metrics ``None``).
     """
     from workbench.dynamics.analytic import SweepDynamics
     from workbench.dynamics.train import load_checkpoint
