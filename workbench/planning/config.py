@@ -271,8 +271,10 @@ class PlanConfig:
                              "finish_samples (see there); every other target keeps finish_samples. With "
                              "finish_stray_hole = 8, six draws of the 29 rings of redistribute seeds 0-99: "
                              "39/174 against the default's 25/174 (McNemar p = 0.049) and the full twin's 34/174 "
-                             "on the same draws, ~73/100 on redistribute, at ~3x the simulation where it engages, "
-                             "so it is off. 0 = finish_samples everywhere")
+                             "on the same draws; two more draws as a replication 14/58 against 7/58, so 53/232 "
+                             "against 32/232 over eight (p = 0.006), ~73/100 on redistribute, at ~3x the "
+                             "simulation where it engages; off until the main rows are remade with it. "
+                             "0 = finish_samples everywhere")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
