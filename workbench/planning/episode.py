@@ -225,13 +225,11 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     steps_log = []
     # the planner's own transitions (episode.transitions_dir): Z_t, u_t and the true particle states
     frames, pushes_done, part_pos, part_quat = [], [], [], []
-    # Ctrl-C / SIGTERM during start-up (the scene, the task, the first fits): a summary that says so
-    started = {"loop": False, "regions": None}
-    try:
-        with contextlib.ExitStack() as stack:
+    with contextlib.ExitStack() as stack:
+        task = None
+        try:  # Ctrl-C / SIGTERM during start-up (the scene, the task, the first fits): a summary that says so
             scene = stack.enter_context(Scene(sim, recipe.cameras))
             task = make_task(scene, tcfg, tcfg.seed)
-            started["regions"] = [r.name for r in task.regions]
             cams = scene.cameras
             bg = scene.render_background()
             background = (bg.rgb, bg.depth)
@@ -280,199 +278,196 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             frames.append(z)
             part_pos.append(pos)
             part_quat.append(quat)
-            started["loop"] = True  # from here on an interrupt ends the loop and is summarised below
-            interrupted = False  # Ctrl-C / SIGTERM: stop after the pushes done so far, summarise them
-            try:
-                for step in range(ecfg.max_pushes + 1):
-                    cost_now = cost_of(z)
-                    if rec:
-                        rec.set_time(push=step)
-                        rec.log_observation(obs, cams, frame_index=step)
-                        rec.log_splats(z)
-                        rec.log_particles(pos, quat, sim.particle_size)
-                        rec.log_image("density/current", density_slice_image(z, bounds), colormap=True)
-                        rec.log_scalars("episode", {"cost": cost_now, "fraction_in_target": metrics["fraction_in_target"],
-                                                    "state_error": metrics["state_error"]})
-                    if progress:
-                        print(f"push {step:2d}: in-target {metrics['fraction_in_target']:.2f}  state error "
-                              f"{metrics['state_error'] * 1000:.1f} mm  density cost {cost_now:.4g}", flush=True)
-                    if metrics["success"] or step == ecfg.max_pushes:
-                        break
-                    t0 = time.perf_counter()
-                    plan = None
-                    finish = None
-                    if model is not None:
-                        u = None
-                        if finisher is not None:  # end game: how many objects are out, and whether to finish them
-                            finish = finisher.assess(z, z_target)
-                            if finish["engaged"] and pcfg.finish_skip_mpc:
-                                u, finish = finisher.finish(finish, z_target, None)
-                        if u is None:  # the gradient MPC (also when the finisher has no candidate of its own)
-                            # shorter pushes on a nearly built ring (plan.hole_max_push_length, hole_cap_stray)
-                            planner.set_push_length_limit(pcfg.max_push_length_for(
-                                target_hole, sim.max_push_length, None if finish is None else finish["stray"]))
-                            plan = planner.plan(z, z_target, gen)
-                            u = clip_push(plan.action, sim)
-                            if finish is not None and "index" not in finish:  # not yet simulated: with the MPC's push
-                                u, finish = finisher.finish(finish, z_target, u)
+        except KeyboardInterrupt:  # the stack closes the scene (the recording, nothing on its timelines yet,
+            regions = None if task is None else [r.name for r in task.regions]  # is dropped when it closes)
+            raise EpisodeInterrupted(_startup_summary(recipe, policy, ckpt_id, regions, timings,
+                                                      time.perf_counter() - wall0)) from None
+        interrupted = False  # Ctrl-C / SIGTERM: stop after the pushes done so far, summarise them
+        try:
+            for step in range(ecfg.max_pushes + 1):
+                cost_now = cost_of(z)
+                if rec:
+                    rec.set_time(push=step)
+                    rec.log_observation(obs, cams, frame_index=step)
+                    rec.log_splats(z)
+                    rec.log_particles(pos, quat, sim.particle_size)
+                    rec.log_image("density/current", density_slice_image(z, bounds), colormap=True)
+                    rec.log_scalars("episode", {"cost": cost_now, "fraction_in_target": metrics["fraction_in_target"],
+                                                "state_error": metrics["state_error"]})
+                if progress:
+                    print(f"push {step:2d}: in-target {metrics['fraction_in_target']:.2f}  state error "
+                          f"{metrics['state_error'] * 1000:.1f} mm  density cost {cost_now:.4g}", flush=True)
+                if metrics["success"] or step == ecfg.max_pushes:
+                    break
+                t0 = time.perf_counter()
+                plan = None
+                finish = None
+                if model is not None:
+                    u = None
+                    if finisher is not None:  # end game: how many objects are out, and whether to finish them
+                        finish = finisher.assess(z, z_target)
+                        if finish["engaged"] and pcfg.finish_skip_mpc:
+                            u, finish = finisher.finish(finish, z_target, None)
+                    if u is None:  # the gradient MPC (also when the finisher has no candidate of its own)
+                        # shorter pushes on a nearly built ring (plan.hole_max_push_length, hole_cap_stray)
+                        planner.set_push_length_limit(pcfg.max_push_length_for(
+                            target_hole, sim.max_push_length, None if finish is None else finish["stray"]))
+                        plan = planner.plan(z, z_target, gen)
+                        u = clip_push(plan.action, sim)
+                        if finish is not None and "index" not in finish:  # not yet simulated: with the MPC's push
+                            u, finish = finisher.finish(finish, z_target, u)
+                else:
+                    u = heur.act(z.means.detach().numpy(), task.contains, centers, bounds, sim.max_push_length, rng)
+                    u = clip_push(np.asarray(u, dtype=np.float64), sim)
+                plan_s = time.perf_counter() - t0
+                timings["plan_s"].append(plan_s)
+                if progress and finish is not None and finish["engaged"]:
+                    k, n = finish.get("index", -1), finish.get("num_candidates", 0)
+                    j = k if finish.get("with_mpc") else k + 1  # 1-based among the finisher's own pushes
+                    pick = "none" if k < 0 else "the MPC's push" if j == 0 else f"finishing push {j} of {n}"
+                    out = (f"{finish['stray']}" if not finish.get("goal_stray") or finish["stray"]
+                           else f"0 (of its tighter goal: {finish['goal_stray']})")
+                    short = (f", {finish['short_parts']} region(s) short of their share" if finish.get("short_parts")
+                             else "")
+                    print(f"         finisher: {out} cube(s) estimated outside the target{short}, {n} "
+                          f"finishing push(es) simulated in {finish.get('finish_s', 0.0):.1f} s, chose {pick}", flush=True)
+                if rec and plan is not None:
+                    hist = np.asarray(plan.cost_history)  # (N+1, K); NaN after a shorter retry round's last step
+                    for i in range(hist.shape[0]):
+                        rec.set_time(iter=iter_base + i)
+                        for k in range(hist.shape[1]):
+                            if not np.isnan(hist[i, k]):
+                                rec.log_scalar(f"plan/candidate_{k:02d}", hist[i, k])
+                    iter_base += hist.shape[0]
+                    rec.set_time(push=step)
+                    rec.log_push(plan.final_actions[:, 0].detach().numpy(), path=f"{PLAN}/candidates", color=(180, 180, 180, 90))
+                    for h, zp in enumerate(plan.rollout[1:]):
+                        rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
+                    rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
+                elif rec and finish is not None:  # the finisher chose without the MPC (plan.finish_skip_mpc)
+                    rec.set_time(push=step)
+                    for path in (f"{PLAN}/candidates", f"{PLAN}/rollout", "density/predicted"):  # no MPC plan this push
+                        rec.clear(path)
+                if rec and (plan is not None or finish is not None):  # the push the planner chose
+                    rec.log_push(u, path=f"{PLAN}/chosen", color=(255, 200, 0), z=0.012, label=f"u{step}")
+                if rec and finish is not None:  # the objects the finisher estimated and the pushes it simulated
+                    objs = finish["objects"]
+                    rec.log_particles(objs, np.tile([1.0, 0.0, 0.0, 0.0], (len(objs), 1)), sim.particle_size,
+                                      path=f"{PLAN}/finisher/objects", colors=np.tile([0.3, 0.9, 0.4], (len(objs), 1)))
+                    if len(finish["candidates"]):
+                        rec.log_push(finish["candidates"], path=f"{PLAN}/finisher/candidates", color=(90, 230, 120, 110))
                     else:
-                        u = heur.act(z.means.detach().numpy(), task.contains, centers, bounds, sim.max_push_length, rng)
-                        u = clip_push(np.asarray(u, dtype=np.float64), sim)
-                    plan_s = time.perf_counter() - t0
-                    timings["plan_s"].append(plan_s)
-                    if progress and finish is not None and finish["engaged"]:
-                        k, n = finish.get("index", -1), finish.get("num_candidates", 0)
-                        j = k if finish.get("with_mpc") else k + 1  # 1-based among the finisher's own pushes
-                        pick = "none" if k < 0 else "the MPC's push" if j == 0 else f"finishing push {j} of {n}"
-                        out = (f"{finish['stray']}" if not finish.get("goal_stray") or finish["stray"]
-                               else f"0 (of its tighter goal: {finish['goal_stray']})")
-                        short = (f", {finish['short_parts']} region(s) short of their share" if finish.get("short_parts")
-                                 else "")
-                        print(f"         finisher: {out} cube(s) estimated outside the target{short}, {n} "
-                              f"finishing push(es) simulated in {finish.get('finish_s', 0.0):.1f} s, chose {pick}", flush=True)
-                    if rec and plan is not None:
-                        hist = np.asarray(plan.cost_history)  # (N+1, K); NaN after a shorter retry round's last step
-                        for i in range(hist.shape[0]):
-                            rec.set_time(iter=iter_base + i)
-                            for k in range(hist.shape[1]):
-                                if not np.isnan(hist[i, k]):
-                                    rec.log_scalar(f"plan/candidate_{k:02d}", hist[i, k])
-                        iter_base += hist.shape[0]
-                        rec.set_time(push=step)
-                        rec.log_push(plan.final_actions[:, 0].detach().numpy(), path=f"{PLAN}/candidates", color=(180, 180, 180, 90))
-                        for h, zp in enumerate(plan.rollout[1:]):
-                            rec.log_splats(zp, path=f"{PLAN}/rollout/t{h + 1}", color_override=(90, 160, 255, 160))
-                        rec.log_image("density/predicted", density_slice_image(plan.rollout[-1], bounds), colormap=True)
-                    elif rec and finish is not None:  # the finisher chose without the MPC (plan.finish_skip_mpc)
-                        rec.set_time(push=step)
-                        for path in (f"{PLAN}/candidates", f"{PLAN}/rollout", "density/predicted"):  # no MPC plan this push
-                            rec.clear(path)
-                    if rec and (plan is not None or finish is not None):  # the push the planner chose
-                        rec.log_push(u, path=f"{PLAN}/chosen", color=(255, 200, 0), z=0.012, label=f"u{step}")
-                    if rec and finish is not None:  # the objects the finisher estimated and the pushes it simulated
-                        objs = finish["objects"]
-                        rec.log_particles(objs, np.tile([1.0, 0.0, 0.0, 0.0], (len(objs), 1)), sim.particle_size,
-                                          path=f"{PLAN}/finisher/objects", colors=np.tile([0.3, 0.9, 0.4], (len(objs), 1)))
-                        if len(finish["candidates"]):
-                            rec.log_push(finish["candidates"], path=f"{PLAN}/finisher/candidates", color=(90, 230, 120, 110))
-                        else:
-                            rec.clear(f"{PLAN}/finisher/candidates")
-                    # the oracle's alternatives to the chosen push: the MPC's K final candidates, or where the
-                    # finisher chose without the MPC (plan.finish_skip_mpc) its own candidates
-                    alts = (plan.final_actions[:, 0].detach().numpy() if plan is not None
-                            else finish["candidates"] if finish is not None else np.zeros((0, 4)))
-                    if finish is not None:
-                        finish.pop("objects", None)
-                        finish.pop("candidates", None)
-                    t0 = time.perf_counter()
-                    oracle = None
-                    pos_before = scene.particle_states()[0]
-                    try:
-                        if policy == "oracle":  # the planner's choice first, then its alternatives
-                            cands = [u] + [clip_push(np.asarray(c, dtype=np.float64), sim) for c in alts]
-                            k, res, scores = oracle_select(scene, np.asarray(cands), task, tcfg)
-                            u = cands[k]
-                            oracle = {"index": k, "score": scores[k], "mpc_score": scores[0],
-                                      "mpc_rank": int(np.sum(np.asarray(scores) < scores[0]))}
-                        else:
-                            res = scene.push(u)
-                    except PushError as e:  # the planner clips, so this means a bug: report it, do not crash
-                        steps_log.append({"step": step, "push": u.tolist(), "error": str(e)})
-                        break
-                    timings["sim_s"].append(time.perf_counter() - t0)
-                    t0 = time.perf_counter()
-                    obs = scene.render()
-                    z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background,
-                                         init=warm_start(recipe.splat, step + 1, z))
-                    timings["splat_s"].append(time.perf_counter() - t0)
-                    pos, quat = scene.particle_states()
-                    metrics = task_metrics(pos, task, tcfg)
-                    frames.append(z)
-                    pushes_done.append(u)
-                    part_pos.append(pos)
-                    part_quat.append(quat)
-                    cost_after = cost_of(z)
-                    moved = np.linalg.norm(pos - pos_before, axis=1)  # true motion: did the push touch anything?
-                    entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
-                             "cost_after": cost_after, "predicted_cost": float(plan.cost) if plan is not None else None,
-                             "moved_max": float(moved.max()) if len(moved) else 0.0,
-                             "moved_count": int((moved > MOVED_DISTANCE).sum()),
-                             "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
-                             "region_fractions": metrics["region_fractions"], "physics_issues": res.issues,
-                             "splat_psnr": m_fit.get("psnr_mean")}
-                    if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
-                        entry["plan_rounds"] = int(plan.timings.get("rounds", 1))
-                        entry["plan_fallback"] = bool(plan.timings.get("fallback", 0))
-                        entry["plan_kind"] = plan.init_kinds[plan.best_index]  # the sampler kind that seeded the push
-                        if planner.max_push_length < sim.max_push_length:  # planned under a ring's shorter limit
-                            entry["plan_max_length"] = planner.max_push_length
-                    if oracle is not None:  # which candidate the simulator preferred, and where the MPC's choice ranked
-                        entry["oracle"] = oracle
-                    if finish is not None:  # the finisher's estimate and choice (plan.finish_stray)
-                        entry["finish"] = finish
-                    steps_log.append(entry)
-                    if rec:
-                        rec.set_time(push=step)
-                        rec.log_push(u, label=f"u{step}")
-                        rec.log_scalars("episode", {"cost_before": cost_now, "cost_after": cost_after,
-                                                    "predicted_cost": entry["predicted_cost"], "plan_s": plan_s})
-            except KeyboardInterrupt:
-                interrupted = True
-            outside = _outside_report(pos, task, z)
-            if progress and outside:
-                far = ", ".join(f"{o['distance'] * 1000:.1f}" for o in outside[:8])
-                print(f"outside the target: {len(outside)} particle(s), {far}{' ...' if len(outside) > 8 else ''} mm "
-                      f"from it", flush=True)
-            batches = planner.num_batches(pcfg.num_samples)
-            summary = {
-                "task": tcfg.name,
-                "seed": tcfg.seed,
-                "policy": policy,
-                "policy_seed": ecfg.policy_seed,
-                "success": bool(metrics["success"]),
-                "fraction_in_target": metrics["fraction_in_target"],
-                "state_error": metrics["state_error"],
-                "region_fractions": metrics["region_fractions"],
-                "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
-                "target_hole": target_hole,
-                "outside": outside,
-                "steps": len([s for s in steps_log if "error" not in s]),
-                "pushes_moving_nothing": sum(1 for s in steps_log if s.get("moved_count", 1) == 0),
-                "wall_s": time.perf_counter() - wall0,
-                "plan_s": timings["plan_s"],
-                "splat_s": timings["splat_s"],
-                "sim_s": timings["sim_s"],
-                "checkpoint": ckpt_id,
-                "plan": {"K": pcfg.num_samples, "N": pcfg.num_iters, "T": pcfg.horizon, "lr": pcfg.lr,
-                         "retry_rounds": pcfg.retry_rounds, "batches": batches,
-                         # at most this many objects out engage the finisher on this target (0 = off)
-                         "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
-                         # threads that ran the batches (the plan_s above depend on it, the pushes do not)
-                         "batch_threads": planner.group_threads(batches),
-                         # the planner's push-length limit on this target where it is shortened (a ring's
-                         # plan.hole_max_push_length; each push's log says which limit it was planned under)
-                         "max_push_length": pcfg.max_push_length_for(target_hole, sim.max_push_length)},
-                "log": steps_log,
-            }
-            if interrupted:  # only the pushes logged above; the summary says so
-                summary["interrupted"] = True
-            if ecfg.transitions_dir and pushes_done:
+                        rec.clear(f"{PLAN}/finisher/candidates")
+                # the oracle's alternatives to the chosen push: the MPC's K final candidates, or where the
+                # finisher chose without the MPC (plan.finish_skip_mpc) its own candidates
+                alts = (plan.final_actions[:, 0].detach().numpy() if plan is not None
+                        else finish["candidates"] if finish is not None else np.zeros((0, 4)))
+                if finish is not None:
+                    finish.pop("objects", None)
+                    finish.pop("candidates", None)
+                t0 = time.perf_counter()
+                oracle = None
+                pos_before = scene.particle_states()[0]
                 try:
-                    summary["transitions"] = str(_save_transitions(
-                        ecfg.transitions_dir, summary, frames, pushes_done, part_pos, part_quat))
-                except DataError as e:
-                    if not interrupted:
-                        raise
-                    summary["transitions_error"] = str(e)  # interrupted: keep the partial summary, say what was lost
-            if rec:
-                rec.log_text("summary", "```json\n" + json.dumps({k: v for k, v in summary.items() if k != "log"}, indent=1)
-                             + "\n```", static=True)
-    except KeyboardInterrupt as e:
-        if started["loop"] or isinstance(e, EpisodeInterrupted):
-            raise
-        # (a recording with nothing on its timelines yet is dropped when it closes: no episode began)
-        raise EpisodeInterrupted(_startup_summary(recipe, policy, ckpt_id, started["regions"], timings,
-                                                  time.perf_counter() - wall0)) from None
+                    if policy == "oracle":  # the planner's choice first, then its alternatives
+                        cands = [u] + [clip_push(np.asarray(c, dtype=np.float64), sim) for c in alts]
+                        k, res, scores = oracle_select(scene, np.asarray(cands), task, tcfg)
+                        u = cands[k]
+                        oracle = {"index": k, "score": scores[k], "mpc_score": scores[0],
+                                  "mpc_rank": int(np.sum(np.asarray(scores) < scores[0]))}
+                    else:
+                        res = scene.push(u)
+                except PushError as e:  # the planner clips, so this means a bug: report it, do not crash
+                    steps_log.append({"step": step, "push": u.tolist(), "error": str(e)})
+                    break
+                timings["sim_s"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                obs = scene.render()
+                z, m_fit = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background,
+                                     init=warm_start(recipe.splat, step + 1, z))
+                timings["splat_s"].append(time.perf_counter() - t0)
+                pos, quat = scene.particle_states()
+                metrics = task_metrics(pos, task, tcfg)
+                frames.append(z)
+                pushes_done.append(u)
+                part_pos.append(pos)
+                part_quat.append(quat)
+                cost_after = cost_of(z)
+                moved = np.linalg.norm(pos - pos_before, axis=1)  # true motion: did the push touch anything?
+                entry = {"step": step, "push": u.tolist(), "plan_s": plan_s, "cost_before": cost_now,
+                         "cost_after": cost_after, "predicted_cost": float(plan.cost) if plan is not None else None,
+                         "moved_max": float(moved.max()) if len(moved) else 0.0,
+                         "moved_count": int((moved > MOVED_DISTANCE).sum()),
+                         "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
+                         "region_fractions": metrics["region_fractions"], "physics_issues": res.issues,
+                         "splat_psnr": m_fit.get("psnr_mean")}
+                if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
+                    entry["plan_rounds"] = int(plan.timings.get("rounds", 1))
+                    entry["plan_fallback"] = bool(plan.timings.get("fallback", 0))
+                    entry["plan_kind"] = plan.init_kinds[plan.best_index]  # the sampler kind that seeded the push
+                    if planner.max_push_length < sim.max_push_length:  # planned under a ring's shorter limit
+                        entry["plan_max_length"] = planner.max_push_length
+                if oracle is not None:  # which candidate the simulator preferred, and where the MPC's choice ranked
+                    entry["oracle"] = oracle
+                if finish is not None:  # the finisher's estimate and choice (plan.finish_stray)
+                    entry["finish"] = finish
+                steps_log.append(entry)
+                if rec:
+                    rec.set_time(push=step)
+                    rec.log_push(u, label=f"u{step}")
+                    rec.log_scalars("episode", {"cost_before": cost_now, "cost_after": cost_after,
+                                                "predicted_cost": entry["predicted_cost"], "plan_s": plan_s})
+        except KeyboardInterrupt:
+            interrupted = True
+        outside = _outside_report(pos, task, z)
+        if progress and outside:
+            far = ", ".join(f"{o['distance'] * 1000:.1f}" for o in outside[:8])
+            print(f"outside the target: {len(outside)} particle(s), {far}{' ...' if len(outside) > 8 else ''} mm "
+                  f"from it", flush=True)
+        batches = planner.num_batches(pcfg.num_samples)
+        summary = {
+            "task": tcfg.name,
+            "seed": tcfg.seed,
+            "policy": policy,
+            "policy_seed": ecfg.policy_seed,
+            "success": bool(metrics["success"]),
+            "fraction_in_target": metrics["fraction_in_target"],
+            "state_error": metrics["state_error"],
+            "region_fractions": metrics["region_fractions"],
+            "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
+            "target_hole": target_hole,
+            "outside": outside,
+            "steps": len([s for s in steps_log if "error" not in s]),
+            "pushes_moving_nothing": sum(1 for s in steps_log if s.get("moved_count", 1) == 0),
+            "wall_s": time.perf_counter() - wall0,
+            "plan_s": timings["plan_s"],
+            "splat_s": timings["splat_s"],
+            "sim_s": timings["sim_s"],
+            "checkpoint": ckpt_id,
+            "plan": {"K": pcfg.num_samples, "N": pcfg.num_iters, "T": pcfg.horizon, "lr": pcfg.lr,
+                     "retry_rounds": pcfg.retry_rounds, "batches": batches,
+                     # at most this many objects out engage the finisher on this target (0 = off)
+                     "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
+                     # threads that ran the batches (the plan_s above depend on it, the pushes do not)
+                     "batch_threads": planner.group_threads(batches),
+                     # the planner's push-length limit on this target where it is shortened (a ring's
+                     # plan.hole_max_push_length; each push's log says which limit it was planned under)
+                     "max_push_length": pcfg.max_push_length_for(target_hole, sim.max_push_length)},
+            "log": steps_log,
+        }
+        if interrupted:  # only the pushes logged above; the summary says so
+            summary["interrupted"] = True
+        if ecfg.transitions_dir and pushes_done:
+            try:
+                summary["transitions"] = str(_save_transitions(
+                    ecfg.transitions_dir, summary, frames, pushes_done, part_pos, part_quat))
+            except DataError as e:
+                if not interrupted:
+                    raise
+                summary["transitions_error"] = str(e)  # interrupted: keep the partial summary, say what was lost
+        if rec:
+            rec.log_text("summary", "```json\n" + json.dumps({k: v for k, v in summary.items() if k != "log"}, indent=1)
+                         + "\n```", static=True)
     if interrupted:
         raise EpisodeInterrupted(summary)
     return summary
