@@ -12,6 +12,13 @@ interval is a percentile bootstrap of the mean over the seeds of each seed's sol
 (:func:`workbench.evaluation.stats.bootstrap_mean_interval`), not a binomial interval over all the
 trials. Prints the pooled rate, every row's own count and the counts per target region (pattern),
 or one JSON object with ``--json``. Only the seeds every row ran are pooled (``--seeds`` names them).
+
+``--hole-rows H1 H2 ...`` (one per row, in order) replaces each row's trials on targets with a hole
+(``target_hole``: redistribute's ring) by the same seeds' trials of the matching hole row, a draw of
+the same policy seed that ran the rings with other ring-only settings (``plan.finish_stray_hole``,
+``finish_samples_hole``; lines and corners plan the same under them): the pooled rate of a policy that
+differs from the rows only on the ring, where rows of different push budgets cannot be composed into
+one row (``scripts/compose_by_target.py`` does that where they can).
 """
 
 from __future__ import annotations
@@ -54,6 +61,23 @@ def pool(rows: list[dict[int, dict]], seeds: list[int], budget: int | None = Non
     }
 
 
+def with_hole_trials(row: dict[int, dict], hole_row: dict[int, dict], where: str = "") -> dict[int, dict]:
+    """``row`` with its trials on targets with a hole replaced by ``hole_row``'s of the same seeds (each
+    a trial with a hole, of the same policy seed); SystemExit naming ``where`` if one is missing."""
+    out = dict(row)
+    for seed, t in row.items():
+        if not t.get("target_hole"):
+            continue
+        h = hole_row.get(seed)
+        if h is None or not h.get("target_hole"):
+            raise SystemExit(f"{where}: seed {seed} has a hole in the row but no trial with one in its hole row")
+        if h.get("policy_seed", 0) != t.get("policy_seed", 0):
+            raise SystemExit(f"{where}: seed {seed} ran policy seed {h.get('policy_seed', 0)} in the hole row, "
+                             f"{t.get('policy_seed', 0)} in the row")
+        out[seed] = h
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("rows", type=Path, nargs="+", help="result directories (`workbench eval --out`), draws of one policy")
@@ -61,10 +85,15 @@ def main() -> None:
                     "(default: each row's own budget)")
     ap.add_argument("--seeds", default="", help="only these seeds, e.g. 1000000-1000099 (default: those every row ran)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    ap.add_argument("--hole-rows", type=Path, nargs="+", default=[], help="one per row: its trials on targets "
+                    "with a hole replace the row's (the same seeds and policy seed)")
     args = ap.parse_args()
     if args.budget is not None and args.budget < 1:
         raise SystemExit(f"--budget must be at least 1, got {args.budget}")
+    if args.hole_rows and len(args.hole_rows) != len(args.rows):
+        raise SystemExit(f"--hole-rows needs one row per row: {len(args.hole_rows)} for {len(args.rows)}")
     rows = [read_row(d) for d in args.rows]
+    rows = [with_hole_trials(r, read_row(h), str(h)) for r, h in zip(rows, args.hole_rows)] or rows
     shared = sorted(set.intersection(*(set(r) for r in rows)))
     if args.seeds:
         wanted = parse_seeds(args.seeds)
@@ -80,8 +109,8 @@ def main() -> None:
         return
     within = "its own budget" if args.budget is None else f"{args.budget} pushes"
     print(f"{r['rows']} rows x {r['seeds']} seeds ({shared[0]}..{shared[-1]}), solved within {within}:")
-    for d, k in zip(args.rows, r["per_row"]):
-        print(f"  {d}: {k}/{r['seeds']}")
+    for i, (d, k) in enumerate(zip(args.rows, r["per_row"])):
+        print(f"  {d}" + (f" (its rings: {args.hole_rows[i]})" if args.hole_rows else "") + f": {k}/{r['seeds']}")
     lo, hi = r["rate_ci"]
     print(f"  pooled {r['solved']}/{r['trials']} = {r['rate']:.3f} [{lo:.3f}, {hi:.3f}] (bootstrap over seeds)")
     print("  per pattern: " + ", ".join(f"{k} {v['solved']}/{v['trials']}" for k, v in r["per_pattern"].items()))

@@ -143,6 +143,29 @@ def test_bench_pooled_counts_within_the_budget_and_resamples_seeds(tmp_path, mon
     with pytest.raises(SystemExit) as exc:
         m.main()
     assert "not run by every row: [3]" in str(exc.value.code)
+    # --hole-rows: each row's trials on a target with a hole (seed 0, the ring) from its hole row
+    (tmp_path / "a" / "trials.jsonl").write_text("".join(json.dumps(dict(t, target_hole=t["regions"] == ["ring"])) + "\n"
+                                                   for t in rows[0].values()))
+    for name, ok in (("ha", False), ("hb", True)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "trials.jsonl").write_text(json.dumps(
+            {"seed": 0, "success": ok, "steps": 9, "regions": ["ring"], "target_hole": True, "state_error": 0.01}) + "\n")
+    b = {k: dict(t, target_hole=t["regions"] == ["ring"]) for k, t in rows[1].items()}
+    mixed = [m.with_hole_trials(m.read_row(tmp_path / "a"), m.read_row(tmp_path / "ha")),
+             m.with_hole_trials(b, m.read_row(tmp_path / "hb"))]
+    assert m.pool(mixed, [0, 1, 2], budget=20)["per_pattern"]["ring"] == {"solved": 1, "trials": 2}  # a's lost, b's won
+    assert mixed[0][2] is not None and mixed[0][1]["success"] is False  # lines as they were
+    with pytest.raises(SystemExit, match="seed 0 has a hole in the row but no trial with one"):
+        m.with_hole_trials(m.read_row(tmp_path / "a"), {})
+    monkeypatch.setattr(sys, "argv", ["bench_pooled.py", "--budget", "20", str(tmp_path / "a"), "--hole-rows",
+                                      str(tmp_path / "hb")])
+    m.main()
+    out = capsys.readouterr().out
+    assert "pooled 2/3 = 0.667" in out and f"(its rings: {tmp_path / 'hb'})" in out
+    monkeypatch.setattr(sys, "argv", ["bench_pooled.py", str(tmp_path / "a"), str(tmp_path / "b"), "--hole-rows",
+                                      str(tmp_path / "hb")])
+    with pytest.raises(SystemExit, match="one row per row: 1 for 2"):
+        m.main()
 
 
 def test_bench_ring_blade_depth_and_push_table():

@@ -146,6 +146,20 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
     got = load_recipe(old).plan
     assert (got.finish_max_regions, got.finish_share_weight, got.finish_transfers) == (1, 0.0, False)
     assert (r.plan.finish_max_regions, r.plan.finish_share_weight, r.plan.finish_transfers) == (0, 0.1, True)
+    # schema 1-6 outputs ran the finisher on a ring at finish_stray and finish_samples
+    for k in ("finish_stray_hole", "finish_samples_hole"):
+        del data["plan"][k]
+    for v in (1, 6):
+        data["schema"] = v
+        old.write_text(tomli_w.dumps(data))
+        got = load_recipe(old).plan
+        assert (got.finish_stray_hole, got.finish_samples_hole) == (0, 0)
+    assert (r.plan.finish_stray_hole, r.plan.finish_samples_hole) == (8, 3)
+    data["plan"]["finish_samples_hole"] = 2  # a schema-6 variant row keeps its own
+    data["schema"] = 6
+    old.write_text(tomli_w.dumps(data))
+    assert load_recipe(old).plan.finish_samples_hole == 2
+    del data["plan"]["finish_samples_hole"]
     data["schema"] = 1
     old.write_text(tomli_w.dumps(data))
     # an explicit value in an old file is kept; a hand-written recipe (no schema) gets today's default

@@ -574,6 +574,75 @@ def test_compose_extended_checks_the_reruns(tmp_path):
     assert not (tmp_path / "ext2").exists()
 
 
+def test_compose_by_target_takes_each_kind_of_target_from_the_row_that_ran_it_alike(tmp_path):
+    """A row of a recipe that differs from another only on targets with a hole (the schema-7 ring
+    settings) is composed from that row's trials without a hole and a third row's with one, which ran
+    the rings as the recipe does (here with finish_samples = 3 everywhere: the same on a ring as
+    finish_samples_hole = 3). Another setting, a wrong kind, a missing seed or another row's directory
+    is refused; a script does the same from the shell with a one-line error."""
+    import subprocess
+    import sys as _sys
+
+    from workbench.evaluation.compose import compose_by_target, effective_signature
+
+    def row(name, recs, sets):
+        r = load_recipe(overrides=["task.name=redistribute", "eval.trials=4", *sets])
+        d = tmp_path / name
+        d.mkdir()
+        (d / "summary.json").write_text(json.dumps(summarize(recs, r, "ck", len(recs))))
+        (d / "trials.jsonl").write_text("".join(json.dumps(x) + "\n" for x in recs))
+        (d / "config.toml").write_text(recipe_to_toml(r))
+        return d
+
+    def rec(seed, ok, hole, src):
+        return dict(_record(seed, ok, 0.01), task="redistribute", target_hole=hole, src=src)
+
+    holes = {OFFSET + 1: True, OFFSET + 3: True}  # seeds 1 and 3 have a ring
+    old = ["plan.finish_stray_hole=0", "plan.finish_samples_hole=0"]  # the default until schema 7
+    base = row("base", [rec(s, s % 2 == 0, holes.get(s, False), "base") for s in range(OFFSET, OFFSET + 4)], old)
+    ring_sets = ["plan.finish_stray_hole=8", "plan.finish_samples=3", "plan.finish_samples_hole=0"]
+    rings = row("rings", [rec(s, True, True, "rings") for s in holes], ring_sets)
+    new = load_recipe(overrides=["task.name=redistribute", "eval.trials=4"])
+    assert (new.plan.finish_stray_hole, new.plan.finish_samples_hole) == (8, 3)
+    assert effective_signature(new, False) == effective_signature(load_recipe(base / "config.toml"), False)
+    assert effective_signature(new, True) != effective_signature(load_recipe(base / "config.toml"), True)
+
+    s = compose_by_target(new, base, rings, tmp_path / "new")
+    lines = _lines(tmp_path / "new")
+    assert [x["seed"] for x in lines] == list(range(OFFSET, OFFSET + 4)) and [x["trial"] for x in lines] == [0, 1, 2, 3]
+    assert [x["src"] for x in lines] == ["base", "rings", "base", "rings"] and s["successes"] == 4
+    assert s["composed_from"] == {"no_hole": str(base), "no_hole_trials": 2, "hole": str(rings), "hole_trials": 2}
+    assert load_recipe(tmp_path / "new" / "config.toml").plan.finish_samples_hole == 3 and s["complete"]
+    assert compose_by_target(new, base, rings, tmp_path / "new")["successes"] == 4  # composing again: the same
+
+    with pytest.raises(DataError, match="ran targets with a hole otherwise than this recipe.*finish_samples"):
+        compose_by_target(new, base, base, tmp_path / "x")  # the base ran its rings with one copy at <= 3
+    other = row("other", [rec(s, True, holes.get(s, False), "other") for s in range(OFFSET, OFFSET + 4)],
+                [*old, "plan.num_iters=3"])
+    with pytest.raises(DataError, match="without a hole otherwise.*num_iters"):
+        compose_by_target(new, other, rings, tmp_path / "x")
+    few = row("few", [rec(OFFSET + 1, True, True, "few")], ring_sets)
+    with pytest.raises(DataError, match="1 of the 4 seeds have no finished trial of their kind"):
+        compose_by_target(new, base, few, tmp_path / "x")
+    wrong = row("wrong", [rec(s, True, False, "wrong") for s in holes], ring_sets)
+    with pytest.raises(DataError, match="has a hole in one source and not in the other"):
+        compose_by_target(new, base, wrong, tmp_path / "x")
+    with pytest.raises(DataError, match="already holds another evaluation"):
+        compose_by_target(new, base, rings, rings)
+    assert not (tmp_path / "x").exists()
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "compose_by_target.py"
+    ok = subprocess.run([_sys.executable, script, "--no-hole", base, "--hole", rings, "--out", tmp_path / "cli",
+                         "--set", "plan.finish_stray_hole=8", "--set", "plan.finish_samples_hole=3"],
+                        capture_output=True, text=True)
+    assert ok.returncode == 0 and "4/4 solved (2 trials from" in ok.stdout, ok.stderr
+    assert _lines(tmp_path / "cli") == lines
+    # without --set the recipe is the base's (the rings at <= 3 strays, one copy): the rings row ran otherwise
+    bad = subprocess.run([_sys.executable, script, "--no-hole", base, "--hole", rings, "--out", tmp_path / "y"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and bad.stderr.startswith("error: ")
+
+
 def test_extend_cli_reruns_only_the_failures(evals, tmp_path):
     base = evals["heur"]
     failed = [x["seed"] for x in _lines(base) if not x["success"]]

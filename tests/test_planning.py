@@ -802,20 +802,25 @@ def test_retry_rounds_only_for_one_region_targets_and_the_finisher_everywhere():
 
 def test_finish_stray_hole_only_on_targets_with_a_hole():
     """PlanConfig.for_target: finish_stray_hole replaces finish_stray on a target with a hole and
-    nowhere else; 0 (or the finisher off) leaves the section as it is."""
-    cfg = PlanConfig(finish_stray_hole=8)
+    nowhere else; 0 (or the finisher off) leaves the section as it is. The default (schema 7): up to
+    8 strays and three copies per candidate on a ring, 3 and one copy elsewhere."""
+    off = PlanConfig(finish_stray_hole=0, finish_samples_hole=0)  # the default until schema 7
+    assert off.for_target(True) == off and off.for_target(False) == off
+    cfg = dataclasses.replace(off, finish_stray_hole=8)
     assert cfg.for_target(True).finish_stray == 8 and cfg.for_target(False).finish_stray == 3
     assert dataclasses.replace(cfg.for_target(True), finish_stray=3) == cfg  # nothing else changes
-    assert PlanConfig().for_target(True) == PlanConfig()
-    assert PlanConfig(finish_stray=0, finish_stray_hole=8).for_target(True).finish_stray == 0
-    full = PlanConfig(finish_full_twin_hole=True)  # the full twin on a ring only
+    assert PlanConfig(finish_stray=0).for_target(True) == PlanConfig(finish_stray=0)
+    full = dataclasses.replace(off, finish_full_twin_hole=True)  # the full twin on a ring only
     assert (full.for_target(True).finish_lift, full.for_target(True).finish_iterations) == (0.0, 0)
     assert full.for_target(False) == full and full.for_target(True).finish_stray == 3
     assert dataclasses.replace(full.for_target(True), finish_lift=0.025, finish_iterations=20) == full
-    copies = PlanConfig(finish_samples_hole=3)  # more copies of the estimate per candidate on a ring only
+    copies = dataclasses.replace(off, finish_samples_hole=3)  # more copies of the estimate on a ring only
     assert copies.for_target(True).finish_samples == 3 and copies.for_target(False) == copies
     assert dataclasses.replace(copies.for_target(True), finish_samples=1) == copies
-    assert PlanConfig(finish_stray=0, finish_samples_hole=3).for_target(True).finish_samples == 1
+    assert PlanConfig(finish_stray=0).for_target(True).finish_samples == 1
+    d = PlanConfig()
+    assert (d.for_target(True).finish_stray, d.for_target(True).finish_samples) == (8, 3)
+    assert (d.for_target(False).finish_stray, d.for_target(False).finish_samples) == (3, 1)
 
 
 def test_hole_max_push_length_limits_the_planned_pushes_on_a_ring_only(toy_problem):
@@ -1086,17 +1091,17 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("collect") == sig("collect", "plan.finish_max_regions=1", "plan.finish_workers=1")
     assert sig("collect") != sig("collect", "plan.finish_lift=0")
     assert sig("collect", "plan.finish_stray=0") == sig("collect", "plan.finish_stray=0", "plan.finish_lift=0")
-    # finish_stray_hole acts only where a target can have a hole: not on collect's or split's discs
-    assert sig("split") == sig("split", "plan.finish_stray_hole=8") and "finish_stray_hole" not in sig("split")
-    assert sig("redistribute") != sig("redistribute", "plan.finish_stray_hole=8")
+    # finish_stray_hole (8 by default) acts only where a target can have a hole: not on collect's or split's discs
+    assert sig("split") == sig("split", "plan.finish_stray_hole=0") and "finish_stray_hole" not in sig("split")
+    assert sig("redistribute") != sig("redistribute", "plan.finish_stray_hole=0")
     assert sig("split") == sig("split", "plan.finish_full_twin_hole=true")  # nor the full twin on a ring
     assert sig("redistribute") != sig("redistribute", "plan.finish_full_twin_hole=true")
-    assert sig("split") == sig("split", "plan.finish_samples_hole=3")  # nor more copies on a ring
-    assert sig("redistribute") != sig("redistribute", "plan.finish_samples_hole=3")
+    assert sig("split") == sig("split", "plan.finish_samples_hole=0")  # nor more copies on a ring
+    assert sig("redistribute") != sig("redistribute", "plan.finish_samples_hole=0")
     assert sig("redistribute", "task.pattern=line") == sig("redistribute", "task.pattern=line",
-                                                              "plan.finish_stray_hole=8")  # a rectangle has none
+                                                              "plan.finish_stray_hole=0")  # a rectangle has none
     assert sig("redistribute", "task.pattern=corner") != sig("redistribute", "task.pattern=corner",
-                                                                "plan.finish_stray_hole=8")  # a polyline may close
+                                                                "plan.finish_stray_hole=0")  # a polyline may close
     # without nudges, where they would go is no part of the experiment (a row made before the field resumes)
     off = ("plan.init_nudge=0", "plan.hole_weight=0")
     assert sig("redistribute", *off) == sig("redistribute", *off, "plan.init_nudge_where=always")

@@ -10,7 +10,8 @@ config beside every output.
 A resolved config carries ``schema = SCHEMA_VERSION``. When a new field's default would change
 what an older output did (the leak term, on by default since schema 2), reading a config of an
 older schema first fills that field with the value the output ran with (:data:`MIGRATIONS`; the
-end-game finisher, on by default since schema 5, on split too since schema 6), so
+end-game finisher, on by default since schema 5, on split too since schema 6, at up to 8 strays and
+three copies per candidate on a ring since schema 7), so
 ``eval --resume``, the report and the benchmarks re-read old result directories as they ran. A
 file without ``schema`` is a hand-written recipe and gets the current defaults.
 """
@@ -38,7 +39,7 @@ from workbench.sim.config import CameraConfig, CollectConfig, SimConfig, TaskCon
 
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """Layout version of the resolved configs that :func:`save_resolved` writes. Bump it whenever a new
 field's default is not what older outputs did, and add the step to :data:`MIGRATIONS`."""
 
@@ -85,7 +86,16 @@ def _v5_to_v6(data: dict) -> None:
         plan.setdefault(k, v)
 
 
-MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6}
+def _v6_to_v7(data: dict) -> None:
+    # schema 7 runs the finisher on a target with a hole (the ring) at up to 8 strays and with three jittered
+    # copies of the estimate per candidate; every output before it ran finish_stray and finish_samples there
+    # unless the config says otherwise
+    plan = data.setdefault("plan", {})
+    for k in ("finish_stray_hole", "finish_samples_hole"):
+        plan.setdefault(k, 0)
+
+
+MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6, 6: _v6_to_v7}
 """``MIGRATIONS[v]`` turns a resolved config of schema v into one of schema v + 1 (in place)."""
 
 

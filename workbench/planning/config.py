@@ -249,7 +249,7 @@ class PlanConfig:
                       "the stray cubes, ~0.15 s). 8: 72/100 at a median 7.5 s (full twin), 70/100 at 4.4 s (cheap "
                       "twin; recipes/eval-finisher.toml, eval-finisher-cheap.toml). 0 = off: the gradient MPC alone")
     finish_stray_hole: int = spec(
-        0, ge=0, help="> 0: on a target whose fitted support has a hole (redistribute's ring; the test of "
+        8, ge=0, help="> 0: on a target whose fitted support has a hole (redistribute's ring; the test of "
                       "hole_weight and init_nudge_where = 'holes'), the finisher engages with up to this many "
                       "objects estimated out instead of finish_stray. The ring's failures plateau with 4-13 cubes "
                       "out and the estimate counts ~2 more than are truly out there (4.5 where 2-3 are), so at "
@@ -257,7 +257,8 @@ class PlanConfig:
                       "finish_stray = 8 solved 18/87 rings over three draws against 11/87 at 3, and 65/71 lines "
                       "and corners against 68/71. Rings only, with the default elsewhere (two draws): 7/58 rings "
                       "against the default's 10/58 on the same seeds, ~1 cube fewer out, ring median replanning "
-                      "3.2 s against 2.1 s. 0 = finish_stray everywhere")
+                      "3.2 s against 2.1 s; with finish_samples_hole = 3 it is the default since schema 7 (see there). "
+                      "0 = finish_stray everywhere (the default until schema 7)")
     finish_full_twin_hole: bool = spec(
         False, help="on a target whose fitted support has a hole (the ring), the finisher's twin is the full "
                     "simulator (finish_lift and finish_iterations as 0: the simulator's 6 cm lift and 50 solver "
@@ -266,15 +267,16 @@ class PlanConfig:
                     "against the default's 5/29 and 5/29 (rows 77 and 72 of 100 against 74 and 73), at 1.5-2x "
                     "the ring's replanning time, so it is off")
     finish_samples_hole: int = spec(
-        0, ge=0, le=16, help="> 0: on a target whose fitted support has a hole (the ring), the finisher "
+        3, ge=0, le=16, help="> 0: on a target whose fitted support has a hole (the ring), the finisher "
                              "simulates every candidate on this many copies of the estimate instead of "
                              "finish_samples (see there); every other target keeps finish_samples. With "
                              "finish_stray_hole = 8, six draws of the 29 rings of redistribute seeds 0-99: "
                              "39/174 against the default's 25/174 (McNemar p = 0.049) and the full twin's 34/174 "
                              "on the same draws; two more draws as a replication 14/58 against 7/58, so 53/232 "
                              "against 32/232 over eight (p = 0.006), ~73/100 on redistribute, at ~3x the "
-                             "simulation where it engages; off until the main rows are remade with it. "
-                             "0 = finish_samples everywhere")
+                             "simulation where it engages (a median 5-8 s per engaged ring push); the default "
+                             "since schema 7, with finish_stray_hole = 8. 0 = finish_samples everywhere (the "
+                             "default until schema 7)")
     finish_max_regions: int = spec(
         0, ge=0, help="the finisher runs only where the task's target has at most this many regions; 0 = on every "
                       "target (the default since schema 6). 1 (schema 5) kept it off split, where without "
