@@ -386,6 +386,22 @@ def test_oracle_episode(pipeline):
     assert 0 <= e["oracle"]["index"] <= 2 and e["oracle"]["score"] <= e["oracle"]["mpc_score"]
 
 
+def test_finisher_on_a_ring_runs_its_ring_settings(tmp_path):
+    """On a target with a hole (redistribute's ring) the episode runs the finisher with the ring's
+    settings: finish_stray_hole in place of finish_stray and finish_samples_hole (3 by default since
+    schema 7) copies of the estimate per candidate, and says so on the console and in the summary."""
+    out = tmp_path / "ring.json"
+    p = run_cli("episode", "--task", "redistribute", "--seed", 1000002, "--set", "cameras.width=64",
+                "--set", "cameras.height=64", "--set", "cameras.num_views=2", *SPLAT_TINY, "--set",
+                "splat.num_points=150", *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray_hole=50",
+                "--set", "plan.finish_candidates=2", "--summary", out, "--record", tmp_path / "ring.rrd")
+    s = json.loads(out.read_text())
+    assert s["target_hole"] and s["regions"] == ["ring"]  # 50 cubes fitted at 64 px still show the hole
+    assert (s["plan"]["finish_stray"], s["plan"]["finish_samples"]) == (50, 3)
+    assert s["log"][0]["finish"]["engaged"]
+    assert "2 finishing push(es) simulated on 3 copies of the estimate each" in p.stdout
+
+
 def test_finisher_episode(pipeline):
     """With plan.finish_stray on, the episode estimates the objects from the fit, simulates the MPC's push
     and the finishing candidates on them, logs the choice in the summary and both in the recording."""
@@ -398,6 +414,7 @@ def test_finisher_episode(pipeline):
     assert "finisher:" in p.stdout and "2 finishing push(es) simulated" in p.stdout  # the console says what it did
     s = json.loads(out.read_text())
     assert s["plan"]["finish_stray"] == 12 and not s["target_hole"]
+    assert s["plan"]["finish_samples"] == 1  # finish_samples_hole (3) acts on a ring only
     f = s["log"][0]["finish"]
     assert 1 <= f["stray"] <= 12 and f["engaged"] and f["num_candidates"] == 2  # the pile starts off the target
     assert 0 <= f["index"] <= 2 and f["score"] <= f["mpc_score"] and f["finish_s"] > 0

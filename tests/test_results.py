@@ -21,16 +21,25 @@ from bench_pooled import pool  # noqa: E402
 pytestmark = pytest.mark.skipif(not (MAIN / "report" / "report.md").is_file(),
                                 reason="no committed results/main in this checkout")
 
-# The six draws of the default on redistribute (episode.policy_seed 0-5; the last three run with 30
-# pushes and counted within 20) and the four at 30 pushes (policy seed 2's 20-push row extended).
+# The six draws of the schema 5-6 default on redistribute (episode.policy_seed 0-5; the last three run
+# with 30 pushes and counted within 20) and the four at 30 pushes (policy seed 2's 20-push row extended).
 REDISTRIBUTE = ["mpc-finish-near-redistribute", "mpc-default-policyseed1-redistribute",
                 "mpc-default-policyseed2-redistribute", "mpc-default-policyseed3-push30-redistribute",
                 "mpc-default-policyseed4-push30-redistribute", "mpc-default-policyseed5-push30-redistribute"]
 PUSH30 = ["mpc-default-policyseed2-push30-redistribute"] + [d for d in REDISTRIBUTE if "push30" in d]
+# The schema-7 default (the ring's finisher at <= 8 strays, three copies): its own row for policy seed 0,
+# and for policy seeds 1-5 the rows above with their rings from the ring draws of the same policy seed
+DEFAULT7 = ["mpc-default7-redistribute"] + REDISTRIBUTE[1:]
+RINGS7 = [MAIN / "mpc-default7-redistribute"] + [ROOT / "results" / "partial" / f"mpc-finish-samples3-ring-p{p}"
+                                                 for p in range(1, 6)]
 
 
-def _pooled(names: list[str], budget: int | None) -> dict:
+def _pooled(names: list[str], budget: int | None, hole_rows: list[Path] | None = None) -> dict:
+    from bench_pooled import with_hole_trials
+
     rows = [read_row(MAIN / n) for n in names]
+    if hole_rows:
+        rows = [with_hole_trials(r, read_row(h), str(h)) for r, h in zip(rows, hole_rows)]
     seeds = sorted(set.intersection(*(set(r) for r in rows)))
     return pool(rows, seeds, budget)
 
@@ -48,16 +57,24 @@ def test_committed_report_is_what_the_committed_trials_give(tmp_path, monkeypatc
 def test_pooled_redistribute_figures_quoted_in_the_docs_reproduce():
     readme = (ROOT / "README.md").read_text()
     results = (ROOT / "docs" / "results.md").read_text()
-    six = _pooled(REDISTRIBUTE, 20)
+    flat = re.sub(r"\s+", " ", results)
+    six = _pooled(REDISTRIBUTE, 20)  # the schema 5-6 default
     assert (six["rows"], six["seeds"]) == (6, 100)
     lo, hi = six["rate_ci"]
-    # README: "426/600 = **0.710** [0.635, 0.783]"; docs/results.md: "**426/600 = 0.710** [0.635,\n0.783]"
-    assert f"{six['solved']}/{six['trials']} = **{six['rate']:.3f}** [{lo:.3f}, {hi:.3f}]" in readme
-    flat = re.sub(r"\s+", " ", results)
+    # README: "426/600 = 0.710 [0.635, 0.783]"; docs/results.md: "**426/600 = 0.710** [0.635,\n0.783]"
+    assert f"{six['solved']}/{six['trials']} = {six['rate']:.3f} [{lo:.3f}, {hi:.3f}]" in readme
     assert f"**{six['solved']}/{six['trials']} = {six['rate']:.3f}** [{lo:.3f}, {hi:.3f}]" in flat
     pat = {k: f"{v['solved']}/{v['trials']}" for k, v in six["per_pattern"].items()}
-    assert f"the ring {pat['ring']}" in readme
     assert f"lines {pat['line']}, corners {pat['corner']}, the ring **{pat['ring']}**" in flat
+    new = _pooled(DEFAULT7, 20, RINGS7)  # the schema-7 default: only the rings differ
+    assert (new["rows"], new["seeds"]) == (6, 100)
+    lo, hi = new["rate_ci"]
+    flat_readme = re.sub(r"\s+", " ", readme)
+    assert f"{new['solved']}/{new['trials']} = **{new['rate']:.3f}** [{lo:.3f}, {hi:.3f}]" in flat_readme
+    assert f"**{new['solved']}/{new['trials']} = {new['rate']:.3f}** [{lo:.3f}, {hi:.3f}]" in flat
+    rings = (f"the ring {new['per_pattern']['ring']['solved']}/{new['per_pattern']['ring']['trials']} against "
+             f"{six['per_pattern']['ring']['solved']}/{six['per_pattern']['ring']['trials']}")
+    assert rings in flat_readme and rings in flat
 
     four = _pooled(PUSH30, None)
     lo, hi = four["rate_ci"]

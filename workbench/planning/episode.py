@@ -267,10 +267,11 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
             # the fitted target has a hole (plan.hole_weight, plan.init_nudge_where = "holes" act on it)
             target_hole = planner.target_has_hole(z_target)
-            finisher = None
+            finisher, copies = None, 1
             if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
-                fcfg = pcfg.for_target(target_hole)  # finish_stray_hole on a ring
+                fcfg = pcfg.for_target(target_hole)  # finish_stray_hole, finish_samples_hole on a ring
                 finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, fcfg))
+                copies = fcfg.finish_samples
             centers = np.array([r.center() for r in task.regions])
             iter_base = 0
             pos, quat = scene.particle_states()
@@ -329,8 +330,10 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                            else f"0 (of its tighter goal: {finish['goal_stray']})")
                     short = (f", {finish['short_parts']} region(s) short of their share" if finish.get("short_parts")
                              else "")
+                    each = f" on {copies} copies of the estimate each" if copies > 1 else ""
                     print(f"         finisher: {out} cube(s) estimated outside the target{short}, {n} "
-                          f"finishing push(es) simulated in {finish.get('finish_s', 0.0):.1f} s, chose {pick}", flush=True)
+                          f"finishing push(es) simulated{each} in {finish.get('finish_s', 0.0):.1f} s, chose {pick}",
+                          flush=True)
                 if rec and plan is not None:
                     hist = np.asarray(plan.cost_history)  # (N+1, K); NaN after a shorter retry round's last step
                     for i in range(hist.shape[0]):
@@ -448,6 +451,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                      "retry_rounds": pcfg.retry_rounds, "batches": batches,
                      # at most this many objects out engage the finisher on this target (0 = off)
                      "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
+                     # copies of the estimate each finishing candidate was simulated on (a ring's finish_samples_hole)
+                     "finish_samples": copies,
                      # threads that ran the batches (the plan_s above depend on it, the pushes do not)
                      "batch_threads": planner.group_threads(batches),
                      # the planner's push-length limit on this target where it is shortened (a ring's
