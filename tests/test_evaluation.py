@@ -629,6 +629,10 @@ def test_compose_by_target_takes_each_kind_of_target_from_the_row_that_ran_it_al
         compose_by_target(new, base, wrong, tmp_path / "x")
     with pytest.raises(DataError, match="already holds another evaluation"):
         compose_by_target(new, base, rings, rings)
+    rings2 = tmp_path / "rings2"
+    shutil.copytree(rings, rings2)
+    with pytest.raises(DataError, match="already holds another evaluation"):  # composed from other sources
+        compose_by_target(new, base, rings2, tmp_path / "new")
     assert not (tmp_path / "x").exists()
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "compose_by_target.py"

@@ -25,7 +25,7 @@ from workbench.data.atomic import write_text_atomic
 from workbench.errors import DataError
 from workbench.evaluation.eval import (SUMMARY_FILE, TRIALS_FILE, _first_difference, _json_default, _signature,
                                       summarize, trial_seeds)
-from workbench.evaluation.extend import _load_row
+from workbench.evaluation.extend import _load_row, previous_summary_field
 from workbench.recipe import save_resolved
 
 HOLE_FIELDS = ("finish_stray_hole", "finish_full_twin_hole", "finish_samples_hole")
@@ -57,12 +57,11 @@ def compose_by_target(recipe, no_hole_dir, hole_dir, out_dir) -> dict:
             raise DataError(f"{srcs[has_hole]} ran targets {kind} a hole otherwise than this recipe "
                             f"({_first_difference(a, b)}); not composed")
     prev = out_dir / SUMMARY_FILE
-    if prev.is_file():
-        try:
-            was = json.loads(prev.read_text()).get("composed_from")
-        except (OSError, ValueError, AttributeError):
-            was = None
-        if not isinstance(was, dict):
+    if prev.is_file():  # only a row composed from the same sources is rewritten
+        was = previous_summary_field(out_dir, "composed_from")
+        same = isinstance(was, dict) and all(
+            Path(str(was.get(k, ""))).resolve() == srcs[h].resolve() for k, h in (("no_hole", False), ("hole", True)))
+        if not same:
             raise DataError(f"{out_dir} already holds another evaluation; pick another --out")
     by_kind = {k: {r["seed"]: r for r in recs if "error" not in r and "target_hole" in r}
                for k, (_, _, recs) in loaded.items()}

@@ -46,6 +46,15 @@ def _load_row(d: Path):
     return recipe, summary, records
 
 
+def previous_summary_field(out_dir: Path, key: str):
+    """``key`` of the summary a previous run left in ``out_dir``, or None where it has none or the
+    summary is unreadable (callers refuse to overwrite a row they did not make)."""
+    try:
+        return json.loads((Path(out_dir) / SUMMARY_FILE).read_text()).get(key)
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def _span(records: list[dict]) -> str:
     seeds = sorted(r["seed"] for r in records)
     return f"{seeds[0]}..{seeds[-1]}" if seeds else "none"
@@ -87,11 +96,8 @@ def _compose(base_dir: Path, base, summary: dict, records: list[dict], rerun_rec
         raise DataError(f"{reruns_dir} was run with another recipe than {base_dir} (beyond episode.max_pushes)")
     prev = out_dir / SUMMARY_FILE
     if prev.is_file():
-        try:
-            was = json.loads(prev.read_text()).get("extended_from")
-        except (OSError, ValueError, AttributeError):
-            was = None
-        if was is None or Path(was).resolve() != base_dir.resolve():
+        was = previous_summary_field(out_dir, "extended_from")
+        if was is None or Path(str(was)).resolve() != base_dir.resolve():
             raise DataError(f"{out_dir} already holds another evaluation; pick another --out")
     by_seed = {r["seed"]: r for r in reruns if "error" not in r}
     todo = failures_to_extend(records)
