@@ -154,7 +154,7 @@ def test_bench_pooled_counts_within_the_budget_and_resamples_seeds(tmp_path, mon
     mixed = [m.with_hole_trials(m.read_row(tmp_path / "a"), m.read_row(tmp_path / "ha")),
              m.with_hole_trials(b, m.read_row(tmp_path / "hb"))]
     assert m.pool(mixed, [0, 1, 2], budget=20)["per_pattern"]["ring"] == {"solved": 1, "trials": 2}  # a's lost, b's won
-    assert mixed[0][2] is not None and mixed[0][1]["success"] is False  # lines as they were
+    assert mixed[0][1] == m.read_row(tmp_path / "a")[1] and mixed[0][0]["success"] is False  # lines as they were
     with pytest.raises(SystemExit, match="seed 0 has a hole in the row but no trial with one"):
         m.with_hole_trials(m.read_row(tmp_path / "a"), {})
     monkeypatch.setattr(sys, "argv", ["bench_pooled.py", "--budget", "20", str(tmp_path / "a"), "--hole-rows",

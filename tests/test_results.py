@@ -16,7 +16,7 @@ MAIN = ROOT / "results" / "main"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_paired import read_row  # noqa: E402
-from bench_pooled import pool  # noqa: E402
+from bench_pooled import pool, with_hole_trials  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not (MAIN / "report" / "report.md").is_file(),
                                 reason="no committed results/main in this checkout")
@@ -35,8 +35,6 @@ RINGS7 = [MAIN / "mpc-default7-redistribute"] + [ROOT / "results" / "partial" / 
 
 
 def _pooled(names: list[str], budget: int | None, hole_rows: list[Path] | None = None) -> dict:
-    from bench_pooled import with_hole_trials
-
     rows = [read_row(MAIN / n) for n in names]
     if hole_rows:
         rows = [with_hole_trials(r, read_row(h), str(h)) for r, h in zip(rows, hole_rows)]

@@ -28,10 +28,6 @@ from workbench.evaluation.eval import (SUMMARY_FILE, TRIALS_FILE, _first_differe
 from workbench.evaluation.extend import _load_row, previous_summary_field
 from workbench.recipe import save_resolved
 
-HOLE_FIELDS = ("finish_stray_hole", "finish_full_twin_hole", "finish_samples_hole")
-"""The [plan] fields that :meth:`PlanConfig.for_target` applies on a target with a hole."""
-
-
 def effective_signature(recipe, has_hole: bool) -> dict:
     """What a trial on a target with (``has_hole``) or without a hole depends on: the eval signature
     of ``recipe`` with its hole fields applied to [plan] (``for_target``) and then cleared, so that
@@ -63,18 +59,18 @@ def compose_by_target(recipe, no_hole_dir, hole_dir, out_dir) -> dict:
             Path(str(was.get(k, ""))).resolve() == srcs[h].resolve() for k, h in (("no_hole", False), ("hole", True)))
         if not same:
             raise DataError(f"{out_dir} already holds another evaluation; pick another --out")
-    by_kind = {k: {r["seed"]: r for r in recs if "error" not in r and "target_hole" in r}
-               for k, (_, _, recs) in loaded.items()}
+    # each source's finished trials by seed (the key: whether the source is the one for targets with a hole)
+    by_source = {k: {r["seed"]: r for r in recs if "error" not in r and "target_hole" in r}
+                 for k, (_, _, recs) in loaded.items()}
     seeds = trial_seeds(recipe.eval.seed_offset, recipe.eval.trials, recipe.eval.seeds)
     out, missing, ckpts = [], [], set()
     for i, seed in enumerate(seeds):
         # the kind of a seed's target is the same in both sources (the target depends on the seed only)
-        kinds = {bool(rows[seed]["target_hole"]) for rows in by_kind.values() if seed in rows}
+        kinds = {bool(rows[seed]["target_hole"]) for rows in by_source.values() if seed in rows}
         if len(kinds) > 1:
             raise DataError(f"seed {seed}: its target has a hole in one source and not in the other; not composed")
-        kind = kinds.pop() if kinds else None
-        rec = by_kind[kind].get(seed) if kind is not None else None
-        if rec is None or bool(rec["target_hole"]) != kind:
+        rec = by_source[kinds.pop()].get(seed) if kinds else None  # from the source of its kind
+        if rec is None:
             missing.append(seed)
             continue
         ckpts.add(rec.get("checkpoint"))

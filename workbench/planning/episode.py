@@ -267,11 +267,10 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             heur = FarthestToTargetPolicy() if policy == "heuristic" else RandomPushPolicy() if policy == "random" else None
             # the fitted target has a hole (plan.hole_weight, plan.init_nudge_where = "holes" act on it)
             target_hole = planner.target_has_hole(z_target)
-            finisher, copies = None, 1
+            finisher = None
             if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
                 fcfg = pcfg.for_target(target_hole)  # finish_stray_hole, finish_samples_hole on a ring
                 finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, fcfg))
-                copies = fcfg.finish_samples
             centers = np.array([r.center() for r in task.regions])
             iter_base = 0
             pos, quat = scene.particle_states()
@@ -330,6 +329,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                            else f"0 (of its tighter goal: {finish['goal_stray']})")
                     short = (f", {finish['short_parts']} region(s) short of their share" if finish.get("short_parts")
                              else "")
+                    copies = finisher.cfg.finish_samples
                     each = f" on {copies} copies of the estimate each" if copies > 1 else ""
                     print(f"         finisher: {out} cube(s) estimated outside the target{short}, {n} "
                           f"finishing push(es) simulated{each} in {finish.get('finish_s', 0.0):.1f} s, chose {pick}",
@@ -452,7 +452,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                      # at most this many objects out engage the finisher on this target (0 = off)
                      "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
                      # copies of the estimate each finishing candidate was simulated on (a ring's finish_samples_hole)
-                     "finish_samples": copies,
+                     "finish_samples": finisher.cfg.finish_samples if finisher is not None else 1,
                      # threads that ran the batches (the plan_s above depend on it, the pushes do not)
                      "batch_threads": planner.group_threads(batches),
                      # the planner's push-length limit on this target where it is shortened (a ring's
