@@ -187,6 +187,38 @@ def test_signed_distance_on_the_edge_columns_equals_brute_force():
     assert sup.signed_distance(np.array([[0.5, 0.02]]))[0] > 0.03  # the hole is outside
 
 
+def test_support_holes_and_the_hole_weight_in_the_score():
+    """The ring's inside is a hole of its support, the outside beyond its outer edge is not, a disc has
+    none; ``hole_weight`` multiplies only the objects in the hole (both the distance and the count)."""
+    ring = np.array([[0.5 + r * math.cos(a), 0.02 + r * math.sin(a), 0.005]
+                     for r in (0.05, 0.062) for a in np.linspace(0, 2 * math.pi, 28, endpoint=False)])
+    sup = TargetSupport(cube_surface(ring, seed=2), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    hole_pt, far_pt, band_pt = [0.5, 0.02], [0.5, 0.12], [0.556, 0.02]
+    assert sup.in_hole(np.array([hole_pt, far_pt, band_pt])).tolist() == [True, False, False]
+    # every hole column is outside the support and lies nearer the centre than the band
+    cols = np.stack(np.meshgrid(sup.grid.xs.numpy(), sup.grid.ys.numpy(), indexing="ij"), -1)[sup.hole]
+    assert len(cols) > 100 and np.linalg.norm(cols - [0.5, 0.02], axis=1).max() < 0.05
+    disc = TargetSupport(disc_target(), (0.35, 0.65, -0.15, 0.15), PlanConfig())
+    assert not disc.hole.any()
+    pos = np.array([[*hole_pt, 0.005], [*far_pt, 0.005], [*band_pt, 0.005]])
+    sd = sup.signed_distance(pos[:, :2])
+    assert sd[0] > 0 and sd[1] > 0 and sd[2] < 0
+    plain = support_score(pos, sup, 0.0)
+    assert plain == pytest.approx((sd[0] + sd[1]) / 3 + 0.01 * 2 / 3)
+    assert support_score(pos, sup, 0.0, hole_weight=1.0) == plain
+    assert support_score(pos, sup, 0.0, hole_weight=3.0) == pytest.approx((3 * sd[0] + sd[1]) / 3 + 0.01 * 4 / 3)
+    # on the disc nothing is in a hole: the weight changes nothing
+    assert support_score(pos, disc, 0.0, hole_weight=3.0) == support_score(pos, disc, 0.0)
+
+
+def test_hole_weight_acts_only_on_targets_with_a_hole():
+    cfg = PlanConfig(finish_hole_weight=2.0)
+    assert cfg.for_target(True).finish_hole_weight == 2.0
+    assert cfg.for_target(False).finish_hole_weight == 1.0
+    base = PlanConfig()
+    assert base.for_target(False) is base  # at the default nothing to change
+
+
 def test_support_parts_and_share_shortfall_of_a_split_target():
     """Two discs of cubes (3 x 3 and 3 x 2) are two parts with the target's shares 9/15 and 6/15; the
     shortfall counts objects, with the slack; a one-part target has none."""

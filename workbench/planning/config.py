@@ -301,6 +301,15 @@ class PlanConfig:
                                 "a few mm wider than the region). 0.003 counted 10-20 cubes of finished rings "
                                 "as stray, more than finish_stray, so the finisher seldom engaged (2/11 rings "
                                 "vs 5/11 at 0)")
+    finish_hole_weight: float = spec(1.0, ge=1.0, le=10.0, help="finisher: an object in a hole of the target's "
+                                     "support (outside it and enclosed by it: the inside of redistribute's ring) "
+                                     "counts this many times in the simulated score. Such an object needs a push "
+                                     "from inside the hole, where the 10 cm blade (wider than the ring's 9 cm "
+                                     "hole) also sweeps the band, while one outside the outer edge is pushed back "
+                                     "by a short push from outside; 1 weighs them alike, so a push that empties "
+                                     "the hole at the price of cubes just past the outer edge scores worse than "
+                                     "one that does nothing. Acts only on targets with a hole (for_target); "
+                                     "1 = off")
     finish_share_weight: float = spec(0.1, ge=0.0, help="finisher: > 0 adds this (m) times the share shortfall of "
                                       "the target support's parts to the simulated score (split: a disc holding less "
                                       "than the target's share less balance_slack of the objects); the finisher "
@@ -366,7 +375,10 @@ class PlanConfig:
         """This section as the finisher runs it on a fitted target with (``has_hole``) or without a
         hole: on a target with one, ``finish_stray_hole`` (> 0) replaces ``finish_stray`` and
         ``finish_full_twin_hole`` sets the full twin and ``finish_samples_hole`` (> 0) replaces
-        ``finish_samples`` (the finisher off stays off)."""
+        ``finish_samples`` (the finisher off stays off); on a target without one ``finish_hole_weight``
+        is 1 (it has nothing to weigh)."""
+        if not has_hole and self.finish_hole_weight != 1.0:  # no hole, nothing to weigh
+            return dataclasses.replace(self, finish_hole_weight=1.0)
         if not (self.finish_stray and has_hole):
             return self
         changes: dict = {}

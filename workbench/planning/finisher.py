@@ -243,6 +243,11 @@ class TargetSupport:
                 nb_out |= ~sh
         self._edge_in = cols[(self.inside & nb_out).reshape(-1)]
         self._edge_out = cols[(~self.inside & nb_in).reshape(-1)]
+        # its holes: outside columns that no chain of outside columns joins to the grid's edge
+        free = torch.from_numpy(~self.inside)
+        edge = torch.zeros_like(free)
+        edge[0, :], edge[-1, :], edge[:, 0], edge[:, -1] = True, True, True, True
+        self.hole = (free & ~flood_fill(edge & free, free)).numpy()
         self._deep: dict[tuple, np.ndarray] = {}
         # its parts (8-connected components: split's two discs) and the target's share of each, the
         # opacity-weighted fraction of the target's Gaussians over it; parts with less than
@@ -320,6 +325,11 @@ class TargetSupport:
 
     def _column_inside(self, xy: np.ndarray) -> np.ndarray:
         return self.inside[self._index(xy)]
+
+    def in_hole(self, xy: np.ndarray) -> np.ndarray:
+        """(n,) bool: whether each point lies in a hole of the support (its nearest grid column is
+        outside the support and enclosed by it)."""
+        return self.hole[self._index(np.asarray(xy, dtype=np.float64).reshape(-1, 2))]
 
     def signed_distance(self, xy: np.ndarray) -> np.ndarray:
         """(n,) metres from each point to the support's edge: > 0 outside (distance to the nearest
@@ -415,17 +425,23 @@ def transfer_candidates(objs: np.ndarray, support: TargetSupport, sim, depth: fl
 
 
 def support_score(pos: np.ndarray, support: TargetSupport, margin: float, physics_issues=(),
-                  share_weight: float = 0.0, share_slack: float = 0.1) -> float:
+                  share_weight: float = 0.0, share_slack: float = 0.1, hole_weight: float = 1.0) -> float:
     """How far a (simulated) state is from the support, in metres: the mean positive signed distance of
     the object centres (plus ``margin``) and 1 cm times the fraction outside, plus ``share_weight`` (m)
     times the parts' share shortfall (:meth:`TargetSupport.share_shortfall`, split's discs), plus 1 when
     the push raised physics issues -- :func:`~workbench.sim.tasks.oracle_score` with the fitted support
-    for the region(s)."""
+    for the region(s). ``hole_weight`` != 1 counts an object in a hole of the support
+    (:meth:`TargetSupport.in_hole`) that many times in the mean distance and the fraction."""
     if len(pos) == 0:
         return 1.0 if physics_issues else 0.0
     xy = np.asarray(pos)[:, :2]
     sd = support.signed_distance(xy) + margin
-    score = (1.0 if physics_issues else 0.0) + float(sd.clip(min=0.0).mean()) + 0.01 * float((sd > 0).mean())
+    out = (sd > 0).astype(np.float64)
+    dist = sd.clip(min=0.0)
+    if hole_weight != 1.0:
+        w = np.where(support.in_hole(xy), hole_weight, 1.0)
+        out, dist = out * w, dist * w
+    score = (1.0 if physics_issues else 0.0) + float(dist.mean()) + 0.01 * float(out.mean())
     if share_weight > 0:
         score += share_weight * support.share_shortfall(xy, share_slack)
     return score
@@ -544,7 +560,7 @@ class PhysicsFinisher:
         scores = np.zeros((len(cands),))
         score_now = 0.0
         variants = self.variants(objs, quats, yaws)
-        share = (c.finish_share_weight, self.share_slack)
+        share = (c.finish_share_weight, self.share_slack, c.finish_hole_weight)
         for pos, quat in variants:
             start, ends, issues = self.pool.run(pos, quat, cands)
             score_now += support_score(start, sup, c.finish_margin, (), *share) / len(variants)
