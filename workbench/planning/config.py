@@ -306,10 +306,13 @@ class PlanConfig:
                                      "counts this many times in the simulated score. Such an object needs a push "
                                      "from inside the hole, where the 10 cm blade (wider than the ring's 9 cm "
                                      "hole) also sweeps the band, while one outside the outer edge is pushed back "
-                                     "by a short push from outside; 1 weighs them alike, so a push that empties "
-                                     "the hole at the price of cubes just past the outer edge scores worse than "
-                                     "one that does nothing. Acts only on targets with a hole (for_target); "
-                                     "1 = off")
+                                     "by a short push from outside; 1 weighs them alike, so a push that brings "
+                                     "one in from the hole and leaves two just past the outer edge scores worse "
+                                     "than doing nothing. Acts only on targets with a hole (for_target). 2 with "
+                                     "the schema-7 default, three draws of the 29 rings of redistribute seeds "
+                                     "0-99: 20/87 solved against 20/87 (12 each alone), 131 cubes left in the "
+                                     "hole against 164 but 171 past the outer edge against 112 (outer strays are "
+                                     "not cheap to clear), state error +0.5 mm; so it is off. 1 = off")
     finish_share_weight: float = spec(0.1, ge=0.0, help="finisher: > 0 adds this (m) times the share shortfall of "
                                       "the target support's parts to the simulated score (split: a disc holding less "
                                       "than the target's share less balance_slack of the objects); the finisher "
