@@ -661,11 +661,16 @@ def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float
     (:func:`support_columns`) that no chain of such columns joins to the grid's edge (8-connected
     flood fill from the edge). ``seal`` > 0 first closes the support by a box of that half-width, so
     a narrow break does not open a hole to the outside."""
-    free = ~support_columns(d_target, field, level, seal)  # (nx, ny) columns outside the support
+    hole = enclosed(~support_columns(d_target, field, level, seal))  # (nx, ny) columns outside the support
+    return hole[..., None].expand(field.nx, field.ny, field.nz).reshape(-1)
+
+
+def enclosed(free: torch.Tensor) -> torch.Tensor:
+    """(nx, ny) bool: the cells of ``free`` (nx, ny) bool that no 8-connected chain of free cells joins
+    to the grid's edge -- the holes of the region the other cells make."""
     edge = torch.zeros_like(free)
     edge[0, :], edge[-1, :], edge[:, 0], edge[:, -1] = True, True, True, True
-    hole = free & ~flood_fill(edge, free)
-    return hole[..., None].expand(field.nx, field.ny, field.nz).reshape(-1)
+    return free & ~flood_fill(edge, free)
 
 
 def leak_cost(d_pred: torch.Tensor, d_target: torch.Tensor, level: float, kind: str = "mass",

@@ -48,7 +48,7 @@ import torch
 
 from workbench.errors import DataError
 from workbench.perception.gaussians import Gaussians
-from workbench.planning.density import GridDensityField, flood_fill, support_columns
+from workbench.planning.density import GridDensityField, enclosed, flood_fill, support_columns
 from workbench.threads import cpu_share
 
 
@@ -244,10 +244,7 @@ class TargetSupport:
         self._edge_in = cols[(self.inside & nb_out).reshape(-1)]
         self._edge_out = cols[(~self.inside & nb_in).reshape(-1)]
         # its holes: outside columns that no chain of outside columns joins to the grid's edge
-        free = torch.from_numpy(~self.inside)
-        edge = torch.zeros_like(free)
-        edge[0, :], edge[-1, :], edge[:, 0], edge[:, -1] = True, True, True, True
-        self.hole = (free & ~flood_fill(edge & free, free)).numpy()
+        self.hole = enclosed(torch.from_numpy(~self.inside)).numpy()
         self._deep: dict[tuple, np.ndarray] = {}
         # its parts (8-connected components: split's two discs) and the target's share of each, the
         # opacity-weighted fraction of the target's Gaussians over it; parts with less than
@@ -560,12 +557,12 @@ class PhysicsFinisher:
         scores = np.zeros((len(cands),))
         score_now = 0.0
         variants = self.variants(objs, quats, yaws)
-        share = (c.finish_share_weight, self.share_slack, c.finish_hole_weight)
+        weights = (c.finish_share_weight, self.share_slack, c.finish_hole_weight)
         for pos, quat in variants:
             start, ends, issues = self.pool.run(pos, quat, cands)
-            score_now += support_score(start, sup, c.finish_margin, (), *share) / len(variants)
+            score_now += support_score(start, sup, c.finish_margin, (), *weights) / len(variants)
             for i, (end, bad) in enumerate(zip(ends, issues)):
-                scores[i] += support_score(end, sup, c.finish_margin, bad, *share) / len(variants)
+                scores[i] += support_score(end, sup, c.finish_margin, bad, *weights) / len(variants)
         if len(cands) == 0:
             return {"push": None, "index": -1, "scores": [], "candidates": cands, "score_now": score_now}
         k = int(np.argmin(scores))
