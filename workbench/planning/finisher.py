@@ -41,6 +41,7 @@ former; :meth:`PlanConfig.for_regions` drops the shares where the target is one 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import numpy as np
@@ -243,8 +244,6 @@ class TargetSupport:
                 nb_out |= ~sh
         self._edge_in = cols[(self.inside & nb_out).reshape(-1)]
         self._edge_out = cols[(~self.inside & nb_in).reshape(-1)]
-        # its holes: outside columns that no chain of outside columns joins to the grid's edge
-        self.hole = enclosed(torch.from_numpy(~self.inside)).numpy()
         self._deep: dict[tuple, np.ndarray] = {}
         # its parts (8-connected components: split's two discs) and the target's share of each, the
         # opacity-weighted fraction of the target's Gaussians over it; parts with less than
@@ -322,6 +321,12 @@ class TargetSupport:
 
     def _column_inside(self, xy: np.ndarray) -> np.ndarray:
         return self.inside[self._index(xy)]
+
+    @functools.cached_property
+    def hole(self) -> np.ndarray:
+        """(nx, ny) bool: the support's holes, outside columns that no chain of outside columns joins to
+        the grid's edge (found on first use: only ``finish_hole_weight`` needs them)."""
+        return enclosed(torch.from_numpy(~self.inside)).numpy()
 
     def in_hole(self, xy: np.ndarray) -> np.ndarray:
         """(n,) bool: whether each point lies in a hole of the support (its nearest grid column is
