@@ -399,3 +399,27 @@ def test_goal_support_is_tighter_and_engages_on_objects_only_it_calls_stray():
         assert fin.goal_support(zt) is fin.support(zt)
         info = fin.assess(z, zt)
         assert "goal_stray" not in info and not info["engaged"]
+
+
+def test_true_state_replaces_the_estimate():
+    """plan.finish_true_state (a diagnostic): the finisher counts and simulates the true poses it is handed,
+    not the objects estimated from the fit, and goes back to the estimate without them."""
+    sim = SimConfig(num_particles=3)
+    cfg = PlanConfig(finish_stray=3, finish_candidates=6, finish_workers=1, finish_true_state=True)
+    zt = disc_target()
+    seen = np.array([[0.49, -0.01, 0.005], [0.51, 0.012, 0.005], [0.505, -0.012, 0.005]])
+    z = cube_surface(seen, seed=3)  # what the fit shows: every cube inside
+    true = seen.copy()
+    true[2] = [0.575, 0.02, 0.005]  # what is: the third one out
+    yaw = np.array([0.0, 0.3, 0.6])
+    quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
+    from workbench.sim.config import CameraConfig
+
+    with PhysicsFinisher(sim, CameraConfig(), cfg) as fin:
+        assert fin.assess(z, zt)["stray"] == 0 and fin.quats is None
+        info = fin.assess(z, zt, (true, quat))
+        assert info["stray"] == 1 and info["engaged"] and np.array_equal(info["objects"], true)
+        assert np.array_equal(fin.quats, quat) and fin.yaws is None
+        u, info = fin.finish(info, zt, np.array([0.40, -0.10, 0.42, -0.10]))
+        assert info["index"] > 0 and info["score"] < 0.25 * info["score_now"] and u[2] < u[0]  # brought home
+        assert not fin.assess(z, zt)["engaged"] and fin.quats is None  # the estimate again

@@ -344,6 +344,12 @@ class PlanConfig:
                                  "has no candidate); saves the MPC's time in the end game (an engaged push 1.2x "
                                  "a plain one instead of 2.3x), but solved 0 of the first 14 rings against 4 "
                                  "with the MPC's push among the candidates, so it is off")
+    finish_true_state: bool = spec(False, help="finisher, a diagnostic (reads the simulator's true state: not a "
+                                   "method): the objects it counts out and builds its twin from are the true "
+                                   "poses instead of those estimated from the fitted Gaussians (the first copy "
+                                   "at the true orientations, further copies jittered about them as about an "
+                                   "estimate); the target's support stays the fitted one. What an exact object "
+                                   "estimate would buy the finisher")
     finish_goal_level: float = spec(0.0, ge=0.0, lt=1.0, help="finisher: > 0 = the support its candidates aim "
                                     "into and its simulated outcomes are scored on is the target's sharp density "
                                     "above this fraction of its peak (tighter than leak_level's, which still counts "

@@ -305,7 +305,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 if model is not None:
                     u = None
                     if finisher is not None:  # end game: how many objects are out, and whether to finish them
-                        finish = finisher.assess(z, z_target)
+                        # (plan.finish_true_state, a diagnostic: the true poses instead of the estimate)
+                        finish = finisher.assess(z, z_target, (pos, quat) if pcfg.finish_true_state else None)
                         if finish["engaged"] and pcfg.finish_skip_mpc:
                             u, finish = finisher.finish(finish, z_target, None)
                     if u is None:  # the gradient MPC (also when the finisher has no candidate of its own)

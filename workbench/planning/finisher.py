@@ -467,6 +467,7 @@ class PhysicsFinisher:
         self._support: tuple[torch.Tensor, TargetSupport] | None = None
         self._goal: tuple[torch.Tensor, TargetSupport] | None = None
         self.yaws: np.ndarray | None = None  # the last estimate's yaws (finish_yaw)
+        self.quats: np.ndarray | None = None  # the last assessment's true orientations (finish_true_state)
 
     @property
     def share_slack(self) -> float:
@@ -573,14 +574,23 @@ class PhysicsFinisher:
         k = int(np.argmin(scores))
         return {"push": cands[k], "index": k, "scores": scores.tolist(), "candidates": cands, "score_now": score_now}
 
-    def assess(self, z: Gaussians, z_target: Gaussians) -> dict:
+    def assess(self, z: Gaussians, z_target: Gaussians,
+               truth: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
         """Estimate the objects from ``z`` and count those outside the target's support: ``{"stray",
         "engaged", "objects", "candidates", "assess_s"}``, ``engaged`` when 1 to ``finish_stray`` are
         outside (nothing simulated yet; :meth:`finish` does that). With ``finish_goal_level``, also
         ``goal_stray`` (the objects outside the goal support), and engaged too when none is outside the
-        counting support but some are outside the goal one."""
+        counting support but some are outside the goal one. ``truth`` = (positions (n, 3), wxyz
+        orientations (n, 4)) replaces the estimate (``finish_true_state``, a diagnostic); :meth:`finish`
+        then simulates its first copy at those orientations."""
         t0 = time.perf_counter()
-        objs, n = self.stray(z, z_target)
+        if truth is None:
+            objs, n = self.stray(z, z_target)
+            self.quats = None
+        else:
+            objs, self.quats, self.yaws = (np.array(truth[0], dtype=np.float64),
+                                           np.array(truth[1], dtype=np.float64), None)
+            n = self._outside(self.support(z_target), objs)
         info = {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
                 "candidates": np.zeros((0, 4))}
         if self.transfers:  # a part short of its share engages it too
@@ -605,7 +615,7 @@ class PhysicsFinisher:
         if not info["engaged"]:
             return u_mpc, info
         extra = None if u_mpc is None else np.asarray(u_mpc, dtype=np.float64)[None]
-        ch = self.choose(info["objects"], z_target, extra=extra, yaws=self.yaws)
+        ch = self.choose(info["objects"], z_target, extra=extra, quats=self.quats, yaws=self.yaws)
         k, first = ch["index"], 0 if extra is None else 1
         push = u_mpc if ch["push"] is None else np.asarray(ch["push"], dtype=np.float64)
         info.update(candidates=ch["candidates"][first:], index=k, with_mpc=bool(first),
