@@ -423,3 +423,26 @@ def test_true_state_replaces_the_estimate():
         u, info = fin.finish(info, zt, np.array([0.40, -0.10, 0.42, -0.10]))
         assert info["index"] > 0 and info["score"] < 0.25 * info["score_now"] and u[2] < u[0]  # brought home
         assert not fin.assess(z, zt)["engaged"] and fin.quats is None  # the estimate again
+
+
+def test_true_region_replaces_the_fitted_support():
+    """plan.finish_true_region (a diagnostic): the support is the region's columns, so a cube inside the
+    fitted support's few mm past the region counts as stray."""
+    zt = disc_target()  # cubes within 2.4 cm of (0.5, 0): the fitted support reaches past a 2.8 cm disc
+    disc = lambda xy: np.linalg.norm(np.asarray(xy)[:, :2] - [0.5, 0.0], axis=1) <= 0.028  # noqa: E731
+    bounds = (0.35, 0.65, -0.15, 0.15)
+    fitted, region = TargetSupport(zt, bounds, PlanConfig()), TargetSupport(zt, bounds, PlanConfig(), region=disc)
+    X, Y = np.meshgrid(region.grid.xs.numpy(), region.grid.ys.numpy(), indexing="ij")
+    assert np.array_equal(region.inside, disc(np.c_[X.ravel(), Y.ravel()]).reshape(X.shape))
+    edge = np.array([[0.531, 0.0]])  # 3 mm past the region, inside the fitted support
+    assert fitted.signed_distance(edge)[0] < 0 < region.signed_distance(edge)[0]
+    sim = SimConfig(num_particles=3)
+    objs = np.array([[0.49, -0.01, 0.005], [0.505, 0.012, 0.005], [0.531, 0.0, 0.005]])
+    z = cube_surface(objs, seed=3)
+    from workbench.sim.config import CameraConfig
+
+    cfg = PlanConfig(finish_stray=3, finish_workers=1)
+    with PhysicsFinisher(sim, CameraConfig(), cfg) as fin, PhysicsFinisher(sim, CameraConfig(), cfg, region=disc) as tru:
+        assert np.array_equal(tru.support(zt).inside, region.inside)
+        est = fin.objects(z)
+        assert fin._outside(fin.support(zt), est) == 0 and tru._outside(tru.support(zt), est) == 1

@@ -350,6 +350,11 @@ class PlanConfig:
                                    "at the true orientations, further copies jittered about them as about an "
                                    "estimate); the target's support stays the fitted one. What an exact object "
                                    "estimate would buy the finisher")
+    finish_true_region: bool = spec(False, help="finisher, a diagnostic (reads the task's regions, which the "
+                                    "planner is never given: not a method): the support it counts objects out of, "
+                                    "aims its candidates into and scores them on is the target region(s) itself, "
+                                    "not the fitted target's support, which reaches a few mm past the region (see "
+                                    "finish_goal_level). What knowing the region would buy the finisher")
     finish_goal_level: float = spec(0.0, ge=0.0, lt=1.0, help="finisher: > 0 = the support its candidates aim "
                                     "into and its simulated outcomes are scored on is the target's sharp density "
                                     "above this fraction of its peak (tighter than leak_level's, which still counts "

@@ -215,19 +215,24 @@ class TargetSupport:
     ``query_heights``): the
     columns where the target's sharp density exceeds ``leak_level`` times its peak at some height,
     closed (dilation, then erosion) by a box of half-width ``seal`` (default ``hole_seal``): the target
-    arrangement covers its region sparsely, and the gaps between its objects are inside too."""
+    arrangement covers its region sparsely, and the gaps between its objects are inside too.
+    ``region`` (a function of (n, 2) points returning (n,) bools; ``finish_true_region``, a diagnostic)
+    replaces those columns by the ones it contains; the parts' shares are still the target's."""
 
-    def __init__(self, z_target: Gaussians, bounds, cfg, seal: float | None = None):
+    def __init__(self, z_target: Gaussians, bounds, cfg, seal: float | None = None, region=None):
         seal = cfg.hole_seal if seal is None else seal
         self.grid = GridDensityField.over(bounds, cfg.finish_spacing, cfg.query_heights, cfg.query_margin,
                                           min_scale=cfg.leak_scale, cutoff_sigmas=cfg.leak_cutoff_sigmas)
         gr = self.grid
-        with torch.no_grad():
-            d = gr(z_target.detach())[0]
-        # closed: the gaps between a sparse target's objects are inside
-        self.inside = support_columns(d, gr, cfg.leak_level, seal).numpy()
         X, Y = np.meshgrid(gr.xs.numpy(), gr.ys.numpy(), indexing="ij")
         cols = np.stack([X, Y], -1).reshape(-1, 2)
+        if region is None:
+            with torch.no_grad():
+                d = gr(z_target.detach())[0]
+            # closed: the gaps between a sparse target's objects are inside
+            self.inside = support_columns(d, gr, cfg.leak_level, seal).numpy()
+        else:
+            self.inside = np.asarray(region(cols), dtype=bool).reshape(X.shape)
         flat = self.inside.reshape(-1)
         self.inside_cols, self.outside_cols = cols[flat], cols[~flat]
         self.pitch = min(gr.hx, gr.hy)
@@ -455,10 +460,11 @@ class PhysicsFinisher:
     with ``finish_workers`` > 1, worker processes: :class:`~workbench.planning.twin.TwinPool`); call
     :meth:`close` (or use ``with``)."""
 
-    def __init__(self, sim, cameras, cfg, bounds=None):
+    def __init__(self, sim, cameras, cfg, bounds=None, region=None):
         from workbench.planning.twin import TwinPool
 
         self.sim, self.cfg = sim, cfg
+        self.region = region  # the task's regions in place of the fitted support (finish_true_region)
         self.bounds = sim.workspace if bounds is None else bounds
         self.twin = dataclasses.replace(sim, lift_height=cfg.finish_lift or sim.lift_height,
                                         solver_iterations=cfg.finish_iterations or sim.solver_iterations)
@@ -495,7 +501,7 @@ class PhysicsFinisher:
         t = z_target.means.detach()
         hit = getattr(self, slot)
         if hit is None or hit[0].shape != t.shape or not torch.equal(hit[0], t):
-            hit = (t.clone(), TargetSupport(z_target, self.bounds, cfg))
+            hit = (t.clone(), TargetSupport(z_target, self.bounds, cfg, region=self.region))
             setattr(self, slot, hit)
         return hit[1]
 
