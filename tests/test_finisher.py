@@ -425,8 +425,8 @@ def test_true_state_replaces_the_estimate():
         assert not fin.assess(z, zt)["engaged"] and fin.quats is None  # the estimate again
 
 
-def test_true_region_replaces_the_fitted_support():
-    """plan.finish_true_region (a diagnostic): the support is the region's columns, so a cube inside the
+def test_goal_region_replaces_the_fitted_support():
+    """plan.finish_goal_region: the support is the region's columns, so a cube inside the
     fitted support's few mm past the region counts as stray."""
     zt = disc_target()  # cubes within 2.4 cm of (0.5, 0): the fitted support reaches past a 2.8 cm disc
     disc = lambda xy: np.linalg.norm(np.asarray(xy)[:, :2] - [0.5, 0.0], axis=1) <= 0.028  # noqa: E731

@@ -350,11 +350,14 @@ class PlanConfig:
                                    "at the true orientations, further copies jittered about them as about an "
                                    "estimate); the target's support stays the fitted one. What an exact object "
                                    "estimate would buy the finisher")
-    finish_true_region: bool = spec(False, help="finisher, a diagnostic (reads the task's regions, which the "
-                                    "planner is never given: not a method): the support it counts objects out of, "
-                                    "aims its candidates into and scores them on is the target region(s) itself, "
-                                    "not the fitted target's support, which reaches a few mm past the region (see "
-                                    "finish_goal_level). What knowing the region would buy the finisher")
+    finish_goal_region: bool = spec(False, help="finisher: the goal it counts objects out of, aims its candidates "
+                                    "into and scores them on is the task's target region(s) -- the goal given as a "
+                                    "shape in the table plane, as a user who draws it would give it -- instead of "
+                                    "the support of the fitted target Gaussians, which reaches a few mm past the "
+                                    "region in places and hugs the target's own cubes in others (40 % of the cubes "
+                                    "failed rings leave out lie inside it: benchmarks/bench_support_misses.py). The "
+                                    "gradient MPC still plans on Z_target alone. Not the paper's interface (its "
+                                    "goal is a target observation), so off by default")
     finish_goal_level: float = spec(0.0, ge=0.0, lt=1.0, help="finisher: > 0 = the support its candidates aim "
                                     "into and its simulated outcomes are scored on is the target's sharp density "
                                     "above this fraction of its peak (tighter than leak_level's, which still counts "

@@ -270,9 +270,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             finisher = None
             if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
                 fcfg = pcfg.for_target(target_hole)  # finish_stray_hole, finish_samples_hole on a ring
-                # (plan.finish_true_region, a diagnostic: the task's regions in place of the fitted support)
+                # (plan.finish_goal_region: the task's target regions in place of the fitted support)
                 finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, fcfg,
-                                                               region=task.contains if pcfg.finish_true_region else None))
+                                                               region=task.contains if pcfg.finish_goal_region else None))
             centers = np.array([r.center() for r in task.regions])
             iter_base = 0
             pos, quat = scene.particle_states()

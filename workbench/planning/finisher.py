@@ -216,8 +216,9 @@ class TargetSupport:
     columns where the target's sharp density exceeds ``leak_level`` times its peak at some height,
     closed (dilation, then erosion) by a box of half-width ``seal`` (default ``hole_seal``): the target
     arrangement covers its region sparsely, and the gaps between its objects are inside too.
-    ``region`` (a function of (n, 2) points returning (n,) bools; ``finish_true_region``, a diagnostic)
-    replaces those columns by the ones it contains; the parts' shares are still the target's."""
+    ``region`` (a function of (n, 2) points returning (n,) bools: the task's target regions, with
+    ``finish_goal_region``) replaces those columns by the ones it contains; the parts' shares are still
+    the target's."""
 
     def __init__(self, z_target: Gaussians, bounds, cfg, seal: float | None = None, region=None):
         seal = cfg.hole_seal if seal is None else seal
@@ -464,7 +465,7 @@ class PhysicsFinisher:
         from workbench.planning.twin import TwinPool
 
         self.sim, self.cfg = sim, cfg
-        self.region = region  # the task's regions in place of the fitted support (finish_true_region)
+        self.region = region  # the task's regions in place of the fitted support (finish_goal_region)
         self.bounds = sim.workspace if bounds is None else bounds
         self.twin = dataclasses.replace(sim, lift_height=cfg.finish_lift or sim.lift_height,
                                         solver_iterations=cfg.finish_iterations or sim.solver_iterations)
