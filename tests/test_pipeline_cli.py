@@ -4,6 +4,7 @@ The recordings each stage writes are read back and must hold the entities the st
 """
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -436,6 +437,22 @@ def test_finisher_episode(pipeline):
     r2 = read_rrd(rrd2)
     assert r2.has("world/plan/chosen", "Arrows3D") and r2.has("world/plan/finisher/candidates", "Arrows3D")
     assert_rrd_verifies(rrd2)
+    # plan.finish_true_state + finish_goal_region: the true cubes counted against the region itself, so
+    # the finisher's stray count is the episode's own count of cubes outside the target
+    out3 = root / "finish-truth.json"
+    p3 = run_cli("episode", "--task", "collect", "--seed", 1, "--checkpoint", root / "runA", *TINY, *SPLAT_TINY,
+                 *PLAN_TINY, "--set", "episode.max_pushes=1", "--set", "plan.finish_stray=12",
+                 "--set", "plan.finish_candidates=2", "--set", "plan.finish_true_state=true",
+                 "--set", "plan.finish_goal_region=true", "--summary", out3, "--record", root / "finish-truth.rrd")
+    f0 = float(re.search(r"push  0: in-target (\d\.\d+)", p3.stdout).group(1))
+    f3 = json.loads(out3.read_text())["log"][0]["finish"]
+    assert f3["stray"] == 12 - round(f0 * 12) and f3["engaged"]
+    from workbench.recording.inspect import read as read_recording
+
+    rec = read_recording(root / "finish-truth.rrd")  # the cubes the finisher simulated are the true ones
+    est = rec.at("/world/plan/finisher/objects", "push", 0, exact=True)["Boxes3D:centers"]
+    true = rec.at("/world/particles", "push", 0, exact=True)["Boxes3D:centers"]
+    assert np.allclose(np.asarray(est, dtype=np.float64), np.asarray(true, dtype=np.float64), atol=1e-6)
 
 
 def test_bad_inputs(pipeline, tmp_path):
