@@ -11,7 +11,8 @@ them. This module closes that gap without reading the true state: it
    cluster's yaw from its smallest outline, :func:`estimate_yaws`, else random yaws);
 2. finds the **target's support** from the fitted target Z_target (:class:`TargetSupport`: the grid
    columns, pitch ``finish_spacing``, where the target's sharp leak-field density exceeds ``leak_level``
-   of its peak, closed by ``hole_seal``; signed distance to its edge);
+   of its peak, closed by ``hole_seal``; signed distance to its edge) -- or, with ``finish_goal_region``,
+   the task's target region(s) on that grid, the goal given as a shape;
 3. proposes **finishing pushes** for the objects outside it (:func:`finishing_candidates`: the blade
    put down behind the object, centred on it or shifted along the blade, carried toward the nearest
    point well inside the support, long enough to leave it ``finish_depth`` inside the edge), and on a
