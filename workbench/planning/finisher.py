@@ -493,8 +493,9 @@ class PhysicsFinisher:
 
     def goal_support(self, z_target: Gaussians) -> TargetSupport:
         """The support the candidates aim into and are scored on: the counting one, or with
-        ``finish_goal_level`` the tighter support of the density above that fraction of its peak."""
-        if self.cfg.finish_goal_level <= 0:
+        ``finish_goal_level`` the tighter support of the density above that fraction of its peak (not
+        with ``finish_goal_region``: the region is both)."""
+        if self.cfg.finish_goal_level <= 0 or self.region is not None:
             return self.support(z_target)
         return self._cached_support("_goal", z_target, dataclasses.replace(self.cfg, leak_level=self.cfg.finish_goal_level))
 
@@ -593,12 +594,11 @@ class PhysicsFinisher:
         then simulates its first copy at those orientations."""
         t0 = time.perf_counter()
         if truth is None:
-            objs, n = self.stray(z, z_target)
-            self.quats = None
+            objs, self.quats = self.objects(z), None
         else:
             objs, self.quats, self.yaws = (np.array(truth[0], dtype=np.float64),
                                            np.array(truth[1], dtype=np.float64), None)
-            n = self._outside(self.support(z_target), objs)
+        n = self._outside(self.support(z_target), objs)
         info = {"stray": n, "engaged": 0 < n <= self.cfg.finish_stray, "objects": objs,
                 "candidates": np.zeros((0, 4))}
         if self.transfers:  # a part short of its share engages it too
