@@ -446,3 +446,32 @@ def test_goal_region_replaces_the_fitted_support():
         assert np.array_equal(tru.support(zt).inside, region.inside)
         est = fin.objects(z)
         assert fin._outside(fin.support(zt), est) == 0 and tru._outside(tru.support(zt), est) == 1
+
+
+def test_goal_erode_shrinks_the_fitted_support_by_whole_columns():
+    """plan.finish_goal_erode: the fitted support eroded by a box (one column per 2.5 mm at the
+    default finish_spacing); the target's own cubes stay inside, a cube just past the region does not."""
+    from workbench.planning.density import erode_columns
+
+    zt = disc_target()
+    bounds = (0.35, 0.65, -0.15, 0.15)
+    fitted = TargetSupport(zt, bounds, PlanConfig())
+    eroded = TargetSupport(zt, bounds, PlanConfig(finish_goal_erode=0.0025))
+    a = fitted.inside
+    pad = np.pad(a, 1, constant_values=True)  # a brute-force 3x3 erosion (the grid's edge does not erode)
+    want = np.ones_like(a)
+    for dx in (0, 1, 2):
+        for dy in (0, 1, 2):
+            want &= pad[dx: dx + a.shape[0], dy: dy + a.shape[1]]
+    assert np.array_equal(eroded.inside, want) and eroded.inside.sum() < fitted.inside.sum()
+    lost = fitted.inside.sum() - eroded.inside.sum()
+    assert lost == (fitted.inside & ~want).sum() > 0
+    edge = np.array([[0.531, 0.0]])  # 3 mm past a 2.8 cm disc: inside as fitted, out once eroded
+    assert fitted.signed_distance(edge)[0] < 0 < eroded.signed_distance(edge)[0]
+    cubes = zt.means.detach().numpy()[:, :2]
+    assert (eroded.signed_distance(cubes) < 0).mean() > 0.9  # the target's own surface mostly inside
+    # half a column rounds to none; the function leaves a grid without an edge alone
+    assert np.array_equal(TargetSupport(zt, bounds, PlanConfig(finish_goal_erode=0.001)).inside, fitted.inside)
+    full = torch.ones(5, 4, dtype=torch.bool)
+    assert erode_columns(full, fitted.grid, 0.005).all()
+    assert "finish_goal_region" in PlanConfig(finish_goal_erode=0.0025, finish_goal_region=True).check()

@@ -358,6 +358,17 @@ class PlanConfig:
                                     "failed rings leave out lie inside it: benchmarks/bench_support_misses.py). The "
                                     "gradient MPC still plans on Z_target alone. Not the paper's interface (its "
                                     "goal is a target observation), so off by default")
+    finish_goal_erode: float = spec(0.0, ge=0.0, le=0.02, help="finisher: > 0 = the fitted target's support it "
+                                    "counts objects out of, aims its candidates into and scores them on is eroded "
+                                    "by a box of this half-width (m, rounded to whole columns of finish_spacing): "
+                                    "the support at leak_level reaches past the target's objects by their half "
+                                    "size and the Gaussians' spread, so an object just outside the region is on it "
+                                    "(on the 29 rings of redistribute seeds 0-99, 9 % of its columns lie outside "
+                                    "the region, and 49 of the 108 cubes the default's failures leave out lie "
+                                    "inside it; eroded by one 2.5 mm column, 1.5 % and 6 of 108, missing 22 % "
+                                    "of the region against 8 %). The goal is still read from Z_target alone "
+                                    "(unlike finish_goal_region); 0 = the support as fitted. Not with "
+                                    "finish_goal_region (the region is not eroded)")
     finish_goal_level: float = spec(0.0, ge=0.0, lt=1.0, help="finisher: > 0 = the support its candidates aim "
                                     "into and its simulated outcomes are scored on is the target's sharp density "
                                     "above this fraction of its peak (tighter than leak_level's, which still counts "
@@ -424,6 +435,8 @@ class PlanConfig:
                                                           "hole)" if self.init_nudge > 0 else ""))
         if not self.query_heights:
             return "query_heights needs at least one height"
+        if self.finish_goal_erode > 0 and self.finish_goal_region:
+            return "finish_goal_erode erodes the fitted support, which finish_goal_region replaces: set one of them"
         return None
 
 

@@ -656,6 +656,14 @@ def support_columns(d_target: torch.Tensor, field: "GridDensityField", level: fl
     return inside > 0.5
 
 
+def erode_columns(inside: torch.Tensor, field: "GridDensityField", half_width: float) -> torch.Tensor:
+    """(nx, ny) bool: the columns of ``inside`` (nx, ny) bool whose whole box of half-width
+    ``half_width`` (m, rounded to whole columns of ``field``) is inside; the grid's edge does not erode."""
+    if half_width <= 0:
+        return inside
+    return _box_mean(inside.to(torch.float64)[None], field.hx, field.hy, 2 * half_width)[0] > 1 - 1e-9
+
+
 def target_holes(d_target: torch.Tensor, field: "GridDensityField", level: float, seal: float = 0.0) -> torch.Tensor:
     """(M,) bool: the target's holes on the full grid ``field`` -- grid columns outside its support
     (:func:`support_columns`) that no chain of such columns joins to the grid's edge (8-connected

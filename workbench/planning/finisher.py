@@ -50,7 +50,7 @@ import torch
 
 from workbench.errors import DataError
 from workbench.perception.gaussians import Gaussians
-from workbench.planning.density import GridDensityField, enclosed, flood_fill, support_columns
+from workbench.planning.density import GridDensityField, enclosed, erode_columns, flood_fill, support_columns
 from workbench.threads import cpu_share
 
 
@@ -216,7 +216,8 @@ class TargetSupport:
     ``query_heights``): the
     columns where the target's sharp density exceeds ``leak_level`` times its peak at some height,
     closed (dilation, then erosion) by a box of half-width ``seal`` (default ``hole_seal``): the target
-    arrangement covers its region sparsely, and the gaps between its objects are inside too.
+    arrangement covers its region sparsely, and the gaps between its objects are inside too; then, with
+    ``finish_goal_erode`` > 0, eroded by a box of that half-width.
     ``region`` (a function of (n, 2) points returning (n,) bools: the task's target regions, with
     ``finish_goal_region``) replaces those columns by the ones it contains; the parts' shares are still
     the target's."""
@@ -232,7 +233,9 @@ class TargetSupport:
             with torch.no_grad():
                 d = gr(z_target.detach())[0]
             # closed: the gaps between a sparse target's objects are inside
-            self.inside = support_columns(d, gr, cfg.leak_level, seal).numpy()
+            inside = support_columns(d, gr, cfg.leak_level, seal)
+            # eroded: the support reaches past the target's objects by their half size and the spread
+            self.inside = erode_columns(inside, gr, cfg.finish_goal_erode).numpy()
         else:
             self.inside = np.asarray(region(cols), dtype=bool).reshape(X.shape)
         flat = self.inside.reshape(-1)
