@@ -1,6 +1,7 @@
 """Can the planner see the cubes a failed trial left out? Where they lie against the fitted target.
 
     python benchmarks/bench_support_misses.py results/main/mpc-redistribute [more result dirs] [--seeds S ...]
+        [--set plan.finish_goal_erode=0.0025]
 
 The planner never sees the target *regions*: it sees the fitted target Gaussians Z_target of the
 target arrangement (50 cubes placed at random inside the regions, centres >= 7.5 mm from their
@@ -12,7 +13,8 @@ observation fitted exactly as the episode does (a few seconds per seed), and eve
 left outside (the summary's ``outside`` positions; summaries made before they were recorded are
 replayed push by push, ~40 s per trial) is located against the target's support on the finisher's grid
 (:class:`workbench.planning.finisher.TargetSupport`: the sharp density's support, closed by
-``hole_seal``, on a ``finish_spacing`` grid). Prints per pattern: the outside cubes, how many of
+``hole_seal``, on a ``finish_spacing`` grid; ``--set`` overrides the result's recipe, e.g. the
+support eroded by ``plan.finish_goal_erode``). Prints per pattern: the outside cubes, how many of
 them lie inside the fitted support (signed distance <= 0) or within 2 mm of it, the median
 distance to the region and to the support, and the failed trials whose every outside cube is
 inside the support (failures no planner that reads only Z_target can tell from a success), with
@@ -66,9 +68,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("results", type=Path, nargs="+", help="result directories of workbench eval")
     ap.add_argument("--seeds", type=int, nargs="*", default=None, help="only these trials")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="override the result's recipe (the support's settings, e.g. plan.finish_goal_erode=0.0025)")
     args = ap.parse_args()
     for d in args.results:
-        recipe = load_recipe(d / "config.toml")
+        recipe = load_recipe(d / "config.toml", args.overrides)
         trials = [json.loads(x) for x in (d / "trials.jsonl").read_text().splitlines() if x.strip()]
         failed = [t for t in trials if not t["success"] and "error" not in t and t.get("outside")
                   and (not args.seeds or t["seed"] in set(args.seeds))]

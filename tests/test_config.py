@@ -160,6 +160,13 @@ def test_resolved_configs_carry_a_schema_and_old_ones_are_migrated(tmp_path):
     old.write_text(tomli_w.dumps(data))
     assert load_recipe(old).plan.finish_samples_hole == 2
     del data["plan"]["finish_samples_hole"]
+    # schema 1-7 outputs counted and scored the ring's end game against the fitted support
+    del data["plan"]["finish_goal_region_hole"]
+    for v in (1, 7):
+        data["schema"] = v
+        old.write_text(tomli_w.dumps(data))
+        assert load_recipe(old).plan.finish_goal_region_hole is False
+    assert r.plan.finish_goal_region_hole is True
     data["schema"] = 1
     old.write_text(tomli_w.dumps(data))
     # an explicit value in an old file is kept; a hand-written recipe (no schema) gets today's default

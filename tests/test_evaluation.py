@@ -576,9 +576,9 @@ def test_compose_extended_checks_the_reruns(tmp_path):
 
 def test_compose_by_target_takes_each_kind_of_target_from_the_row_that_ran_it_alike(tmp_path):
     """A row of a recipe that differs from another only on targets with a hole (the schema-7 ring
-    settings) is composed from that row's trials without a hole and a third row's with one, which ran
-    the rings as the recipe does (here with finish_samples = 3 everywhere: the same on a ring as
-    finish_samples_hole = 3). Another setting, a wrong kind, a missing seed or another row's directory
+    and schema-8 settings) is composed from that row's trials without a hole and a third row's with one,
+    which ran the rings as the recipe does (here with finish_samples = 3 and the region as the goal
+    everywhere: the same on a ring as finish_samples_hole = 3 and finish_goal_region_hole). Another setting, a wrong kind, a missing seed or another row's directory
     is refused; a script does the same from the shell with a one-line error."""
     import subprocess
     import sys as _sys
@@ -598,9 +598,10 @@ def test_compose_by_target_takes_each_kind_of_target_from_the_row_that_ran_it_al
         return dict(_record(seed, ok, 0.01), task="redistribute", target_hole=hole, src=src)
 
     holes = {OFFSET + 1: True, OFFSET + 3: True}  # seeds 1 and 3 have a ring
-    old = ["plan.finish_stray_hole=0", "plan.finish_samples_hole=0"]  # the default until schema 7
+    old = ["plan.finish_stray_hole=0", "plan.finish_samples_hole=0", "plan.finish_goal_region_hole=false"]  # < 7
     base = row("base", [rec(s, s % 2 == 0, holes.get(s, False), "base") for s in range(OFFSET, OFFSET + 4)], old)
-    ring_sets = ["plan.finish_stray_hole=8", "plan.finish_samples=3", "plan.finish_samples_hole=0"]
+    ring_sets = ["plan.finish_stray_hole=8", "plan.finish_samples=3", "plan.finish_samples_hole=0",
+                 "plan.finish_goal_region=true", "plan.finish_goal_region_hole=false"]  # the region everywhere
     rings = row("rings", [rec(s, True, True, "rings") for s in holes], ring_sets)
     new = load_recipe(overrides=["task.name=redistribute", "eval.trials=4"])
     assert (new.plan.finish_stray_hole, new.plan.finish_samples_hole) == (8, 3)
@@ -615,8 +616,8 @@ def test_compose_by_target_takes_each_kind_of_target_from_the_row_that_ran_it_al
     assert load_recipe(tmp_path / "new" / "config.toml").plan.finish_samples_hole == 3 and s["complete"]
     assert compose_by_target(new, base, rings, tmp_path / "new")["successes"] == 4  # composing again: the same
 
-    with pytest.raises(DataError, match="ran targets with a hole otherwise than this recipe.*finish_samples"):
-        compose_by_target(new, base, base, tmp_path / "x")  # the base ran its rings with one copy at <= 3
+    with pytest.raises(DataError, match="ran targets with a hole otherwise than this recipe.*finish_(samples|goal)"):
+        compose_by_target(new, base, base, tmp_path / "x")  # the base ran its rings on the fitted support, one copy
     other = row("other", [rec(s, True, holes.get(s, False), "other") for s in range(OFFSET, OFFSET + 4)],
                 [*old, "plan.num_iters=3"])
     with pytest.raises(DataError, match="without a hole otherwise.*num_iters"):
@@ -637,7 +638,8 @@ def test_compose_by_target_takes_each_kind_of_target_from_the_row_that_ran_it_al
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "compose_by_target.py"
     ok = subprocess.run([_sys.executable, script, "--no-hole", base, "--hole", rings, "--out", tmp_path / "cli",
-                         "--set", "plan.finish_stray_hole=8", "--set", "plan.finish_samples_hole=3"],
+                         "--set", "plan.finish_stray_hole=8", "--set", "plan.finish_samples_hole=3",
+                         "--set", "plan.finish_goal_region_hole=true"],
                         capture_output=True, text=True)
     assert ok.returncode == 0 and "4/4 solved (2 trials from" in ok.stdout, ok.stderr
     assert _lines(tmp_path / "cli") == lines

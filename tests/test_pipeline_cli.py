@@ -389,8 +389,9 @@ def test_oracle_episode(pipeline):
 
 def test_finisher_on_a_ring_runs_its_ring_settings(tmp_path):
     """On a target with a hole (redistribute's ring) the episode runs the finisher with the ring's
-    settings: finish_stray_hole in place of finish_stray and finish_samples_hole (3 by default since
-    schema 7) copies of the estimate per candidate, and says so on the console and in the summary."""
+    settings: finish_stray_hole in place of finish_stray, finish_samples_hole (3 by default since
+    schema 7) copies of the estimate per candidate and the task's region as its goal (since schema 8),
+    and says so on the console and in the summary."""
     out = tmp_path / "ring.json"
     p = run_cli("episode", "--task", "redistribute", "--seed", 1000002, "--set", "cameras.width=64",
                 "--set", "cameras.height=64", "--set", "cameras.num_views=2", *SPLAT_TINY, "--set",
@@ -399,6 +400,7 @@ def test_finisher_on_a_ring_runs_its_ring_settings(tmp_path):
     s = json.loads(out.read_text())
     assert s["target_hole"] and s["regions"] == ["ring"]  # 50 cubes fitted at 64 px still show the hole
     assert (s["plan"]["finish_stray"], s["plan"]["finish_samples"]) == (50, 3)
+    assert s["plan"]["finish_goal"] == "region"  # finish_goal_region_hole (since schema 8): the ring's region
     assert s["log"][0]["finish"]["engaged"]
     assert "2 finishing push(es) simulated on 3 copies of the estimate each" in p.stdout
 
@@ -416,6 +418,7 @@ def test_finisher_episode(pipeline):
     s = json.loads(out.read_text())
     assert s["plan"]["finish_stray"] == 12 and not s["target_hole"]
     assert s["plan"]["finish_samples"] == 1  # finish_samples_hole (3) acts on a ring only
+    assert s["plan"]["finish_goal"] == "fitted"  # and finish_goal_region_hole: the disc's fitted support
     f = s["log"][0]["finish"]
     assert 1 <= f["stray"] <= 12 and f["engaged"] and f["num_candidates"] == 2  # the pile starts off the target
     assert 0 <= f["index"] <= 2 and f["score"] <= f["mpc_score"] and f["finish_s"] > 0

@@ -804,7 +804,7 @@ def test_finish_stray_hole_only_on_targets_with_a_hole():
     """PlanConfig.for_target: finish_stray_hole replaces finish_stray on a target with a hole and
     nowhere else; 0 (or the finisher off) leaves the section as it is. The default (schema 7): up to
     8 strays and three copies per candidate on a ring, 3 and one copy elsewhere."""
-    off = PlanConfig(finish_stray_hole=0, finish_samples_hole=0)  # the default until schema 7
+    off = PlanConfig(finish_stray_hole=0, finish_samples_hole=0, finish_goal_region_hole=False)  # before schema 7
     assert off.for_target(True) == off and off.for_target(False) == off
     cfg = dataclasses.replace(off, finish_stray_hole=8)
     assert cfg.for_target(True).finish_stray == 8 and cfg.for_target(False).finish_stray == 3
@@ -818,9 +818,14 @@ def test_finish_stray_hole_only_on_targets_with_a_hole():
     assert copies.for_target(True).finish_samples == 3 and copies.for_target(False) == copies
     assert dataclasses.replace(copies.for_target(True), finish_samples=1) == copies
     assert PlanConfig(finish_stray=0).for_target(True).finish_samples == 1
+    goal = dataclasses.replace(off, finish_goal_region_hole=True)  # the region as the goal on a ring only
+    assert goal.for_target(True).finish_goal_region and goal.for_target(False) == goal
+    assert dataclasses.replace(goal.for_target(True), finish_goal_region=False) == goal
+    assert not PlanConfig(finish_stray=0).for_target(True).finish_goal_region  # the finisher off stays off
     d = PlanConfig()
     assert (d.for_target(True).finish_stray, d.for_target(True).finish_samples) == (8, 3)
     assert (d.for_target(False).finish_stray, d.for_target(False).finish_samples) == (3, 1)
+    assert d.for_target(True).finish_goal_region and not d.for_target(False).finish_goal_region  # schema 8
 
 
 def test_hole_max_push_length_limits_the_planned_pushes_on_a_ring_only(toy_problem):
@@ -1098,6 +1103,8 @@ def test_eval_signature_holds_the_plan_the_episodes_run():
     assert sig("redistribute") != sig("redistribute", "plan.finish_full_twin_hole=true")
     assert sig("split") == sig("split", "plan.finish_samples_hole=0")  # nor more copies on a ring
     assert sig("redistribute") != sig("redistribute", "plan.finish_samples_hole=0")
+    assert sig("split") == sig("split", "plan.finish_goal_region_hole=false")  # nor the region on a ring
+    assert sig("redistribute") != sig("redistribute", "plan.finish_goal_region_hole=false")
     assert sig("redistribute", "task.pattern=line") == sig("redistribute", "task.pattern=line",
                                                               "plan.finish_stray_hole=0")  # a rectangle has none
     assert sig("redistribute", "task.pattern=corner") != sig("redistribute", "task.pattern=corner",

@@ -11,7 +11,8 @@ A resolved config carries ``schema = SCHEMA_VERSION``. When a new field's defaul
 what an older output did (the leak term, on by default since schema 2), reading a config of an
 older schema first fills that field with the value the output ran with (:data:`MIGRATIONS`; the
 end-game finisher, on by default since schema 5, on split too since schema 6, at up to 8 strays and
-three copies per candidate on a ring since schema 7), so
+three copies per candidate on a ring since schema 7, with the task's region as its goal on a ring
+since schema 8), so
 ``eval --resume``, the report and the benchmarks re-read old result directories as they ran. A
 file without ``schema`` is a hand-written recipe and gets the current defaults.
 """
@@ -39,7 +40,7 @@ from workbench.sim.config import CameraConfig, CollectConfig, SimConfig, TaskCon
 
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 """Layout version of the resolved configs that :func:`save_resolved` writes. Bump it whenever a new
 field's default is not what older outputs did, and add the step to :data:`MIGRATIONS`."""
 
@@ -95,7 +96,14 @@ def _v6_to_v7(data: dict) -> None:
         plan.setdefault(k, 0)
 
 
-MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6, 6: _v6_to_v7}
+def _v7_to_v8(data: dict) -> None:
+    # schema 8 gives the finisher the task's target region as its goal on a target with a hole (the ring);
+    # every output before it counted and scored against the fitted target's support there unless the config
+    # says otherwise (finish_goal_region, everywhere)
+    data.setdefault("plan", {}).setdefault("finish_goal_region_hole", False)
+
+
+MIGRATIONS = {1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4, 4: _v4_to_v5, 5: _v5_to_v6, 6: _v6_to_v7, 7: _v7_to_v8}
 """``MIGRATIONS[v]`` turns a resolved config of schema v into one of schema v + 1 (in place)."""
 
 

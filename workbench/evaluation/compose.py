@@ -1,7 +1,8 @@
 """An evaluation row of a recipe composed from rows that ran each kind of target as that recipe does.
 
 Some planner fields act only on a fitted target whose support has a hole (redistribute's ring):
-``plan.finish_stray_hole``, ``finish_full_twin_hole`` and ``finish_samples_hole`` go through
+``plan.finish_stray_hole``, ``finish_full_twin_hole``, ``finish_samples_hole`` and
+``finish_goal_region_hole`` go through
 :meth:`~workbench.planning.config.PlanConfig.for_target`, and every trial record says which kind of
 target it planned on (``target_hole``). A recipe that changes only those fields plans every target
 without a hole exactly as a row that ran without them, so its row needs only its hole trials run:
@@ -33,7 +34,8 @@ def effective_signature(recipe, has_hole: bool) -> dict:
     of ``recipe`` with its hole fields applied to [plan] (``for_target``) and then cleared, so that
     two recipes that plan that kind of target alike compare equal."""
     plan = recipe.plan.for_target(has_hole)
-    plan = dataclasses.replace(plan, finish_stray_hole=0, finish_full_twin_hole=False, finish_samples_hole=0)
+    plan = dataclasses.replace(plan, finish_stray_hole=0, finish_full_twin_hole=False, finish_samples_hole=0,
+                               finish_goal_region_hole=False)
     return _signature(dataclasses.replace(recipe, plan=plan))
 
 

@@ -158,7 +158,7 @@ def _signature(recipe) -> dict:
     d["plan"].pop("finish_max_regions", None)  # and finish_stray this one's
     if not target_may_have_hole(recipe.task):  # no target of this task has a hole: finish_stray_hole never acts
         for k in ("finish_stray_hole", "finish_full_twin_hole", "finish_samples_hole", "finish_hole_weight",
-                  "hole_max_push_length"):
+                  "finish_goal_region_hole", "hole_max_push_length"):
             d["plan"].pop(k, None)
     if not d["plan"].get("hole_max_push_length"):  # without the ring's push cap its gate means nothing
         d["plan"].pop("hole_cap_stray", None)

@@ -358,6 +358,17 @@ class PlanConfig:
                                     "failed rings leave out lie inside it: benchmarks/bench_support_misses.py). The "
                                     "gradient MPC still plans on Z_target alone. Not the paper's interface (its "
                                     "goal is a target observation), so off by default")
+    finish_goal_region_hole: bool = spec(True, help="on a target whose fitted support has a hole (the ring), the "
+                                         "finisher's goal is the task's target region(s), as with "
+                                         "finish_goal_region there (see there); every other target keeps the "
+                                         "fitted support. The gradient MPC plans on Z_target alone everywhere. "
+                                         "Two draws of the 29 rings of redistribute seeds 0-99: 16/29 and 10/29 "
+                                         "against the schema-7 default's 4/29 and 6/29 (McNemar 19 to 3, p = "
+                                         "0.0009), so 162/200 against 146/200 on redistribute; on lines and "
+                                         "corners the region changed nothing measurable (68/71 against 69/71), "
+                                         "so it is the ring's only. The default since schema 8; False = the "
+                                         "paper's interface, the goal read from the target observation alone "
+                                         "(recipes/paper-goal.toml; the default until schema 7)")
     finish_goal_erode: float = spec(0.0, ge=0.0, le=0.02, help="finisher: > 0 = the fitted target's support it "
                                     "counts objects out of, aims its candidates into and scores them on is eroded "
                                     "by a box of this half-width (m, rounded to whole columns of finish_spacing): "
@@ -402,8 +413,9 @@ class PlanConfig:
     def for_target(self, has_hole: bool) -> "PlanConfig":
         """This section as the finisher runs it on a fitted target with (``has_hole``) or without a
         hole: on a target with one, ``finish_stray_hole`` (> 0) replaces ``finish_stray`` and
-        ``finish_full_twin_hole`` sets the full twin and ``finish_samples_hole`` (> 0) replaces
-        ``finish_samples`` (the finisher off stays off); on a target without one ``finish_hole_weight``
+        ``finish_full_twin_hole`` sets the full twin, ``finish_samples_hole`` (> 0) replaces
+        ``finish_samples`` and ``finish_goal_region_hole`` sets ``finish_goal_region`` (the finisher off
+        stays off); on a target without one ``finish_hole_weight``
         is 1 (it has nothing to weigh)."""
         if not has_hole and self.finish_hole_weight != 1.0:  # no hole, nothing to weigh
             return dataclasses.replace(self, finish_hole_weight=1.0)
@@ -416,6 +428,8 @@ class PlanConfig:
             changes.update(finish_lift=0.0, finish_iterations=0)
         if self.finish_samples_hole:
             changes["finish_samples"] = self.finish_samples_hole
+        if self.finish_goal_region_hole:
+            changes["finish_goal_region"] = True
         return dataclasses.replace(self, **changes) if changes else self
 
     def max_push_length_for(self, has_hole: bool, sim_max: float, stray: int | None = None) -> float:

@@ -270,9 +270,10 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             finisher = None
             if model is not None and pcfg.finish_stray > 0:  # end game: candidates simulated on the perceived state
                 fcfg = pcfg.for_target(target_hole)  # finish_stray_hole, finish_samples_hole on a ring
-                # (plan.finish_goal_region: the task's target regions in place of the fitted support)
+                # (finish_goal_region, or finish_goal_region_hole on a ring: the task's target regions in
+                # place of the fitted support)
                 finisher = stack.enter_context(PhysicsFinisher(sim, recipe.cameras, fcfg,
-                                                               region=task.contains if pcfg.finish_goal_region else None))
+                                                               region=task.contains if fcfg.finish_goal_region else None))
             centers = np.array([r.center() for r in task.regions])
             iter_base = 0
             pos, quat = scene.particle_states()
@@ -456,6 +457,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                      "finish_stray": finisher.cfg.finish_stray if finisher is not None else 0,
                      # copies of the estimate each finishing candidate was simulated on (a ring's finish_samples_hole)
                      "finish_samples": finisher.cfg.finish_samples if finisher is not None else 1,
+                     # the finisher's goal: the task's region(s) (a ring's finish_goal_region_hole) or the fitted support
+                     "finish_goal": ("region" if finisher.region is not None else "fitted") if finisher is not None else None,
                      # threads that ran the batches (the plan_s above depend on it, the pushes do not)
                      "batch_threads": planner.group_threads(batches),
                      # the planner's push-length limit on this target where it is shortened (a ring's
