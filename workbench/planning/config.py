@@ -357,7 +357,8 @@ class PlanConfig:
                                     "region in places and hugs the target's own cubes in others (40 % of the cubes "
                                     "failed rings leave out lie inside it: benchmarks/bench_support_misses.py). The "
                                     "gradient MPC still plans on Z_target alone. Not the paper's interface (its "
-                                    "goal is a target observation), so off by default")
+                                    "goal is a target observation); on every target it is off by default, on a "
+                                    "ring finish_goal_region_hole (on since schema 8) sets it")
     finish_goal_region_hole: bool = spec(True, help="on a target whose fitted support has a hole (the ring), the "
                                          "finisher's goal is the task's target region(s), as with "
                                          "finish_goal_region there (see there); every other target keeps the "
@@ -368,18 +369,23 @@ class PlanConfig:
                                          "corners the region changed nothing measurable (68/71 against 69/71), "
                                          "so it is the ring's only. The default since schema 8; False = the "
                                          "paper's interface, the goal read from the target observation alone "
-                                         "(recipes/paper-goal.toml; the default until schema 7)")
+                                         "(recipes/eval-paper-goal.toml; the default until schema 8)")
     finish_goal_erode: float = spec(0.0, ge=0.0, le=0.02, help="finisher: > 0 = the fitted target's support it "
                                     "counts objects out of, aims its candidates into and scores them on is eroded "
                                     "by a box of this half-width (m, rounded to whole columns of finish_spacing): "
                                     "the support at leak_level reaches past the target's objects by their half "
                                     "size and the Gaussians' spread, so an object just outside the region is on it "
                                     "(on the 29 rings of redistribute seeds 0-99, 9 % of its columns lie outside "
-                                    "the region, and 49 of the 108 cubes the default's failures leave out lie "
-                                    "inside it; eroded by one 2.5 mm column, 1.5 % and 6 of 108, missing 22 % "
-                                    "of the region against 8 %). The goal is still read from Z_target alone "
-                                    "(unlike finish_goal_region); 0 = the support as fitted. Not with "
-                                    "finish_goal_region (the region is not eroded)")
+                                    "the region, and 49 of the 108 cubes the schema-7 default's failures leave "
+                                    "out lie inside it; eroded by one 2.5 mm column, 1.5 % and about 6 of 108, "
+                                    "missing 22 % of the region against 8 %). The goal is still read from Z_target alone "
+                                    "(unlike finish_goal_region), but the eroded support misses the band's "
+                                    "edges where the target's cubes are sparse, so cubes inside the region count "
+                                    "as out: 11-13 'out' where 2-5 were, and at finish_stray_hole = 8 it seldom "
+                                    "engaged; at 16 it solved 0 of the first 7 rings (the default 0, the region "
+                                    "goal 4 of those 7; 28 cubes left out against 21 and 8), so it is off. 0 = "
+                                    "the support as fitted. Not with finish_goal_region (the region is not "
+                                    "eroded; on a ring finish_goal_region_hole replaces it)")
     finish_goal_level: float = spec(0.0, ge=0.0, lt=1.0, help="finisher: > 0 = the support its candidates aim "
                                     "into and its simulated outcomes are scored on is the target's sharp density "
                                     "above this fraction of its peak (tighter than leak_level's, which still counts "
