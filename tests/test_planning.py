@@ -828,6 +828,24 @@ def test_finish_stray_hole_only_on_targets_with_a_hole():
     assert d.for_target(True).finish_goal_region and not d.for_target(False).finish_goal_region  # schema 8
 
 
+def test_hole_fields_act_through_for_target_on_a_ring_only():
+    """HOLE_FIELDS (what compose and the eval signature treat as ring-only): each is a [plan] field
+    whose non-default value changes the finisher's settings on a target with a hole and nowhere else,
+    and at its listed value changes nothing."""
+    from workbench.planning.config import HOLE_FIELDS
+
+    base = PlanConfig(**HOLE_FIELDS)
+    assert base.for_target(True) == base and base.for_target(False) == base
+    on = {"finish_stray_hole": 8, "finish_full_twin_hole": True, "finish_samples_hole": 3,
+          "finish_goal_region_hole": True}
+    assert set(on) == set(HOLE_FIELDS)
+    for k, v in on.items():
+        cfg = dataclasses.replace(base, **{k: v})
+        assert cfg.for_target(True) != cfg, k
+        assert cfg.for_target(False) == cfg, k
+        assert dataclasses.replace(cfg.for_target(True), **{k: HOLE_FIELDS[k]}) != base, k  # it set another field
+
+
 def test_hole_max_push_length_limits_the_planned_pushes_on_a_ring_only(toy_problem):
     """plan.hole_max_push_length: the planner's limit on a target with a hole where at most hole_cap_stray
     objects are estimated out (the simulator's elsewhere, or where it is longer); a limited planner's

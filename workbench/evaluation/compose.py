@@ -2,7 +2,7 @@
 
 Some planner fields act only on a fitted target whose support has a hole (redistribute's ring):
 ``plan.finish_stray_hole``, ``finish_full_twin_hole``, ``finish_samples_hole`` and
-``finish_goal_region_hole`` go through
+``finish_goal_region_hole`` (:data:`~workbench.planning.config.HOLE_FIELDS`) go through
 :meth:`~workbench.planning.config.PlanConfig.for_target`, and every trial record says which kind of
 target it planned on (``target_hole``). A recipe that changes only those fields plans every target
 without a hole exactly as a row that ran without them, so its row needs only its hole trials run:
@@ -27,6 +27,7 @@ from workbench.errors import DataError
 from workbench.evaluation.eval import (SUMMARY_FILE, TRIALS_FILE, _first_difference, _json_default, _signature,
                                       summarize, trial_seeds)
 from workbench.evaluation.extend import _load_row, previous_summary_field
+from workbench.planning.config import HOLE_FIELDS
 from workbench.recipe import save_resolved
 
 def effective_signature(recipe, has_hole: bool) -> dict:
@@ -34,8 +35,7 @@ def effective_signature(recipe, has_hole: bool) -> dict:
     of ``recipe`` with its hole fields applied to [plan] (``for_target``) and then cleared, so that
     two recipes that plan that kind of target alike compare equal."""
     plan = recipe.plan.for_target(has_hole)
-    plan = dataclasses.replace(plan, finish_stray_hole=0, finish_full_twin_hole=False, finish_samples_hole=0,
-                               finish_goal_region_hole=False)
+    plan = dataclasses.replace(plan, **HOLE_FIELDS)
     return _signature(dataclasses.replace(recipe, plan=plan))
 
 

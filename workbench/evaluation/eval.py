@@ -146,6 +146,7 @@ def _rewrite_trials(path: Path, records: list[dict]) -> None:
 
 def _signature(recipe) -> dict:
     """The parts of a recipe that change what a trial does (not where it is written or how fast)."""
+    from workbench.planning.config import HOLE_FIELDS
     from workbench.planning.episode import checkpoint_field
     from workbench.sim.tasks import num_target_regions, target_may_have_hole
 
@@ -157,8 +158,7 @@ def _signature(recipe) -> dict:
     d["plan"].pop("retry_max_regions", None)  # for_regions has applied it: retry_rounds holds its effect
     d["plan"].pop("finish_max_regions", None)  # and finish_stray this one's
     if not target_may_have_hole(recipe.task):  # no target of this task has a hole: finish_stray_hole never acts
-        for k in ("finish_stray_hole", "finish_full_twin_hole", "finish_samples_hole", "finish_hole_weight",
-                  "finish_goal_region_hole", "hole_max_push_length"):
+        for k in (*HOLE_FIELDS, "finish_hole_weight", "hole_max_push_length"):
             d["plan"].pop(k, None)
     if not d["plan"].get("hole_max_push_length"):  # without the ring's push cap its gate means nothing
         d["plan"].pop("hole_cap_stray", None)

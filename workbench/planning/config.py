@@ -460,6 +460,12 @@ class PlanConfig:
         return None
 
 
+HOLE_FIELDS = {"finish_stray_hole": 0, "finish_full_twin_hole": False, "finish_samples_hole": 0,
+               "finish_goal_region_hole": False}
+"""The [plan] fields that :meth:`PlanConfig.for_target` folds into the finisher's settings on a target
+with a hole (the ring), each with its value that changes nothing: a row that differs from another
+only in them plans every target without a hole alike (``workbench.evaluation.compose``)."""
+
 PLANNING_POLICIES = ("mpc", "oracle", "sweep")  # the episode policies that run the planner ([plan])
 MODEL_POLICIES = ("mpc", "oracle")  # ... and those of them that plan with a checkpoint
 
