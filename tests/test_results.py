@@ -32,6 +32,10 @@ PUSH30 = ["mpc-default-policyseed2-push30-redistribute"] + [d for d in REDISTRIB
 DEFAULT7 = ["mpc-default7-redistribute"] + REDISTRIBUTE[1:]
 RINGS7 = [MAIN / "mpc-default7-redistribute"] + [ROOT / "results" / "partial" / f"mpc-finish-samples3-ring-p{p}"
                                                  for p in range(1, 6)]
+# The schema-8 default (the region as the ring's goal): the schema-7 draws' lines and corners (policy
+# seeds 0-3) with the region goal's ring draws of the same policy seeds; the same four draws of schema 7
+DEFAULT8 = DEFAULT7[:4]
+RINGS8 = [ROOT / "results" / "partial" / f"goalregion-ring-p{p}" for p in range(4)]
 
 
 def _pooled(names: list[str], budget: int | None, hole_rows: list[Path] | None = None) -> dict:
@@ -73,6 +77,17 @@ def test_pooled_redistribute_figures_quoted_in_the_docs_reproduce():
     rings = (f"the ring {new['per_pattern']['ring']['solved']}/{new['per_pattern']['ring']['trials']} against "
              f"{six['per_pattern']['ring']['solved']}/{six['per_pattern']['ring']['trials']}")
     assert rings in flat_readme and rings in flat
+
+    region = _pooled(DEFAULT8, 20, RINGS8)  # the schema-8 default: only the rings differ again
+    same = _pooled(DEFAULT8, 20, RINGS7[:4])
+    assert (region["rows"], region["seeds"]) == (4, 100)
+    lo, hi = region["rate_ci"]
+    quoted = f"**{region['solved']}/{region['trials']} = {region['rate']:.3f}** [{lo:.3f}, {hi:.3f}]"
+    assert quoted in flat_readme and quoted in flat
+    assert f"{same['solved']}/{same['trials']} = {same['rate']:.3f}" in flat_readme
+    assert f"the ring {region['per_pattern']['ring']['solved']}/{region['per_pattern']['ring']['trials']}" in flat
+    composed = read_row(MAIN / "mpc-default8-redistribute")  # its first draw is the composed row
+    assert region["per_row"][0] == sum(bool(t["success"]) for t in composed.values()) == 85
 
     four = _pooled(PUSH30, None)
     lo, hi = four["rate_ci"]
