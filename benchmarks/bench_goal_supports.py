@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -30,13 +29,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_endgame import fitted_target  # noqa: E402
+from bench_paired import read_row  # noqa: E402
 
 from workbench.planning.finisher import TargetSupport  # noqa: E402
 from workbench.recipe import load_recipe  # noqa: E402
-
-
-def read_trials(d: Path) -> list[dict]:
-    return [json.loads(x) for x in (d / "trials.jsonl").read_text().splitlines() if x.strip()]
 
 
 def main() -> None:
@@ -48,7 +44,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="*", default=None, help="only these task seeds")
     args = ap.parse_args()
     recipe = load_recipe(args.result / "config.toml")
-    rows = {d: {t["seed"]: t for t in read_trials(d) if "error" not in t} for d in [args.result, *args.failures]}
+    rows = {d: read_row(d) for d in [args.result, *args.failures]}
     seeds = [s for s, t in rows[args.result].items() if t.get("target_hole") and (not args.seeds or s in args.seeds)]
     if not seeds:
         raise SystemExit(f"error: {args.result} has no trial on a target with a hole")
@@ -64,10 +60,10 @@ def main() -> None:
     for i, seed in enumerate(seeds):
         task, zt = fitted_target(recipe, seed)
         sups = {n: TargetSupport(zt, recipe.sim.workspace, c) for n, c in variants.items()}
-        sups["the region"] = TargetSupport(zt, recipe.sim.workspace, plan, region=task.contains)
+        sups["the region"] = region = TargetSupport(zt, recipe.sim.workspace, plan, region=task.contains)
+        reg = region.inside  # every support is on the same grid (its pitch and bounds are the same)
         for n, sup in sups.items():
-            X, Y = np.meshgrid(sup.grid.xs.numpy(), sup.grid.ys.numpy(), indexing="ij")
-            reg = task.contains(np.c_[X.ravel(), Y.ravel()]).reshape(X.shape)
+            assert sup.inside.shape == reg.shape
             st = stats[n]
             st["out"].append((sup.inside & ~reg).sum() / reg.sum())
             st["miss"].append((reg & ~sup.inside).sum() / reg.sum())

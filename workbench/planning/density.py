@@ -649,11 +649,11 @@ def support_columns(d_target: torch.Tensor, field: "GridDensityField", level: fl
     """(nx, ny) bool: the columns of the full grid ``field`` where the target's density ``d_target``
     (M,) is above ``level`` times its peak at some height (not :func:`outside_mask`). ``seal`` > 0
     closes that support (dilation, then erosion) by a box of that half-width."""
-    inside = (~outside_mask(d_target, level)).reshape(field.nx, field.ny, field.nz).any(-1).to(torch.float64)
-    if seal > 0:
-        box = lambda a: _box_mean(a[None], field.hx, field.hy, 2 * seal)[0]  # noqa: E731
-        inside = (box((box(inside) > 1e-9).to(torch.float64)) > 1 - 1e-9).to(torch.float64)
-    return inside > 0.5
+    inside = (~outside_mask(d_target, level)).reshape(field.nx, field.ny, field.nz).any(-1)
+    if seal > 0:  # dilated, then eroded by the same box
+        dilated = _box_mean(inside.to(torch.float64)[None], field.hx, field.hy, 2 * seal)[0] > 1e-9
+        inside = erode_columns(dilated, field, seal)
+    return inside
 
 
 def erode_columns(inside: torch.Tensor, field: "GridDensityField", half_width: float) -> torch.Tensor:
