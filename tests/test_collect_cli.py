@@ -116,6 +116,7 @@ def test_resume_after_kill(tmp_path):
         (["collect", "--recipe", "nope.toml"], "recipe not found"),
         (["recipe", "--set", "task.name=fold"], "task.name"),
         (["recipe", "--recipe", "tests"], "is a directory, not a TOML file"),
+        (["recipe", "bogus"], "no command 'bogus'"),
         # Typer's usage errors, one line too (not its boxed help)
         (["episode", "--seed", "abc"], "Invalid value for '--seed'"),
         (["episode", "--tsak", "collect"], "No such option: --tsak"),
@@ -141,6 +142,25 @@ def test_bad_input_one_line_exit_2(cli, args, needle):
     err = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and needle in err[0], p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_recipe_resolves_as_the_named_command(cli):
+    """`workbench recipe splat` is the recipe `workbench splat` runs on (recipes/splat.toml over the
+    built-in defaults), `--recipe` and `--set` still win, and a command without a recipe file
+    (rollout) prints the built-in defaults."""
+    import tomllib
+
+    from workbench.recipe import RECIPES_DIR
+
+    def resolved(*args):
+        return tomllib.loads(cli("recipe", *args).stdout)
+
+    base, splat = resolved(), resolved("splat")
+    pinned = tomllib.loads((RECIPES_DIR / "splat.toml").read_text())["splat"]["iters_cold"]
+    assert splat["splat"]["iters_cold"] == pinned != base["splat"]["iters_cold"]
+    assert resolved("splat", "--set", "splat.iters_cold=7")["splat"]["iters_cold"] == 7
+    assert resolved("rollout") == base
+    assert resolved("episode", "--recipe", RECIPES_DIR / "splat.toml")["splat"]["iters_cold"] == pinned
 
 
 def test_existing_output_needs_resume(cli, tmp_path):

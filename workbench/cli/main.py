@@ -355,13 +355,25 @@ def inspect_cmd(
 @app.command("recipe")
 @stage
 def show_recipe(
+    command: str = typer.Argument(None, help="resolve as this command does when given no --recipe: on its "
+                                  "recipe in recipes/ (collect, splat, train, episode, eval; rollout and "
+                                  "compare have none); left out, on the built-in defaults"),
     recipe: Path = RecipeOpt,
     sets: list[str] = SetOpt,
 ):
     """Print the fully resolved recipe (defaults + file + overrides) as TOML."""
+    from workbench.errors import ConfigError
     from workbench.recipe import recipe_to_toml
 
-    typer.echo(recipe_to_toml(resolve(recipe, sets, None)))
+    if command is not None and command not in RECIPE_COMMANDS:
+        raise ConfigError(f"no command {command!r} to resolve a recipe for (one of: {', '.join(RECIPE_COMMANDS)})")
+    default = RECIPE_COMMANDS.get(command) if command else None
+    typer.echo(recipe_to_toml(resolve(recipe, sets, default)))
+
+
+# the recipe in recipes/ each command resolves on when given no --recipe (None: the built-in defaults)
+RECIPE_COMMANDS = {"collect": "collect", "splat": "splat", "train": "train", "rollout": None,
+                   "compare": None, "episode": "episode", "eval": "eval"}
 
 
 def main() -> None:
