@@ -12,7 +12,15 @@ particles the packing stacks on others (centre above 1.5 particle sizes: the ran
 placement, each centre at least 0.75 sizes inside the region, fills the first layer before the
 region is full) and the floor in the table plane alone (the Chamfer distance of the centres' x, y).
 
-Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset]
+The paper does not define its Chamfer distance beyond its name, so ``--readings`` also prints the
+floor under the other readings in common use (``workbench.sim.tasks.CHAMFER_READINGS``, which every
+episode summary and eval row also reports): the two directions averaged instead of summed; one
+direction only (target -> state); mean *squared* nearest-neighbour distances summed (m^2, the
+default reduction of PyTorch3D's ``chamfer_distance``); and the root of the averaged squares (m).
+The workbench's metric stays the summed one; this only says which reading could put the paper's
+2.7 / 4.1 / 8.1 mm above a perfect manipulation's floor.
+
+Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset] [--readings]
 """
 
 import argparse
@@ -20,17 +28,21 @@ import argparse
 import numpy as np
 
 from workbench.recipe import load_recipe
-from workbench.sim.tasks import TASKS, arrange_in_regions, chamfer_np, task_regions
+from workbench.sim.tasks import CHAMFER_READINGS, TASKS, arrange_in_regions, chamfer_np, chamfer_readings, task_regions
 
 
-def run(trials: int, seed_offset: int) -> None:
+# the paper's Table II, m, per task
+PAPER = {"collect": 0.0027, "split": 0.0041, "redistribute": 0.0081}
+
+
+def run(trials: int, seed_offset: int, readings: bool = False) -> None:
     print(f"state error between two valid target arrangements, {trials} region draws")
     for task in TASKS:
         r = load_recipe(overrides=[f"task.name={task}"])
         sim = r.sim
         size = sim.particle_size
         z0 = 0.5 * size
-        errs, errs_xy, stacked = [], [], []
+        errs, errs_xy, stacked, reads = [], [], [], []
         for i in range(trials):
             rng = np.random.default_rng([seed_offset + i, 7919])
             # a pile centre as make_task draws it, for the regions' "avoid the pile" rule
@@ -41,20 +53,29 @@ def run(trials: int, seed_offset: int) -> None:
             a = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 2]), z0)
             b = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 3]), z0)
             errs.append(chamfer_np(a, b))
+            reads.append(chamfer_readings(a, b))
             errs_xy.append(chamfer_np(a[:, :2], b[:, :2]))
             stacked += [int((x[:, 2] > z0 + size).sum()) for x in (a, b)]
         e, exy, st = np.array(errs), np.array(errs_xy), np.array(stacked)
         print(f"  {task:13s} mean {e.mean() * 1000:.1f} mm  (min {e.min() * 1000:.1f}, max {e.max() * 1000:.1f});"
               f"  in the table plane {exy.mean() * 1000:.1f} mm;  stacked particles per arrangement: median "
               f"{np.median(st):.0f} (min {st.min()}, max {st.max()})")
+        if readings:
+            for name, (unit, what) in CHAMFER_READINGS.items():
+                v = np.array([x[name] for x in reads])
+                unit, scale = ("mm^2", 1e6) if unit == "m^2" else ("mm", 1e3)
+                print(f"    {name:9s} {v.mean() * scale:8.2f} {unit:5s} ({what})")
+            print(f"    paper     {PAPER[task] * 1e3:8.2f} mm    ({PAPER[task]} in Table II; as m^2 "
+                  f"{PAPER[task] * 1e6:.0f} mm^2)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("trials", type=int, nargs="?", default=20, help="region draws per task (default 20)")
     ap.add_argument("seed_offset", type=int, nargs="?", default=1000000, help="first placement seed (default 1000000)")
+    ap.add_argument("--readings", action="store_true", help="also the floor under other readings of the Chamfer distance")
     a = ap.parse_args()
-    run(a.trials, a.seed_offset)
+    run(a.trials, a.seed_offset, a.readings)
 
 
 if __name__ == "__main__":

@@ -108,7 +108,12 @@ def test_summarize_and_sweep_fields():
     assert s["state_error_ci"][0] < 0.0055 < s["state_error_ci"][1]
     assert s["plan_s_median"] == pytest.approx(0.2) and s["time_per_trial_s"] == 2.0 and s["steps_mean"] == 2.0
     assert s["sweep"] == {"name": "views", "value": 3.0} and s["label"] == "ours" and s["checkpoint"] == "ck"
+    assert s["state_error_readings_mean"] is None  # records written before the readings
     json.dumps(s)
+    for i, x in enumerate(recs[:10]):
+        x["state_error_readings"] = {"summed": x["state_error"], "squared": 1e-4 * (i + 1)}
+    s = summarize(recs, r, "ck", 11)
+    assert s["state_error_readings_mean"] == pytest.approx({"summed": 0.0055, "squared": 5.5e-4})
 
 
 def test_read_trials_repairs_and_rejects(tmp_path):

@@ -115,6 +115,7 @@ def test_episode_smoke(pipeline):
     for k in ("task", "seed", "success", "fraction_in_target", "state_error", "steps", "wall_s", "plan_s", "checkpoint"):
         assert k in s
     assert s["task"] == "split" and 1 <= s["steps"] <= 2 and len(s["plan_s"]) == s["steps"]
+    assert s["state_error_readings"]["summed"] == pytest.approx(s["state_error"])
     # split has two target regions, so the retry rounds are off; the coarse fallback is off by default
     assert s["plan"]["retry_rounds"] == 0
     # the K candidates as two batches, on as many threads as this machine gives the process (at most 2)

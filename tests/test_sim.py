@@ -6,7 +6,7 @@ import pytest
 from workbench.recipe import load_recipe
 from workbench.sim.config import Shape, TaskConfig
 from workbench.sim.scene import Scene
-from workbench.sim.tasks import Region, TaskInstance, chamfer_np, make_task, task_metrics
+from workbench.sim.tasks import CHAMFER_READINGS, Region, TaskInstance, chamfer_np, chamfer_readings, make_task, task_metrics
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +94,27 @@ def test_metrics_hand_made():
     # A->B: 0 and 0.1 -> mean 0.05; B->A: 0 and 0.1 -> 0.05; total 0.1
     assert m["state_error"] == pytest.approx(0.1)
     assert chamfer_np(p, target) == pytest.approx(chamfer_np(target, p))
+    # the other readings of the same distance, by hand: nearest-neighbour distances 0, 0.1 each way
+    r = m["state_error_readings"]
+    assert set(r) == set(CHAMFER_READINGS) and r["summed"] == pytest.approx(m["state_error"])
+    assert r["averaged"] == pytest.approx(0.05) and r["one_way"] == pytest.approx(0.05)
+    assert r["squared"] == pytest.approx(0.01) and r["rms"] == pytest.approx(np.sqrt(0.005))
+
+
+def test_chamfer_readings_against_brute_force():
+    """Each reading of the Chamfer distance against a loop over the points, on sets of unequal size;
+    one_way goes from the target to the state, so it is not symmetric."""
+    rng = np.random.default_rng(0)
+    t, st = rng.normal(size=(7, 3)), rng.normal(size=(11, 3))
+    nn = lambda a, b: np.array([min(np.linalg.norm(x - y) for y in b) for x in a])  # noqa: E731
+    t2s, s2t = nn(t, st), nn(st, t)
+    r = chamfer_readings(t, st)
+    assert r["summed"] == pytest.approx(t2s.mean() + s2t.mean()) == pytest.approx(chamfer_np(st, t))
+    assert r["averaged"] == pytest.approx(r["summed"] / 2) and r["one_way"] == pytest.approx(t2s.mean())
+    assert r["squared"] == pytest.approx((t2s ** 2).mean() + (s2t ** 2).mean())
+    assert r["rms"] == pytest.approx(np.sqrt(r["squared"] / 2))
+    assert chamfer_readings(st, t)["one_way"] == pytest.approx(s2t.mean()) != pytest.approx(r["one_way"])
+    assert chamfer_readings(t, st[:0])["summed"] == float("inf")
 
 
 def test_region_shapes():

@@ -314,6 +314,11 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
         # pushes that truly moved no particle (trials recorded before 2026-12-16 do not say: None)
         "pushes_moving_nothing": (sum(int(r["pushes_moving_nothing"]) for r in ok)
                                   if ok and all("pushes_moving_nothing" in r for r in ok) else None),
+        # the mean state error under each reading of sim.tasks.CHAMFER_READINGS (trials recorded
+        # before 2026-12-25 do not hold them: None unless every trial does)
+        "state_error_readings_mean": ({k: _mean([float(r["state_error_readings"][k]) for r in ok])
+                                       for k in ok[0]["state_error_readings"]}
+                                      if ok and all("state_error_readings" in r for r in ok) else None),
         "pushes": sum(int(r["steps"]) for r in ok),
         "time_per_trial_s": _mean([float(r["wall_s"]) for r in ok]),
         "plan_s_median": float(statistics.median(plan)) if plan else None,

@@ -154,7 +154,7 @@ def _same_but(a: dict, b: dict, name: str) -> bool:
 
 STAT_KEYS = ("n", "trials", "complete", "errors", "successes", "success_rate", "success_ci", "state_error_mean",
              "state_error_ci", "state_error_median", "fraction_in_target_mean", "steps_mean", "time_per_trial_s",
-             "plan_s_median", "seeds")
+             "plan_s_median", "state_error_readings_mean", "seeds")
 
 
 def _result_recipe(d: Path):

@@ -440,6 +440,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "success": bool(metrics["success"]),
             "fraction_in_target": metrics["fraction_in_target"],
             "state_error": metrics["state_error"],
+            # the final state's Chamfer distance under each reading of sim.tasks.CHAMFER_READINGS
+            "state_error_readings": metrics["state_error_readings"],
             "region_fractions": metrics["region_fractions"],
             "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
             "target_hole": target_hole,

@@ -11,7 +11,9 @@ Metrics (:func:`task_metrics`):
 * ``success`` — ``fraction_in_target >= success_tolerance`` (default 1.0 = every particle), and,
   for *split*, every region holds at least ``split_min_fraction`` of the particles;
 * ``state_error`` — symmetric Chamfer distance in metres between the final particle centres A and
-  the target arrangement B: ``mean_a min_b |a - b| + mean_b min_a |a - b|`` (3D, Euclidean).
+  the target arrangement B: ``mean_a min_b |a - b| + mean_b min_a |a - b|`` (3D, Euclidean);
+* ``state_error_readings`` — the same distance under the other readings of "Chamfer distance" in
+  use (the paper names the metric, not its formula): :func:`chamfer_readings`.
 """
 
 from __future__ import annotations
@@ -347,6 +349,27 @@ def chamfer_np(a: np.ndarray, b: np.ndarray) -> float:
     return float(d.min(1).mean() + d.min(0).mean())
 
 
+CHAMFER_READINGS = {  # name -> (unit, what it is); every value in SI units (m, or m^2 for "squared")
+    "summed": ("m", "mean nearest-neighbour distance each way, summed (state_error)"),
+    "averaged": ("m", "mean nearest-neighbour distance each way, averaged"),
+    "one_way": ("m", "mean nearest-neighbour distance from the target to the state"),
+    "squared": ("m^2", "mean squared nearest-neighbour distance each way, summed (PyTorch3D's default)"),
+    "rms": ("m", "root of the two mean squared nearest-neighbour distances, averaged"),
+}
+
+
+def chamfer_readings(target: np.ndarray, state: np.ndarray) -> dict[str, float]:
+    """The Chamfer distance of two point sets under each reading of :data:`CHAMFER_READINGS`
+    ("summed" is :func:`chamfer_np`, the workbench's ``state_error``)."""
+    if len(target) == 0 or len(state) == 0:
+        return {k: float("inf") for k in CHAMFER_READINGS}
+    d = np.linalg.norm(np.asarray(target, np.float64)[:, None, :] - np.asarray(state, np.float64)[None, :, :], axis=-1)
+    t2s, s2t = d.min(1), d.min(0)
+    sq = float((t2s ** 2).mean() + (s2t ** 2).mean())
+    return {"summed": float(t2s.mean() + s2t.mean()), "averaged": float(0.5 * (t2s.mean() + s2t.mean())),
+            "one_way": float(t2s.mean()), "squared": sq, "rms": math.sqrt(0.5 * sq)}
+
+
 def oracle_score(positions: np.ndarray, task: TaskInstance, cfg: TaskConfig, physics_issues=()) -> float:
     """How far a *true* state is from success, in metres (0 = every particle inside and, for split,
     every region filled): the mean distance of the particle centres to the target, plus 1 cm times
@@ -378,4 +401,5 @@ def task_metrics(positions: np.ndarray, task: TaskInstance, cfg: TaskConfig) -> 
         "fraction_in_target": frac,
         "region_fractions": region_fracs,
         "state_error": chamfer_np(positions, task.target_positions),
+        "state_error_readings": chamfer_readings(task.target_positions, positions),
     }
