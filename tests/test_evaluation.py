@@ -328,6 +328,13 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     assert f"{s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] (2)" in heur and heur.endswith("| – | – |")
     assert "| random pushes, ≤ 1 push | – |" in t1 and "(1) | – |" in t1
     assert f"{s['state_error_mean']:.4f} [" in t2 and "views" not in t1 + t2  # sweeps stay out of Tables I/II
+    # the readings of the Chamfer distance: only the rows whose trials record them (the real evaluations)
+    readings = md.split("## State error under each reading")[1].split("## ")[0]
+    summed = s["state_error_readings_mean"]["summed"]
+    assert summed == pytest.approx(s["state_error_mean"])
+    assert f"| heuristic, ≤ 1 push | Collection | 2 | {summed * 1e3:.2f} |" in readings
+    rows = [line for line in readings.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert [r.split(" | ")[0] for r in rows] == ["| heuristic, ≤ 1 push", "| random pushes, ≤ 1 push"], rows
     png = out / "views.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     views = md.split("sweep `views`")[1].split("## ")[0]

@@ -291,6 +291,36 @@ def _pushes_section(main: list[dict]) -> list[str]:
             _table(["Method", "Task", "n", *[f"≤ {k}" for k in marks], "median pushes (solved)"], rows), ""]
 
 
+# the paper's Table II (state error, m), the reference of the readings section
+PAPER_STATE_ERROR = {"collect": 0.0027, "split": 0.0041, "redistribute": 0.0081}
+
+
+def _readings_section(main: list[dict]) -> list[str]:
+    """The mean state error of each row under every reading of the Chamfer distance
+    (``sim.tasks.CHAMFER_READINGS``); only rows whose trials record them (since 2026-12-25)."""
+    from workbench.sim.tasks import CHAMFER_READINGS
+
+    name = main_row_key(main)
+    stats = [s for s in main if s.get("state_error_readings_mean")]
+    if not stats:
+        return []
+    cols = list(CHAMFER_READINGS)
+
+    def cell(s, k):
+        v = s["state_error_readings_mean"].get(k)
+        return "–" if v is None else (f"{v * 1e6:.1f}" if CHAMFER_READINGS[k][0] == "m^2" else f"{v * 1e3:.2f}")
+
+    rows = [[name(s), TASK_TITLES.get(s["task"], s["task"]), str(s["n"]), *[cell(s, k) for k in cols]] for s in stats]
+    units = [f"{k} ({'mm²' if CHAMFER_READINGS[k][0] == 'm^2' else 'mm'})" for k in cols]
+    paper = ", ".join(f"{TASK_TITLES.get(t, t)} {v * 1e3:.1f} mm" for t, v in PAPER_STATE_ERROR.items())
+    return ["## State error under each reading of the Chamfer distance", "",
+            "The mean state error of the final states under the readings of \"Chamfer distance\" in use: "
+            + "; ".join(f"*{k}*: {what}" for k, (_, what) in CHAMFER_READINGS.items())
+            + f". Table II is *summed*. The paper's Table II: {paper} (its formula is not given). "
+            "Only results whose trials record the readings.", "",
+            _table(["Method", "Task", "n", *units], rows), ""]
+
+
 def failure_stats(s: dict) -> dict | None:
     """How the failed trials of result ``s`` ended, from the ``outside`` lists in its ``trials.jsonl``
     (episodes record, per particle left outside the target, its distance to the region and to the
@@ -648,6 +678,7 @@ def report(result_dirs: list[Path], out_dir: Path) -> ReportOutput:
 
     md += _failure_section(main)
     md += _pushes_section(main)
+    md += _readings_section(main)
 
     images = []
     for name, rs in sweeps.items():
