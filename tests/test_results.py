@@ -33,9 +33,10 @@ DEFAULT7 = ["mpc-default7-redistribute"] + REDISTRIBUTE[1:]
 RINGS7 = [MAIN / "mpc-default7-redistribute"] + [ROOT / "results" / "partial" / f"mpc-finish-samples3-ring-p{p}"
                                                  for p in range(1, 6)]
 # The schema-8 default (the region as the ring's goal): the schema-7 draws' lines and corners (policy
-# seeds 0-3) with the region goal's ring draws of the same policy seeds; the same four draws of schema 7
-DEFAULT8 = DEFAULT7[:4]
-RINGS8 = [ROOT / "results" / "partial" / f"goalregion-ring-p{p}" for p in range(4)]
+# seeds 0-5) with the region goal's ring draws of the same policy seeds; the first four alone were
+# quoted before the last two ran
+DEFAULT8 = DEFAULT7
+RINGS8 = [ROOT / "results" / "partial" / f"goalregion-ring-p{p}" for p in range(6)]
 
 
 def _pooled(names: list[str], budget: int | None, hole_rows: list[Path] | None = None) -> dict:
@@ -79,13 +80,15 @@ def test_pooled_redistribute_figures_quoted_in_the_docs_reproduce():
     assert rings in flat_readme and rings in flat
 
     region = _pooled(DEFAULT8, 20, RINGS8)  # the schema-8 default: only the rings differ again
-    same = _pooled(DEFAULT8, 20, RINGS7[:4])
-    assert (region["rows"], region["seeds"]) == (4, 100)
+    same = _pooled(DEFAULT8, 20, RINGS7)
+    assert (region["rows"], region["seeds"]) == (6, 100)
     lo, hi = region["rate_ci"]
     quoted = f"**{region['solved']}/{region['trials']} = {region['rate']:.3f}** [{lo:.3f}, {hi:.3f}]"
     assert quoted in flat_readme and quoted in flat
     assert f"{same['solved']}/{same['trials']} = {same['rate']:.3f}" in flat_readme
     assert f"the ring {region['per_pattern']['ring']['solved']}/{region['per_pattern']['ring']['trials']}" in flat
+    first4 = _pooled(DEFAULT8[:4], 20, RINGS8[:4])  # quoted as the first four draws
+    assert f"{first4['solved']}/{first4['trials']} = {first4['rate']:.3f}" in flat_readme
     composed = read_row(MAIN / "mpc-default8-redistribute")  # its first draw is the composed row
     assert region["per_row"][0] == sum(bool(t["success"]) for t in composed.values()) == 85
 
