@@ -27,12 +27,9 @@ import argparse
 
 import numpy as np
 
+from workbench.evaluation.report import PAPER_STATE_ERROR as PAPER  # the paper's Table II, m, per task
 from workbench.recipe import load_recipe
 from workbench.sim.tasks import CHAMFER_READINGS, TASKS, arrange_in_regions, chamfer_np, chamfer_readings, task_regions
-
-
-# the paper's Table II, m, per task
-PAPER = {"collect": 0.0027, "split": 0.0041, "redistribute": 0.0081}
 
 
 def run(trials: int, seed_offset: int, readings: bool = False) -> None:
