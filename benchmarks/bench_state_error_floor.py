@@ -29,7 +29,8 @@ import numpy as np
 
 from workbench.evaluation.report import PAPER_STATE_ERROR as PAPER  # the paper's Table II, m, per task
 from workbench.recipe import load_recipe
-from workbench.sim.tasks import CHAMFER_READINGS, TASKS, arrange_in_regions, chamfer_np, chamfer_readings, task_regions
+from workbench.sim.tasks import (CHAMFER_READINGS, TASKS, arrange_in_regions, chamfer_np, chamfer_reading_unit,
+                                 chamfer_readings, task_regions)
 
 
 def run(trials: int, seed_offset: int, readings: bool = False) -> None:
@@ -58,12 +59,12 @@ def run(trials: int, seed_offset: int, readings: bool = False) -> None:
               f"  in the table plane {exy.mean() * 1000:.1f} mm;  stacked particles per arrangement: median "
               f"{np.median(st):.0f} (min {st.min()}, max {st.max()})")
         if readings:
-            for name, (unit, what) in CHAMFER_READINGS.items():
+            for name, (_, what) in CHAMFER_READINGS.items():
                 v = np.array([x[name] for x in reads])
-                unit, scale = ("mm^2", 1e6) if unit == "m^2" else ("mm", 1e3)
+                unit, scale = chamfer_reading_unit(name)
                 print(f"    {name:9s} {v.mean() * scale:8.2f} {unit:5s} ({what})")
-            print(f"    paper     {PAPER[task] * 1e3:8.2f} mm    ({PAPER[task]} in Table II; as m^2 "
-                  f"{PAPER[task] * 1e6:.0f} mm^2)")
+            print(f"    paper     {PAPER[task] * 1e3:8.2f} mm    ({PAPER[task]} in Table II; as m² "
+                  f"{PAPER[task] * 1e6:.0f} mm²)")
 
 
 def main() -> None:

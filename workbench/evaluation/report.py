@@ -298,7 +298,7 @@ PAPER_STATE_ERROR = {"collect": 0.0027, "split": 0.0041, "redistribute": 0.0081}
 def _readings_section(main: list[dict]) -> list[str]:
     """The mean state error of each row under every reading of the Chamfer distance
     (``sim.tasks.CHAMFER_READINGS``); only rows whose trials record them (since 2026-12-25)."""
-    from workbench.sim.tasks import CHAMFER_READINGS
+    from workbench.sim.tasks import CHAMFER_READINGS, chamfer_reading_unit
 
     name = main_row_key(main)
     stats = [s for s in main if s.get("state_error_readings_mean")]
@@ -308,10 +308,11 @@ def _readings_section(main: list[dict]) -> list[str]:
 
     def cell(s, k):
         v = s["state_error_readings_mean"].get(k)
-        return "–" if v is None else (f"{v * 1e6:.1f}" if CHAMFER_READINGS[k][0] == "m^2" else f"{v * 1e3:.2f}")
+        unit, scale = chamfer_reading_unit(k)
+        return "–" if v is None else f"{v * scale:.{1 if unit == 'mm²' else 2}f}"
 
     rows = [[name(s), TASK_TITLES.get(s["task"], s["task"]), str(s["n"]), *[cell(s, k) for k in cols]] for s in stats]
-    units = [f"{k} ({'mm²' if CHAMFER_READINGS[k][0] == 'm^2' else 'mm'})" for k in cols]
+    units = [f"{k} ({chamfer_reading_unit(k)[0]})" for k in cols]
     paper = ", ".join(f"{TASK_TITLES.get(t, t)} {v * 1e3:.1f} mm" for t, v in PAPER_STATE_ERROR.items())
     return ["## State error under each reading of the Chamfer distance", "",
             "The mean state error of the final states under the readings of \"Chamfer distance\" in use: "

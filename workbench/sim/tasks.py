@@ -358,6 +358,11 @@ CHAMFER_READINGS = {  # name -> (unit, what it is); every value in SI units (m, 
 }
 
 
+def chamfer_reading_unit(name: str) -> tuple[str, float]:
+    """How to print reading ``name`` of :data:`CHAMFER_READINGS`: (unit label, factor from SI)."""
+    return ("mm²", 1e6) if CHAMFER_READINGS[name][0] == "m^2" else ("mm", 1e3)
+
+
 def chamfer_readings(target: np.ndarray, state: np.ndarray) -> dict[str, float]:
     """The Chamfer distance of two point sets under each reading of :data:`CHAMFER_READINGS`
     ("summed" is :func:`chamfer_np`, the workbench's ``state_error``)."""
@@ -396,10 +401,11 @@ def task_metrics(positions: np.ndarray, task: TaskInstance, cfg: TaskConfig) -> 
     success = frac >= cfg.success_tolerance - 1e-9
     if cfg.name == "split":
         success = success and all(f >= cfg.split_min_fraction for f in region_fracs)
+    readings = chamfer_readings(task.target_positions, positions)
     return {
         "success": bool(success),
         "fraction_in_target": frac,
         "region_fractions": region_fracs,
-        "state_error": chamfer_np(positions, task.target_positions),
-        "state_error_readings": chamfer_readings(task.target_positions, positions),
+        "state_error": readings["summed"],  # = chamfer_np(positions, target), from the one distance matrix
+        "state_error_readings": readings,
     }
