@@ -114,6 +114,11 @@ def test_summarize_and_sweep_fields():
         x["state_error_readings"] = {"summed": x["state_error"], "squared": 1e-4 * (i + 1)}
     s = summarize(recs, r, "ck", 11)
     assert s["state_error_readings_mean"] == pytest.approx({"summed": 0.0055, "squared": 5.5e-4})
+    assert s["state_error_gaussians_mean"] is None  # not every trial records them
+    for i, x in enumerate(recs[:10]):
+        x["state_error_gaussians"] = {"summed": 0.002 * i, "averaged": 0.001 * i}
+    s = summarize(recs, r, "ck", 11)
+    assert s["state_error_gaussians_mean"] == pytest.approx({"summed": 0.009, "averaged": 0.0045})
 
 
 def test_read_trials_repairs_and_rejects(tmp_path):
@@ -332,9 +337,13 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     readings = md.split("## State error under each reading")[1].split("## ")[0]
     summed = s["state_error_readings_mean"]["summed"]
     assert summed == pytest.approx(s["state_error_mean"])
-    assert f"| heuristic, ≤ 1 push | Collection | 2 | {summed * 1e3:.2f} |" in readings
+    assert f"| heuristic, ≤ 1 push | Collection | 2 | cube centres | {summed * 1e3:.2f} |" in readings
+    # and on the Gaussians of the fits: a distance of its own, a few mm to tens of mm here
+    gauss = s["state_error_gaussians_mean"]["summed"]
+    assert 0 < gauss < 0.5 and gauss != pytest.approx(summed)
+    assert f"| heuristic, ≤ 1 push | Collection | 2 | Gaussians of the fits | {gauss * 1e3:.2f} |" in readings
     rows = [line for line in readings.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert [r.split(" | ")[0] for r in rows] == ["| heuristic, ≤ 1 push", "| random pushes, ≤ 1 push"], rows
+    assert [r.split(" | ")[0] for r in rows] == ["| heuristic, ≤ 1 push"] * 2 + ["| random pushes, ≤ 1 push"] * 2, rows
     png = out / "views.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     views = md.split("sweep `views`")[1].split("## ")[0]

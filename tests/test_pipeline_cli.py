@@ -149,6 +149,14 @@ def test_episode_smoke(pipeline):
                          ("metrics/plan/candidate_00", "Scalars"), ("metrics/episode/cost_after", "Scalars"),
                          ("world/push", "Arrows3D"), ("summary", "TextDocument")]:
         assert r.has(entity, comp), (entity, r.entities())
+    # the state error on the Gaussians: the readings between the recording's target splats and its last splats
+    from workbench.recording.readback import read_column
+    from workbench.sim.tasks import chamfer_readings
+
+    centres = [np.asarray(read_column(rrd, e, "Ellipsoids3D:centers")[-1], np.float64).reshape(-1, 3)
+               for e in ("world/target/splats", "world/splats")]
+    assert s["state_error_gaussians"] == pytest.approx(chamfer_readings(*centres), rel=1e-6)
+    assert s["state_error_gaussians"]["summed"] > 0
     # the viewer shows an entity on the push timeline only if it is static or logged on it
     from workbench.recording.inspect import read
 

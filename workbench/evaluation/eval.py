@@ -283,6 +283,14 @@ def _mean(xs) -> float | None:
     return float(np.mean(xs)) if len(xs) else None
 
 
+def _readings_mean(ok: list[dict], key: str) -> dict | None:
+    """The mean of each reading in the trials' ``key`` dicts (``state_error_readings``,
+    ``state_error_gaussians``); None unless every trial records them (older trials do not)."""
+    if not ok or not all(key in r for r in ok):
+        return None
+    return {k: _mean([float(r[key][k]) for r in ok]) for k in ok[0][key]}
+
+
 def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | None = None) -> dict:
     """Summary statistics of the trial records of one evaluation (``records`` sorted by seed)."""
     cfg = recipe.eval
@@ -316,9 +324,9 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
                                   if ok and all("pushes_moving_nothing" in r for r in ok) else None),
         # the mean state error under each reading of sim.tasks.CHAMFER_READINGS (trials recorded
         # before 2026-12-25 do not hold them: None unless every trial does)
-        "state_error_readings_mean": ({k: _mean([float(r["state_error_readings"][k]) for r in ok])
-                                       for k in ok[0]["state_error_readings"]}
-                                      if ok and all("state_error_readings" in r for r in ok) else None),
+        "state_error_readings_mean": _readings_mean(ok, "state_error_readings"),
+        # the same on the Gaussians of the final and the target's fits (trials before 2026-12-25: None)
+        "state_error_gaussians_mean": _readings_mean(ok, "state_error_gaussians"),
         "pushes": sum(int(r["steps"]) for r in ok),
         "time_per_trial_s": _mean([float(r["wall_s"]) for r in ok]),
         "plan_s_median": float(statistics.median(plan)) if plan else None,

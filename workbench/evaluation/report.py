@@ -154,7 +154,7 @@ def _same_but(a: dict, b: dict, name: str) -> bool:
 
 STAT_KEYS = ("n", "trials", "complete", "errors", "successes", "success_rate", "success_ci", "state_error_mean",
              "state_error_ci", "state_error_median", "fraction_in_target_mean", "steps_mean", "time_per_trial_s",
-             "plan_s_median", "state_error_readings_mean", "seeds")
+             "plan_s_median", "state_error_readings_mean", "state_error_gaussians_mean", "seeds")
 
 
 def _result_recipe(d: Path):
@@ -295,31 +295,39 @@ def _pushes_section(main: list[dict]) -> list[str]:
 PAPER_STATE_ERROR = {"collect": 0.0027, "split": 0.0041, "redistribute": 0.0081}
 
 
+# the point sets a state error can be read on: summary key -> what it names in the report
+READINGS_ON = {"state_error_readings_mean": "cube centres",
+               "state_error_gaussians_mean": "Gaussians of the fits"}
+
+
 def _readings_section(main: list[dict]) -> list[str]:
     """The mean state error of each row under every reading of the Chamfer distance
-    (``sim.tasks.CHAMFER_READINGS``); only rows whose trials record them (since 2026-12-25)."""
+    (``sim.tasks.CHAMFER_READINGS``), on the cube centres and on the fits' Gaussians
+    (:data:`READINGS_ON`); only rows whose trials record them (since 2026-12-25)."""
     from workbench.sim.tasks import CHAMFER_READINGS, chamfer_reading_unit
 
     name = main_row_key(main)
-    stats = [s for s in main if s.get("state_error_readings_mean")]
-    if not stats:
-        return []
     cols = list(CHAMFER_READINGS)
 
-    def cell(s, k):
-        v = s["state_error_readings_mean"].get(k)
+    def cell(v, k):
         unit, scale = chamfer_reading_unit(k)
         return "–" if v is None else f"{v * scale:.{1 if unit == 'mm²' else 2}f}"
 
-    rows = [[name(s), TASK_TITLES.get(s["task"], s["task"]), str(s["n"]), *[cell(s, k) for k in cols]] for s in stats]
+    rows = [[name(s), TASK_TITLES.get(s["task"], s["task"]), str(s["n"]), on,
+             *[cell(s[key].get(k), k) for k in cols]]
+            for s in main for key, on in READINGS_ON.items() if s.get(key)]
+    if not rows:
+        return []
     units = [f"{k} ({chamfer_reading_unit(k)[0]})" for k in cols]
     paper = ", ".join(f"{TASK_TITLES.get(t, t)} {v * 1e3:.1f} mm" for t, v in PAPER_STATE_ERROR.items())
     return ["## State error under each reading of the Chamfer distance", "",
             "The mean state error of the final states under the readings of \"Chamfer distance\" in use: "
             + "; ".join(f"*{k}*: {what}" for k, (_, what) in CHAMFER_READINGS.items())
-            + f". Table II is *summed*. The paper's Table II: {paper} (its formula is not given). "
+            + ". Read on the *cube centres* (final against target; Table II is *summed* on them) and on the "
+            "*Gaussians of the fits* (the means of the last fit against those of the target observation's "
+            f"fit). The paper's Table II: {paper} (its formula is not given). "
             "Only results whose trials record the readings.", "",
-            _table(["Method", "Task", "n", *units], rows), ""]
+            _table(["Method", "Task", "n", "on", *units], rows), ""]
 
 
 def failure_stats(s: dict) -> dict | None:

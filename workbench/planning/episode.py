@@ -154,6 +154,11 @@ def _save_transitions(out_dir, summary: dict, frames, pushes, part_pos, part_qua
     return path
 
 
+def _means(z) -> np.ndarray:
+    """The Gaussian means of Z as a float64 (N, 3) array (for the Chamfer readings on the fits)."""
+    return z.means.detach().cpu().numpy().astype(np.float64)
+
+
 def _startup_summary(recipe, policy: str, ckpt_id, regions, timings: dict, wall_s: float) -> dict:
     """The summary of an episode interrupted during its start-up (the scene, the task, the first fits):
     no push was made, no metric was measured (``None``), ``"interrupted": "start-up"``."""
@@ -203,7 +208,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     from workbench.recording.layout import PLAN, TARGET
     from workbench.sim.cameras import workspace_center
     from workbench.sim.scene import Scene
-    from workbench.sim.tasks import make_task, task_metrics
+    from workbench.sim.tasks import chamfer_readings, make_task, task_metrics
 
     wall0 = time.perf_counter()
     sim, tcfg, pcfg, ecfg = recipe.sim, recipe.task, recipe.plan, recipe.episode
@@ -442,6 +447,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "state_error": metrics["state_error"],
             # the final state's Chamfer distance under each reading of sim.tasks.CHAMFER_READINGS
             "state_error_readings": metrics["state_error_readings"],
+            # the same readings between the Gaussians (means) of the final fit and of the target's fit:
+            # the state error on the particles of the observations, the planner's own state Z
+            "state_error_gaussians": chamfer_readings(_means(z_target), _means(z)),
             "region_fractions": metrics["region_fractions"],
             "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
             "target_hole": target_hole,

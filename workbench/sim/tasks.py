@@ -14,6 +14,9 @@ Metrics (:func:`task_metrics`):
   the target arrangement B: ``mean_a min_b |a - b| + mean_b min_a |a - b|`` (3D, Euclidean);
 * ``state_error_readings`` — the same distance under the other readings of "Chamfer distance" in
   use (the paper names the metric, not its formula): :func:`chamfer_readings`.
+
+Episodes also report ``state_error_gaussians``: the same readings between the Gaussian means of the
+final fit and of the target observation's fit (the observed "particles"; about 300 per fit).
 """
 
 from __future__ import annotations
