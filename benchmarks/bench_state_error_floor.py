@@ -20,7 +20,13 @@ default reduction of PyTorch3D's ``chamfer_distance``); and the root of the aver
 The workbench's metric stays the summed one; this only says which reading could put the paper's
 2.7 / 4.1 / 8.1 mm above a perfect manipulation's floor.
 
-Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset] [--readings]
+``--gaussians`` reads the floor on the observed particles instead: each of the two arrangements is
+settled in the simulator, rendered by the task's cameras and fitted (``fit_frame``, the episode's
+recipe), and the readings are taken between the two fits' Gaussian means -- what an episode
+summary reports as ``state_error_gaussians``. ``--num-points M`` sets the fit's Gaussian count
+(``splat.num_points``, default that of the recipe) to see how the floor falls with a denser set.
+
+Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset] [--readings] [--gaussians [--num-points M]]
 """
 
 import argparse
@@ -42,12 +48,7 @@ def run(trials: int, seed_offset: int, readings: bool = False) -> None:
         z0 = 0.5 * size
         errs, errs_xy, stacked, reads = [], [], [], []
         for i in range(trials):
-            rng = np.random.default_rng([seed_offset + i, 7919])
-            # a pile centre as make_task draws it, for the regions' "avoid the pile" rule
-            x0, x1, y0, y1 = sim.workspace
-            m = r.task.start_margin
-            centre = np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)])
-            regions = task_regions(r.task, sim, np.random.default_rng([seed_offset + i, 1]), avoid_xy=centre)
+            regions = _regions(r, i, seed_offset)  # a pile centre as make_task draws it, then the regions
             a = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 2]), z0)
             b = arrange_in_regions(regions, sim.num_particles, size, np.random.default_rng([i, 3]), z0)
             errs.append(chamfer_np(a, b))
@@ -67,13 +68,68 @@ def run(trials: int, seed_offset: int, readings: bool = False) -> None:
                   f"{PAPER[task] * 1e6:.0f} mm²)")
 
 
+def _regions(r, i: int, seed_offset: int):
+    """The regions of draw ``i`` as ``run`` draws them (a pile centre first, for the "avoid the pile" rule)."""
+    sim = r.sim
+    rng = np.random.default_rng([seed_offset + i, 7919])
+    x0, x1, y0, y1 = sim.workspace
+    m = r.task.start_margin
+    centre = np.array([rng.uniform(x0 + m, x1 - m), rng.uniform(y0 + m, y1 - m)])
+    return task_regions(r.task, sim, np.random.default_rng([seed_offset + i, 1]), avoid_xy=centre)
+
+
+def run_gaussians(trials: int, seed_offset: int, num_points: int | None = None) -> None:
+    """The floor on the fits' Gaussians: two valid arrangements, settled, rendered and fitted."""
+    from workbench.perception.fitting import fit_frame
+    from workbench.sim.scene import Scene
+
+    print(f"state error between the fits of two valid target arrangements, {trials} region draws")
+    for task in TASKS:
+        over = [f"task.name={task}"] + ([f"splat.num_points={num_points}"] if num_points else [])
+        r = load_recipe(overrides=over)
+        sim = r.sim
+        on_g, on_c, counts = [], [], []
+        with Scene(sim, r.cameras) as scene:
+            bg = scene.render_background()
+            identity = np.tile([1.0, 0.0, 0.0, 0.0], (sim.num_particles, 1))
+            for i in range(trials):
+                regions = _regions(r, i, seed_offset)
+                means, centres = [], []
+                for k in (2, 3):
+                    x = arrange_in_regions(regions, sim.num_particles, sim.particle_size,
+                                           np.random.default_rng([i, k]), scene.particle_rest_height)
+                    scene.set_particle_states(x, identity)
+                    scene.settle(max_seconds=1.0)
+                    centres.append(scene.particle_states()[0])
+                    obs = scene.render()
+                    z, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, sim.workspace,
+                                     background=(bg.rgb, bg.depth))
+                    means.append(z.means.detach().numpy().astype(np.float64))
+                on_g.append(chamfer_readings(*means))
+                on_c.append(chamfer_readings(*centres))
+                counts += [len(m) for m in means]
+        print(f"  {task:13s} {r.splat.num_points} initial Gaussians, {np.mean(counts):.0f} kept per fit on average")
+        for name, (_, what) in CHAMFER_READINGS.items():
+            unit, scale = chamfer_reading_unit(name)
+            g = np.mean([x[name] for x in on_g]) * scale
+            c = np.mean([x[name] for x in on_c]) * scale
+            print(f"    {name:9s} Gaussians {g:8.2f} {unit:5s} cube centres (settled) {c:8.2f} {unit:5s} ({what})")
+        print(f"    paper     {PAPER[task] * 1e3:8.2f} mm")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("trials", type=int, nargs="?", default=20, help="region draws per task (default 20)")
     ap.add_argument("seed_offset", type=int, nargs="?", default=1000000, help="first placement seed (default 1000000)")
     ap.add_argument("--readings", action="store_true", help="also the floor under other readings of the Chamfer distance")
+    ap.add_argument("--gaussians", action="store_true",
+                    help="the floor on the Gaussians of fits of the two arrangements (slower: two fits per draw)")
+    ap.add_argument("--num-points", type=int, default=None, help="with --gaussians: splat.num_points of the fits")
     a = ap.parse_args()
-    run(a.trials, a.seed_offset, a.readings)
+    if a.gaussians:
+        run_gaussians(a.trials, a.seed_offset, a.num_points)
+    else:
+        run(a.trials, a.seed_offset, a.readings)
 
 
 if __name__ == "__main__":

@@ -150,6 +150,7 @@ def test_episode_smoke(pipeline):
                          ("world/push", "Arrows3D"), ("summary", "TextDocument")]:
         assert r.has(entity, comp), (entity, r.entities())
     # the state error on the Gaussians: the readings between the recording's target splats and its last splats
+    from workbench.recording.inspect import read
     from workbench.recording.readback import read_column
     from workbench.sim.tasks import chamfer_readings
 
@@ -157,9 +158,11 @@ def test_episode_smoke(pipeline):
                for e in ("world/target/splats", "world/splats")]
     assert s["state_error_gaussians"] == pytest.approx(chamfer_readings(*centres), rel=1e-6)
     assert s["state_error_gaussians"]["summed"] > 0
+    assert s["log"][-1]["state_error_gaussians"] == pytest.approx(s["state_error_gaussians"]["summed"])
+    logged = dict(read(rrd).scalars("/metrics/episode/state_error_gaussians", "push"))  # one per observed state
+    assert sorted(logged) == list(range(s["steps"] + 1))
+    assert logged[s["steps"]] == pytest.approx(s["state_error_gaussians"]["summed"])
     # the viewer shows an entity on the push timeline only if it is static or logged on it
-    from workbench.recording.inspect import read
-
     assert read(rrd).log_time_only() == []
     # read back headless by `workbench inspect`: the per-push table, and push 1's images as PNG files
     png = root / "ep-png"
@@ -170,6 +173,7 @@ def test_episode_smoke(pipeline):
     assert run_cli("inspect", rrd, "--recipe").stdout == (root / "ep.config.toml").read_text()
     table = [ln.split() for ln in out.splitlines() if ln[:4].strip().isdigit()]
     assert [int(t[0]) for t in table] == list(range(s["steps"] + 1))
+    assert "state_error_gaussians" in out  # the per-push table's column of the state error on the fits
     assert float(table[0][1]) == pytest.approx(s["log"][0]["cost_before"], rel=1e-3)
     from PIL import Image
 

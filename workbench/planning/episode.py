@@ -283,6 +283,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             iter_base = 0
             pos, quat = scene.particle_states()
             metrics = task_metrics(pos, task, tcfg)
+            # the state error on the observed particles: the fit's Gaussians against the target's fit
+            target_means = _means(z_target)
+            metrics["state_error_gaussians"] = chamfer_readings(target_means, _means(z))
             frames.append(z)
             part_pos.append(pos)
             part_quat.append(quat)
@@ -301,7 +304,8 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                     rec.log_particles(pos, quat, sim.particle_size)
                     rec.log_image("density/current", density_slice_image(z, bounds), colormap=True)
                     rec.log_scalars("episode", {"cost": cost_now, "fraction_in_target": metrics["fraction_in_target"],
-                                                "state_error": metrics["state_error"]})
+                                                "state_error": metrics["state_error"],
+                                                "state_error_gaussians": metrics["state_error_gaussians"]["summed"]})
                 if progress:
                     print(f"push {step:2d}: in-target {metrics['fraction_in_target']:.2f}  state error "
                           f"{metrics['state_error'] * 1000:.1f} mm  density cost {cost_now:.4g}", flush=True)
@@ -400,6 +404,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 timings["splat_s"].append(time.perf_counter() - t0)
                 pos, quat = scene.particle_states()
                 metrics = task_metrics(pos, task, tcfg)
+                metrics["state_error_gaussians"] = chamfer_readings(target_means, _means(z))
                 frames.append(z)
                 pushes_done.append(u)
                 part_pos.append(pos)
@@ -411,6 +416,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                          "moved_max": float(moved.max()) if len(moved) else 0.0,
                          "moved_count": int((moved > MOVED_DISTANCE).sum()),
                          "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
+                         "state_error_gaussians": metrics["state_error_gaussians"]["summed"],
                          "region_fractions": metrics["region_fractions"], "physics_issues": res.issues,
                          "splat_psnr": m_fit.get("psnr_mean")}
                 if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
@@ -449,7 +455,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "state_error_readings": metrics["state_error_readings"],
             # the same readings between the Gaussians (means) of the final fit and of the target's fit:
             # the state error on the particles of the observations, the planner's own state Z
-            "state_error_gaussians": chamfer_readings(_means(z_target), _means(z)),
+            "state_error_gaussians": metrics["state_error_gaussians"],
             "region_fractions": metrics["region_fractions"],
             "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
             "target_hole": target_hole,

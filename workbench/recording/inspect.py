@@ -32,7 +32,8 @@ import numpy as np
 from workbench.errors import DataError
 
 _SKIP = ("rerun.controls.RowId", "log_time")
-EPISODE_METRICS = ("cost_before", "predicted_cost", "cost_after", "fraction_in_target", "state_error", "plan_s")
+EPISODE_METRICS = ("cost_before", "predicted_cost", "cost_after", "fraction_in_target", "state_error",
+                   "state_error_gaussians", "plan_s")
 
 
 @dataclass
@@ -286,22 +287,23 @@ def _episode_table(rec: Recording) -> list[str]:
     series = {k: dict(rec.scalars(f"/metrics/episode/{k}", "push")) for k in ("cost", *EPISODE_METRICS)}
     pushes = sorted(set().union(*(s.keys() for s in series.values())))
     cols = [k for k in EPISODE_METRICS if series[k]]
-    head = "push  " + "  ".join(f"{c:>18}" for c in cols)
+    width = {c: max(18, len(c)) for c in cols}
+    head = "push  " + "  ".join(f"{c:>{width[c]}}" for c in cols)
     out = ["per push (the state observed at push t and the push planned from it):", head]
     for t in pushes:
         vals = []
         for c in cols:
-            v = series[c].get(t)
+            v, w = series[c].get(t), width[c]
             if c == "cost_before" and v is None:
                 v = series["cost"].get(t)  # the last observation has a cost but no push
             if v is None:
-                vals.append(f"{'':>18}")
-            elif c == "state_error":
-                vals.append(f"{v * 1000:>15.1f} mm")
+                vals.append(" " * w)
+            elif c in ("state_error", "state_error_gaussians"):
+                vals.append(f"{v * 1000:>{w - 3}.1f} mm")
             elif c == "plan_s":
-                vals.append(f"{v:>16.2f} s")
+                vals.append(f"{v:>{w - 2}.2f} s")
             else:
-                vals.append(f"{v:>18.4g}")
+                vals.append(f"{v:>{w}.4g}")
         out.append(f"{t:>4}  " + "  ".join(vals))
     cands = [e for e in rec.entities if e.startswith("/metrics/plan/candidate_")]
     if cands:
