@@ -24,6 +24,11 @@ app = typer.Typer(
 )
 
 
+# the recipe in recipes/ each command resolves on when given no --recipe (None: the built-in defaults)
+RECIPE_COMMANDS = {"collect": "collect", "splat": "splat", "train": "train", "rollout": None,
+                   "compare": None, "episode": "episode", "eval": "eval"}
+
+
 @app.command()
 @stage
 def collect(
@@ -42,7 +47,7 @@ def collect(
     from workbench.sim.cameras import make_rig
     from workbench.sim.collect import collect as run
 
-    r = resolve(recipe, sets, "collect",
+    r = resolve(recipe, sets, RECIPE_COMMANDS["collect"],
                 collect=dict(episodes=episodes, steps=steps, out=out, seed=seed,
                              workers=workers, resume=resume),
                 record=dict(path=record))
@@ -68,7 +73,7 @@ def splat(
     from workbench.perception.splat import splat as run
     from workbench.recording.layout import Recorder
 
-    r = resolve(recipe, sets, "splat", splat=dict(out=out, workers=workers, resume=resume),
+    r = resolve(recipe, sets, RECIPE_COMMANDS["splat"], splat=dict(out=out, workers=workers, resume=resume),
                 record=dict(path=record))
     cams = RGBDDataset(data_dir).cameras
     with Recorder(r.record.path or None, "splat", r.record, name=f"splat {data_dir}", cameras=cams, recipe=r) as rec:
@@ -96,7 +101,7 @@ def train(
     for gs_dir in gs_dirs:
         if not Path(gs_dir).is_dir():
             raise_missing(gs_dir)
-    r = resolve(recipe, sets, "train", train=dict(out=out, epochs=epochs, resume=resume),
+    r = resolve(recipe, sets, RECIPE_COMMANDS["train"], train=dict(out=out, epochs=epochs, resume=resume),
                 record=dict(path=record))
     with Recorder(r.record.path or None, "train", r.record, name=f"train {r.train.out}", recipe=r) as rec:
         def on_metrics(step, metrics):
@@ -127,7 +132,7 @@ def rollout(
     sets: list[str] = SetOpt,
 ):
     """Open-loop rollout of one checkpoint from an episode's Z_0 under its recorded pushes."""
-    _compare([checkpoint], data, episode, steps, record, recipe, sets)
+    _compare("rollout", [checkpoint], data, episode, steps, record, recipe, sets)
 
 
 @app.command()
@@ -146,10 +151,10 @@ def compare(
         from workbench.errors import ConfigError
 
         raise ConfigError(f"compare needs two or more checkpoints, got {len(checkpoints)} (one: `workbench rollout`)")
-    _compare(checkpoints, data, episode, steps, record, recipe, sets)
+    _compare("compare", checkpoints, data, episode, steps, record, recipe, sets)
 
 
-def _compare(checkpoints, data, episode, steps, record, recipe, sets):
+def _compare(command, checkpoints, data, episode, steps, record, recipe, sets):
     from workbench.data.atomic import check_writable_file, write_text_atomic
     from workbench.dynamics.rollout import error_table, load_gs_episode, record_rollouts, rollout_episode, table_path
     from workbench.dynamics.train import load_checkpoint
@@ -157,7 +162,7 @@ def _compare(checkpoints, data, episode, steps, record, recipe, sets):
 
     from workbench.errors import ConfigError
 
-    r = resolve(recipe, sets, None, record=dict(path=record),
+    r = resolve(recipe, sets, RECIPE_COMMANDS[command], record=dict(path=record),
                 rollout=dict(data=data, episode=episode, steps=steps))
     if not r.rollout.data:
         raise ConfigError("rollout.data is not set: pass --data GS_DIR")
@@ -210,7 +215,7 @@ def episode(
     from workbench.recording.layout import Recorder
     from workbench.sim.cameras import make_rig
 
-    r = resolve(recipe, sets, "episode", task=dict(name=task, seed=seed),
+    r = resolve(recipe, sets, RECIPE_COMMANDS["episode"], task=dict(name=task, seed=seed),
                 episode=dict(checkpoint=checkpoint, policy=policy,
                              policy_seed=policy_seed, summary=summary),
                 record=dict(path=record))
@@ -263,7 +268,7 @@ def eval_cmd(
     """Run N evaluation episodes; write trials.jsonl, config.toml and summary.json to OUT."""
     from workbench.evaluation.eval import evaluate
 
-    r = resolve(recipe, sets, "eval", task=dict(name=task),
+    r = resolve(recipe, sets, RECIPE_COMMANDS["eval"], task=dict(name=task),
                 episode=dict(checkpoint=checkpoint, policy=policy,
                              policy_seed=policy_seed),
                 eval=dict(trials=trials, workers=workers, resume=resume,
@@ -370,10 +375,6 @@ def show_recipe(
     default = RECIPE_COMMANDS.get(command) if command else None
     typer.echo(recipe_to_toml(resolve(recipe, sets, default)))
 
-
-# the recipe in recipes/ each command resolves on when given no --recipe (None: the built-in defaults)
-RECIPE_COMMANDS = {"collect": "collect", "splat": "splat", "train": "train", "rollout": None,
-                   "compare": None, "episode": "episode", "eval": "eval"}
 
 
 def main() -> None:
