@@ -91,6 +91,7 @@ def run_gaussians(trials: int, seed_offset: int, num_points: int | None = None) 
         on_g, on_c, counts = [], [], []
         with Scene(sim, r.cameras) as scene:
             bg = scene.render_background()
+            scene.random_pile(np.random.default_rng([seed_offset, 5]))  # the particles (and their colours)
             identity = np.tile([1.0, 0.0, 0.0, 0.0], (sim.num_particles, 1))
             for i in range(trials):
                 regions = _regions(r, i, seed_offset)
@@ -108,6 +109,8 @@ def run_gaussians(trials: int, seed_offset: int, num_points: int | None = None) 
                 on_g.append(chamfer_readings(*means))
                 on_c.append(chamfer_readings(*centres))
                 counts += [len(m) for m in means]
+        if min(counts) == 0:
+            raise SystemExit(f"{task}: a fit kept no Gaussian")
         print(f"  {task:13s} {r.splat.num_points} initial Gaussians, {np.mean(counts):.0f} kept per fit on average")
         for name, (_, what) in CHAMFER_READINGS.items():
             unit, scale = chamfer_reading_unit(name)
