@@ -173,6 +173,9 @@ def test_eval_outputs(evals):
     cfg = load_recipe(d / "config.toml")
     assert cfg.episode.policy == "heuristic" and cfg.eval.trials == 2 and cfg.sim.num_particles == 12
     assert "eval collect (heuristic): " in evals["stdout"] and "success_ci" in evals["stdout"]
+    g = s["state_error_gaussians_mean"]["summed"]  # the mean of the trials' readings on the fits' Gaussians
+    assert g == pytest.approx(np.mean([x["state_error_gaussians"]["summed"] for x in lines]))
+    assert f"state_error_gaussians_m: {g:.4g}" in evals["stdout"]
 
 
 def test_eval_resume_after_truncated_line(evals, tmp_path):

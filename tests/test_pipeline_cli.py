@@ -158,6 +158,7 @@ def test_episode_smoke(pipeline):
                for e in ("world/target/splats", "world/splats")]
     assert s["state_error_gaussians"] == pytest.approx(chamfer_readings(*centres), rel=1e-6)
     assert s["state_error_gaussians"]["summed"] > 0
+    assert f"state_error_gaussians_m: {s['state_error_gaussians']['summed']:.4g}" in p.stdout
     assert s["log"][-1]["state_error_gaussians"] == pytest.approx(s["state_error_gaussians"]["summed"])
     logged = dict(read(rrd).scalars("/metrics/episode/state_error_gaussians", "push"))  # one per observed state
     assert sorted(logged) == list(range(s["steps"] + 1))

@@ -238,7 +238,8 @@ def episode(
         raise typer.Exit(130)
     plan_s = s["plan_s"]
     echo_kv(f"episode {s['task']} seed {s['seed']}: {'SUCCESS' if s['success'] else 'not solved'}", {
-        "fraction_in_target": s["fraction_in_target"], "state_error_m": s["state_error"], "pushes": s["steps"],
+        "fraction_in_target": s["fraction_in_target"], "state_error_m": s["state_error"],
+        "state_error_gaussians_m": s["state_error_gaussians"]["summed"], "pushes": s["steps"],
         "pushes_moving_nothing": s["pushes_moving_nothing"], "wall_s": s["wall_s"],
         "median_plan_s": float(statistics.median(plan_s)) if plan_s else 0.0,
         "recording": rec_path, "summary": str(sum_path)})
@@ -281,6 +282,8 @@ def eval_cmd(
     echo_kv(title, {
         "success_rate": s["success_rate"], "success_ci": _interval(s["success_ci"]),
         "state_error_m": s["state_error_mean"], "state_error_ci": _interval(s["state_error_ci"]),
+        # on the fits' Gaussians (None for rows whose trials predate it)
+        "state_error_gaussians_m": (s["state_error_gaussians_mean"] or {}).get("summed"),
         "fraction_in_target": s["fraction_in_target_mean"], "pushes_mean": s["steps_mean"],
         "s_per_trial": s["time_per_trial_s"], "median_plan_s": s["plan_s_median"],
         "errors": len(s["errors"]), "complete": s["complete"], "summary": f"{s['out']}/summary.json"})
