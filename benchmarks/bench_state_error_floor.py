@@ -26,7 +26,12 @@ recipe), and the readings are taken between the two fits' Gaussian means -- what
 summary reports as ``state_error_gaussians``. ``--num-points M`` sets the fit's Gaussian count
 (``splat.num_points``, default that of the recipe) to see how the floor falls with a denser set.
 
-Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset] [--readings] [--gaussians [--num-points M]]
+``--fit-noise P`` measures what the fits alone add to that reading: per draw a task (``make_task``),
+P pushes of the heuristic policy with warm-started fits as an episode makes them, then a cold fit
+of the last frame; the readings between the two fits of the *same* frame.
+
+Run: python benchmarks/bench_state_error_floor.py [trials] [seed_offset] [--readings]
+     [--gaussians [--num-points M]] [--fit-noise P]
 """
 
 import argparse
@@ -120,6 +125,47 @@ def run_gaussians(trials: int, seed_offset: int, num_points: int | None = None) 
         print(f"    paper     {PAPER[task] * 1e3:8.2f} mm")
 
 
+def run_fit_noise(trials: int, seed_offset: int, pushes: int) -> None:
+    """The readings between a warm-started fit (after ``pushes`` heuristic pushes) and a cold fit of one frame."""
+    from workbench.perception.fitting import fit_frame, warm_start
+    from workbench.planning.episode import clip_push
+    from workbench.planning.heuristics import FarthestToTargetPolicy
+    from workbench.sim.scene import Scene
+    from workbench.sim.tasks import make_task
+
+    print(f"a warm-started fit after {pushes} pushes against a cold fit of the same frame, {trials} tasks")
+    for task in TASKS:
+        r = load_recipe(overrides=[f"task.name={task}"])
+        sim = r.sim
+        reads = []
+        with Scene(sim, r.cameras) as scene:
+            bg = scene.render_background()
+
+            def fit(obs, init=None):
+                z, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, sim.workspace,
+                                 background=(bg.rgb, bg.depth), init=init)
+                return z
+
+            for i in range(trials):
+                t = make_task(scene, r.task, seed_offset + i)
+                centres = np.array([x.center() for x in t.regions])
+                rng = np.random.default_rng([seed_offset + i, 11])
+                obs = scene.render()
+                z = fit(obs)
+                for step in range(pushes):
+                    u = FarthestToTargetPolicy().act(z.means.detach().numpy(), t.contains, centres, sim.workspace,
+                                                     sim.max_push_length, rng)
+                    scene.push(clip_push(np.asarray(u, dtype=np.float64), sim))  # as the episode does
+                    obs = scene.render()
+                    z = fit(obs, warm_start(r.splat, step + 1, z))
+                cold = fit(obs)
+                reads.append(chamfer_readings(cold.means.detach().numpy().astype(np.float64),
+                                              z.means.detach().numpy().astype(np.float64)))
+        print(f"  {task:13s} " + "  ".join(
+            f"{k} {np.mean([x[k] for x in reads]) * chamfer_reading_unit(k)[1]:.2f} {chamfer_reading_unit(k)[0]}"
+            for k in CHAMFER_READINGS))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("trials", type=int, nargs="?", default=20, help="region draws per task (default 20)")
@@ -128,8 +174,12 @@ def main() -> None:
     ap.add_argument("--gaussians", action="store_true",
                     help="the floor on the Gaussians of fits of the two arrangements (slower: two fits per draw)")
     ap.add_argument("--num-points", type=int, default=None, help="with --gaussians: splat.num_points of the fits")
+    ap.add_argument("--fit-noise", type=int, default=0, metavar="P",
+                    help="the readings between a warm fit after P heuristic pushes and a cold fit of the same frame")
     a = ap.parse_args()
-    if a.gaussians:
+    if a.fit_noise:
+        run_fit_noise(a.trials, a.seed_offset, a.fit_noise)
+    elif a.gaussians:
         run_gaussians(a.trials, a.seed_offset, a.num_points)
     else:
         run(a.trials, a.seed_offset, a.readings)

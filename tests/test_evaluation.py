@@ -341,12 +341,14 @@ def test_report_tables_and_sweep_plot(evals, random_eval, tmp_path):
     summed = s["state_error_readings_mean"]["summed"]
     assert summed == pytest.approx(s["state_error_mean"])
     assert f"| heuristic, ≤ 1 push | Collection | 2 | cube centres | {summed * 1e3:.2f} |" in readings
-    # and on the Gaussians of the fits: a distance of its own, a few mm to tens of mm here
-    gauss = s["state_error_gaussians_mean"]["summed"]
-    assert 0 < gauss < 0.5 and gauss != pytest.approx(summed)
-    assert f"| heuristic, ≤ 1 push | Collection | 2 | Gaussians of the fits | {gauss * 1e3:.2f} |" in readings
+    # and on the Gaussians: of a cold fit of the last frame and of the planner's fit, distances of their own
+    for key, on in (("state_error_gaussians_mean", "Gaussians, cold fit"),
+                    ("state_error_fit_mean", "Gaussians, planner's fit")):
+        gauss = s[key]["summed"]
+        assert 0 < gauss < 0.5 and gauss != pytest.approx(summed)
+        assert f"| heuristic, ≤ 1 push | Collection | 2 | {on} | {gauss * 1e3:.2f} |" in readings
     rows = [line for line in readings.splitlines() if line.startswith("| ") and "---" not in line][1:]
-    assert [r.split(" | ")[0] for r in rows] == ["| heuristic, ≤ 1 push"] * 2 + ["| random pushes, ≤ 1 push"] * 2, rows
+    assert [r.split(" | ")[0] for r in rows] == ["| heuristic, ≤ 1 push"] * 3 + ["| random pushes, ≤ 1 push"] * 3, rows
     png = out / "views.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     views = md.split("sweep `views`")[1].split("## ")[0]

@@ -149,20 +149,26 @@ def test_episode_smoke(pipeline):
                          ("metrics/plan/candidate_00", "Scalars"), ("metrics/episode/cost_after", "Scalars"),
                          ("world/push", "Arrows3D"), ("summary", "TextDocument")]:
         assert r.has(entity, comp), (entity, r.entities())
-    # the state error on the Gaussians: the readings between the recording's target splats and its last splats
+    # the state error on the Gaussians: the readings between the recording's target splats and the cold
+    # fit of the last frame (world/final_fit), and the planner's own last fit (world/splats)
     from workbench.recording.inspect import read
     from workbench.recording.readback import read_column
     from workbench.sim.tasks import chamfer_readings
 
-    centres = [np.asarray(read_column(rrd, e, "Ellipsoids3D:centers")[-1], np.float64).reshape(-1, 3)
-               for e in ("world/target/splats", "world/splats")]
-    assert s["state_error_gaussians"] == pytest.approx(chamfer_readings(*centres), rel=1e-6)
-    assert s["state_error_gaussians"]["summed"] > 0
+    def centres(e):
+        return np.asarray(read_column(rrd, e, "Ellipsoids3D:centers")[-1], np.float64).reshape(-1, 3)
+
+    target = centres("world/target/splats")
+    assert s["state_error_gaussians"] == pytest.approx(chamfer_readings(target, centres("world/final_fit")), rel=1e-6)
+    assert s["state_error_fit"] == pytest.approx(chamfer_readings(target, centres("world/splats")), rel=1e-6)
+    assert s["state_error_gaussians"]["summed"] > 0 and s["final_fit_s"] > 0
+    assert s["state_error_gaussians"] != s["state_error_fit"]  # a cold fit is not the warm-started one
     assert f"state_error_gaussians_m: {s['state_error_gaussians']['summed']:.4g}" in p.stdout
-    assert s["log"][-1]["state_error_gaussians"] == pytest.approx(s["state_error_gaussians"]["summed"])
-    logged = dict(read(rrd).scalars("/metrics/episode/state_error_gaussians", "push"))  # one per observed state
+    assert s["log"][-1]["state_error_fit"] == pytest.approx(s["state_error_fit"]["summed"])
+    logged = dict(read(rrd).scalars("/metrics/episode/state_error_fit", "push"))  # one per observed state
     assert sorted(logged) == list(range(s["steps"] + 1))
-    assert logged[s["steps"]] == pytest.approx(s["state_error_gaussians"]["summed"])
+    assert logged[s["steps"]] == pytest.approx(s["state_error_fit"]["summed"])
+    assert [t.get("push") for t, _ in read(rrd).rows["/world/final_fit"]] == [s["steps"]]  # once, at the last push
     # the viewer shows an entity on the push timeline only if it is static or logged on it
     assert read(rrd).log_time_only() == []
     # read back headless by `workbench inspect`: the per-push table, and push 1's images as PNG files
@@ -174,7 +180,7 @@ def test_episode_smoke(pipeline):
     assert run_cli("inspect", rrd, "--recipe").stdout == (root / "ep.config.toml").read_text()
     table = [ln.split() for ln in out.splitlines() if ln[:4].strip().isdigit()]
     assert [int(t[0]) for t in table] == list(range(s["steps"] + 1))
-    assert "state_error_gaussians" in out  # the per-push table's column of the state error on the fits
+    assert "state_error_fit" in out  # the per-push table's column of the state error on the planner's fits
     assert float(table[0][1]) == pytest.approx(s["log"][0]["cost_before"], rel=1e-3)
     from PIL import Image
 

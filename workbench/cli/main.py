@@ -239,7 +239,7 @@ def episode(
     plan_s = s["plan_s"]
     echo_kv(f"episode {s['task']} seed {s['seed']}: {'SUCCESS' if s['success'] else 'not solved'}", {
         "fraction_in_target": s["fraction_in_target"], "state_error_m": s["state_error"],
-        "state_error_gaussians_m": s["state_error_gaussians"]["summed"], "pushes": s["steps"],
+        "state_error_gaussians_m": (s["state_error_gaussians"] or {}).get("summed"), "pushes": s["steps"],
         "pushes_moving_nothing": s["pushes_moving_nothing"], "wall_s": s["wall_s"],
         "median_plan_s": float(statistics.median(plan_s)) if plan_s else 0.0,
         "recording": rec_path, "summary": str(sum_path)})

@@ -286,7 +286,7 @@ def _mean(xs) -> float | None:
 def _readings_mean(ok: list[dict], key: str) -> dict | None:
     """The mean of each reading in the trials' ``key`` dicts (``state_error_readings``,
     ``state_error_gaussians``); None unless every trial records them (older trials do not)."""
-    if not ok or not all(key in r for r in ok):
+    if not ok or not all(r.get(key) is not None for r in ok):
         return None
     return {k: _mean([float(r[key][k]) for r in ok]) for k in ok[0][key]}
 
@@ -325,8 +325,10 @@ def summarize(records: list[dict], recipe, ckpt_id, trials: int, extra: dict | N
         # the mean state error under each reading of sim.tasks.CHAMFER_READINGS (trials recorded
         # before 2026-12-25 do not hold them: None unless every trial does)
         "state_error_readings_mean": _readings_mean(ok, "state_error_readings"),
-        # the same on the Gaussians of the final and the target's fits (trials before 2026-12-25: None)
+        # the same on the Gaussians: a cold fit of the last frame, and the planner's last (warm) fit,
+        # against the target's fit (trials before the fiftieth session: None)
         "state_error_gaussians_mean": _readings_mean(ok, "state_error_gaussians"),
+        "state_error_fit_mean": _readings_mean(ok, "state_error_fit"),
         "pushes": sum(int(r["steps"]) for r in ok),
         "time_per_trial_s": _mean([float(r["wall_s"]) for r in ok]),
         "plan_s_median": float(statistics.median(plan)) if plan else None,

@@ -154,7 +154,8 @@ def _same_but(a: dict, b: dict, name: str) -> bool:
 
 STAT_KEYS = ("n", "trials", "complete", "errors", "successes", "success_rate", "success_ci", "state_error_mean",
              "state_error_ci", "state_error_median", "fraction_in_target_mean", "steps_mean", "time_per_trial_s",
-             "plan_s_median", "state_error_readings_mean", "state_error_gaussians_mean", "seeds")
+             "plan_s_median", "state_error_readings_mean", "state_error_gaussians_mean",
+             "state_error_fit_mean", "seeds")
 
 
 def _result_recipe(d: Path):
@@ -297,7 +298,8 @@ PAPER_STATE_ERROR = {"collect": 0.0027, "split": 0.0041, "redistribute": 0.0081}
 
 # the point sets a state error can be read on: summary key -> what it names in the report
 READINGS_ON = {"state_error_readings_mean": "cube centres",
-               "state_error_gaussians_mean": "Gaussians of the fits"}
+               "state_error_gaussians_mean": "Gaussians, cold fit",
+               "state_error_fit_mean": "Gaussians, planner's fit"}
 
 
 def _readings_section(main: list[dict]) -> list[str]:
@@ -324,8 +326,9 @@ def _readings_section(main: list[dict]) -> list[str]:
             "The mean state error of the final states under the readings of \"Chamfer distance\" in use: "
             + "; ".join(f"*{k}*: {what}" for k, (_, what) in CHAMFER_READINGS.items())
             + ". Read on the *cube centres* (final against target; Table II is *summed* on them) and on the "
-            "*Gaussians of the fits* (the means of the last fit against those of the target observation's "
-            f"fit). The paper's Table II: {paper} (its formula is not given). "
+            "Gaussian means against those of the target observation's fit: of a *cold fit* of the last frame "
+            "(fitted as the target was) and of the *planner's fit* (warm-started push after push). "
+            f"The paper's Table II: {paper} (its formula is not given). "
             "Only results whose trials record the readings.", "",
             _table(["Method", "Task", "n", "on", *units], rows), ""]
 

@@ -205,7 +205,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
     from workbench.planning.finisher import PhysicsFinisher
     from workbench.planning.heuristics import FarthestToTargetPolicy, RandomPushPolicy
     from workbench.planning.mpc import GradientMPC
-    from workbench.recording.layout import PLAN, TARGET
+    from workbench.recording.layout import FINAL_FIT, FINAL_FIT_COLOR, PLAN, TARGET
     from workbench.sim.cameras import workspace_center
     from workbench.sim.scene import Scene
     from workbench.sim.tasks import chamfer_readings, make_task, task_metrics
@@ -283,9 +283,9 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             iter_base = 0
             pos, quat = scene.particle_states()
             metrics = task_metrics(pos, task, tcfg)
-            # the state error on the observed particles: the fit's Gaussians against the target's fit
+            # the state error on the planner's own fits Z_t (warm-started) against the target's fit
             target_means = _means(z_target)
-            metrics["state_error_gaussians"] = chamfer_readings(target_means, _means(z))
+            metrics["state_error_fit"] = chamfer_readings(target_means, _means(z))
             frames.append(z)
             part_pos.append(pos)
             part_quat.append(quat)
@@ -305,7 +305,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                     rec.log_image("density/current", density_slice_image(z, bounds), colormap=True)
                     rec.log_scalars("episode", {"cost": cost_now, "fraction_in_target": metrics["fraction_in_target"],
                                                 "state_error": metrics["state_error"],
-                                                "state_error_gaussians": metrics["state_error_gaussians"]["summed"]})
+                                                "state_error_fit": metrics["state_error_fit"]["summed"]})
                 if progress:
                     print(f"push {step:2d}: in-target {metrics['fraction_in_target']:.2f}  state error "
                           f"{metrics['state_error'] * 1000:.1f} mm  density cost {cost_now:.4g}", flush=True)
@@ -404,7 +404,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                 timings["splat_s"].append(time.perf_counter() - t0)
                 pos, quat = scene.particle_states()
                 metrics = task_metrics(pos, task, tcfg)
-                metrics["state_error_gaussians"] = chamfer_readings(target_means, _means(z))
+                metrics["state_error_fit"] = chamfer_readings(target_means, _means(z))
                 frames.append(z)
                 pushes_done.append(u)
                 part_pos.append(pos)
@@ -416,7 +416,7 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                          "moved_max": float(moved.max()) if len(moved) else 0.0,
                          "moved_count": int((moved > MOVED_DISTANCE).sum()),
                          "fraction_in_target": metrics["fraction_in_target"], "state_error": metrics["state_error"],
-                         "state_error_gaussians": metrics["state_error_gaussians"]["summed"],
+                         "state_error_fit": metrics["state_error_fit"]["summed"],
                          "region_fractions": metrics["region_fractions"], "physics_issues": res.issues,
                          "splat_psnr": m_fit.get("psnr_mean")}
                 if plan is not None:  # how the plan was found: optimisation rounds, coarse fallback used
@@ -437,6 +437,20 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
                                                 "predicted_cost": entry["predicted_cost"], "plan_s": plan_s})
         except KeyboardInterrupt:
             interrupted = True
+        # the state error on the Gaussians: h(O_final) fitted cold, as Z_target was, so that the same
+        # scene reads (nearly) 0 -- the planner's warm-started fits drift by ~2 mm (state_error_fit)
+        gauss, final_fit_s = None, None
+        if not interrupted:
+            try:
+                t0 = time.perf_counter()
+                z_final, _ = fit_frame(obs.rgb, obs.depth, cams, recipe.splat, bounds, background=background)
+                final_fit_s = time.perf_counter() - t0
+                gauss = chamfer_readings(target_means, _means(z_final))
+                if rec:
+                    rec.set_time(push=len(frames) - 1)
+                    rec.log_splats(z_final, path=FINAL_FIT, color_override=FINAL_FIT_COLOR)
+            except KeyboardInterrupt:
+                interrupted = True
         outside = _outside_report(pos, task, z)
         if progress and outside:
             far = ", ".join(f"{o['distance'] * 1000:.1f}" for o in outside[:8])
@@ -453,9 +467,11 @@ def run_episode(recipe, checkpoint: str | Path | None = None, recorder=None, pro
             "state_error": metrics["state_error"],
             # the final state's Chamfer distance under each reading of sim.tasks.CHAMFER_READINGS
             "state_error_readings": metrics["state_error_readings"],
-            # the same readings between the Gaussians (means) of the final fit and of the target's fit:
-            # the state error on the particles of the observations, the planner's own state Z
-            "state_error_gaussians": metrics["state_error_gaussians"],
+            # the same readings between the Gaussian means of a cold fit of the last frame and of the
+            # target's fit (None when interrupted), and on the planner's own last (warm-started) fit
+            "state_error_gaussians": gauss,
+            "state_error_fit": metrics["state_error_fit"],
+            "final_fit_s": final_fit_s,
             "region_fractions": metrics["region_fractions"],
             "regions": [r.name for r in task.regions],  # redistribute: the pattern's name
             "target_hole": target_hole,

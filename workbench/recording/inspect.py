@@ -33,7 +33,7 @@ from workbench.errors import DataError
 
 _SKIP = ("rerun.controls.RowId", "log_time")
 EPISODE_METRICS = ("cost_before", "predicted_cost", "cost_after", "fraction_in_target", "state_error",
-                   "state_error_gaussians", "plan_s")
+                   "state_error_fit", "plan_s")
 
 
 @dataclass
@@ -298,7 +298,7 @@ def _episode_table(rec: Recording) -> list[str]:
                 v = series["cost"].get(t)  # the last observation has a cost but no push
             if v is None:
                 vals.append(" " * w)
-            elif c in ("state_error", "state_error_gaussians"):
+            elif c in ("state_error", "state_error_fit"):
                 vals.append(f"{v * 1000:>{w - 3}.1f} mm")
             elif c == "plan_s":
                 vals.append(f"{v:>{w - 2}.2f} s")

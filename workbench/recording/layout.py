@@ -21,6 +21,7 @@ Entity tree (everything 3D lives under ``world``, z up, metres)::
     world/target/particles      the target arrangement
     world/target/splats         Z_target
     world/splats                fitted Gaussians Z_t (Ellipsoids3D)
+    world/final_fit             an episode's last frame fitted cold, as Z_target was (its state error on Gaussians)
     world/plan/candidates       candidate pushes (dimmed) and world/plan/chosen
     world/plan/rollout          predicted Gaussians of the chosen plan
     world/rollouts/<name>       open-loop predictions per checkpoint (compare)
@@ -62,6 +63,7 @@ PUSHER = "world/pusher"
 PUSH = "world/push"
 TARGET = "world/target"
 SPLATS = "world/splats"
+FINAL_FIT = "world/final_fit"
 PLAN = "world/plan"
 ROLLOUTS = "world/rollouts"
 RENDER = "render"
@@ -72,6 +74,7 @@ RECIPE = "recipe"
 PUSH_COLOR = (230, 40, 40)
 CANDIDATE_COLOR = (200, 200, 200, 60)
 TARGET_COLOR = (40, 200, 90)
+FINAL_FIT_COLOR = (230, 90, 230, 140)
 
 
 def camera_path(cam: PinholeCamera) -> str:
