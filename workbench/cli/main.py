@@ -379,7 +379,6 @@ def show_recipe(
     typer.echo(recipe_to_toml(resolve(recipe, sets, default)))
 
 
-
 def main() -> None:
     """The console script: the Typer app with its usage errors (an unknown option or command, a
     value of the wrong type, a missing option) as one ``error:`` line and exit 2, as every other

@@ -285,7 +285,8 @@ def _mean(xs) -> float | None:
 
 def _readings_mean(ok: list[dict], key: str) -> dict | None:
     """The mean of each reading in the trials' ``key`` dicts (``state_error_readings``,
-    ``state_error_gaussians``); None unless every trial records them (older trials do not)."""
+    ``state_error_gaussians``, ``state_error_fit``); None unless every trial records them (older
+    trials do not; an interrupted episode has no ``state_error_gaussians``)."""
     if not ok or not all(r.get(key) is not None for r in ok):
         return None
     return {k: _mean([float(r[key][k]) for r in ok]) for k in ok[0][key]}

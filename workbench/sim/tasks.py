@@ -15,8 +15,9 @@ Metrics (:func:`task_metrics`):
 * ``state_error_readings`` — the same distance under the other readings of "Chamfer distance" in
   use (the paper names the metric, not its formula): :func:`chamfer_readings`.
 
-Episodes also report ``state_error_gaussians``: the same readings between the Gaussian means of the
-final fit and of the target observation's fit (the observed "particles"; about 300 per fit).
+Episodes also report ``state_error_gaussians``: the same readings between the Gaussian means of a
+cold fit of the last frame and of the target observation's fit (the observed "particles", about 300
+per fit), and ``state_error_fit``: those of the planner's own warm-started fit.
 """
 
 from __future__ import annotations
