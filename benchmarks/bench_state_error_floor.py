@@ -83,9 +83,17 @@ def _regions(r, i: int, seed_offset: int):
     return task_regions(r.task, sim, np.random.default_rng([seed_offset + i, 1]), avoid_xy=centre)
 
 
+def _fit(scene, r, bg, obs, init=None):
+    """Z of one observation as an episode fits it (the recipe's splat settings, the scene's background;
+    cold unless ``init`` is a warm start)."""
+    from workbench.perception.fitting import fit_frame
+
+    return fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, r.sim.workspace,
+                     background=(bg.rgb, bg.depth), init=init)[0]
+
+
 def run_gaussians(trials: int, seed_offset: int, num_points: int | None = None) -> None:
     """The floor on the fits' Gaussians: two valid arrangements, settled, rendered and fitted."""
-    from workbench.perception.fitting import fit_frame
     from workbench.sim.scene import Scene
 
     print(f"state error between the fits of two valid target arrangements, {trials} region draws")
@@ -107,10 +115,7 @@ def run_gaussians(trials: int, seed_offset: int, num_points: int | None = None) 
                     scene.set_particle_states(x, identity)
                     scene.settle(max_seconds=1.0)
                     centres.append(scene.particle_states()[0])
-                    obs = scene.render()
-                    z, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, sim.workspace,
-                                     background=(bg.rgb, bg.depth))
-                    means.append(z.means.detach().numpy().astype(np.float64))
+                    means.append(_fit(scene, r, bg, scene.render()).means.detach().numpy())
                 on_g.append(chamfer_readings(*means))
                 on_c.append(chamfer_readings(*centres))
                 counts += [len(m) for m in means]
@@ -127,7 +132,7 @@ def run_gaussians(trials: int, seed_offset: int, num_points: int | None = None) 
 
 def run_fit_noise(trials: int, seed_offset: int, pushes: int) -> None:
     """The readings between a warm-started fit (after ``pushes`` heuristic pushes) and a cold fit of one frame."""
-    from workbench.perception.fitting import fit_frame, warm_start
+    from workbench.perception.fitting import warm_start
     from workbench.planning.episode import clip_push
     from workbench.planning.heuristics import FarthestToTargetPolicy
     from workbench.sim.scene import Scene
@@ -138,29 +143,23 @@ def run_fit_noise(trials: int, seed_offset: int, pushes: int) -> None:
         r = load_recipe(overrides=[f"task.name={task}"])
         sim = r.sim
         reads = []
+        policy = FarthestToTargetPolicy()
         with Scene(sim, r.cameras) as scene:
             bg = scene.render_background()
-
-            def fit(obs, init=None):
-                z, _ = fit_frame(obs.rgb, obs.depth, scene.cameras, r.splat, sim.workspace,
-                                 background=(bg.rgb, bg.depth), init=init)
-                return z
-
             for i in range(trials):
                 t = make_task(scene, r.task, seed_offset + i)
                 centres = np.array([x.center() for x in t.regions])
                 rng = np.random.default_rng([seed_offset + i, 11])
                 obs = scene.render()
-                z = fit(obs)
+                z = _fit(scene, r, bg, obs)
                 for step in range(pushes):
-                    u = FarthestToTargetPolicy().act(z.means.detach().numpy(), t.contains, centres, sim.workspace,
-                                                     sim.max_push_length, rng)
+                    u = policy.act(z.means.detach().numpy(), t.contains, centres, sim.workspace,
+                                   sim.max_push_length, rng)
                     scene.push(clip_push(np.asarray(u, dtype=np.float64), sim))  # as the episode does
                     obs = scene.render()
-                    z = fit(obs, warm_start(r.splat, step + 1, z))
-                cold = fit(obs)
-                reads.append(chamfer_readings(cold.means.detach().numpy().astype(np.float64),
-                                              z.means.detach().numpy().astype(np.float64)))
+                    z = _fit(scene, r, bg, obs, warm_start(r.splat, step + 1, z))
+                cold = _fit(scene, r, bg, obs)
+                reads.append(chamfer_readings(cold.means.detach().numpy(), z.means.detach().numpy()))
         print(f"  {task:13s} " + "  ".join(
             f"{k} {np.mean([x[k] for x in reads]) * chamfer_reading_unit(k)[1]:.2f} {chamfer_reading_unit(k)[0]}"
             for k in CHAMFER_READINGS))

@@ -93,7 +93,7 @@ def _outside_report(pos: np.ndarray, task, z) -> list[dict]:
     if len(idx) == 0:
         return []
     dist = task.distance(pos[idx, :2])
-    g = z.means.detach().cpu().numpy().astype(np.float64)
+    g = _means(z)
     seen = (np.linalg.norm(pos[idx, None, :] - g[None], axis=-1).min(1) if len(g)
             else np.full(len(idx), np.inf))
     hole = task.in_hole(pos[idx, :2])
